@@ -1,0 +1,8 @@
+"""lssm: latent state-space models for control (Becker-Ehmck, 2022).
+
+Importing the package registers its gymnasium environments (``lssm/PandaReach-v0``).
+"""
+
+__version__ = "0.1.0"
+
+from lssm_cli import envs as _envs  # noqa: E402,F401  (registers gymnasium ids)

@@ -1,0 +1,72 @@
+"""``lssm collect``: record episodes from an environment into an HDF5 dataset."""
+
+from __future__ import annotations
+
+import secrets
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from lssm_cli.cli.common import handle_errors, parse_assignments, print_json, progress, stderr
+from lssm_cli.config import load_robot_config
+from lssm_cli.control.scripted import make_policy
+from lssm_cli.data.collect import CollectSpec, collect as collect_episodes
+from lssm_cli.data.store import DatasetWriter
+from lssm_cli.envs import ENV_ALIASES, default_robot_config, make_env, resolve_env_id
+from lssm_cli.errors import UsageError
+
+
+@handle_errors
+def collect(
+    out: Path = typer.Option(..., "--out", "-o", help="Dataset file to write (HDF5)."),
+    env: str = typer.Option(
+        "panda-sim", "--env", help=f"Environment: {', '.join(ENV_ALIASES)} or a registered lssm/ id."
+    ),
+    episodes: int = typer.Option(10, "--episodes", "-n", min=1, help="Number of episodes to collect."),
+    policy: str = typer.Option("random", "--policy", help="Collection policy: random (uniform in the limits) or ou (Ornstein-Uhlenbeck)."),
+    policy_param: Optional[list[str]] = typer.Option(
+        None, "--policy-param", "-p", help="Policy parameter KEY=VALUE, repeatable (ou: damping=0.05, std=0.2)."
+    ),
+    seed: Optional[int] = typer.Option(
+        None, "--seed", min=0, help="Base seed; episode i is seeded from (seed, i). Drawn at random and recorded when omitted."
+    ),
+    workers: int = typer.Option(1, "--workers", "-w", min=1, help="Environment processes; the data does not depend on it."),
+    append: bool = typer.Option(False, "--append", help="Add episodes to an existing dataset (robot config and env must match)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset (the old one stays until the first episode is committed)."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Robot config file (YAML, TOML or JSON); defaults to the env's own."),
+    json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Collect episodes from an environment into a crash-safe HDF5 dataset."""
+    if append and overwrite:
+        raise UsageError("--append and --overwrite exclude each other")
+    env_id = resolve_env_id(env)
+    robot = load_robot_config(config) if config is not None else default_robot_config(env_id)
+    params = parse_assignments(policy_param, "--policy-param")
+    pol = make_policy(policy, robot.action_low, robot.action_high, params)
+    make_env(env_id, robot_config=robot).close()  # validates the config against the env
+    base_seed = seed if seed is not None else secrets.randbits(31)
+    mode = "append" if append else "overwrite" if overwrite else "create"
+    spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params=pol.params(), seed=base_seed)
+    with DatasetWriter(
+        out, robot_config=robot, env_id=env_id, policy=policy, policy_params=pol.params(), seed=base_seed, mode=mode
+    ) as writer, progress(quiet) as bar:
+        task = bar.add_task("collect", total=episodes, rate="")
+        steps = [0]
+        t0 = time.perf_counter()
+
+        def on_episode(i, ep):
+            steps[0] += ep.num_steps
+            rate = steps[0] / max(time.perf_counter() - t0, 1e-9)
+            bar.update(task, advance=1, rate=f"{rate:,.0f} steps/s")
+
+        result = collect_episodes(writer, spec, episodes, workers=workers, on_episode=on_episode)
+    if json_out:
+        print_json(result.as_dict())
+    elif not quiet:
+        stderr.print(
+            f"wrote {result.episodes} episodes ({result.steps} steps, {result.steps_per_second:,.0f} steps/s) "
+            f"to {out}; it holds {result.total_episodes} episodes; seed {base_seed}"
+        )

@@ -1,0 +1,63 @@
+"""``lssm info``: describe a dataset file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from lssm_cli.cli.common import handle_errors, print_json
+from lssm_cli.data.describe import describe_dataset
+
+
+def _fmt(values) -> str:
+    if values is None:
+        return "-"
+    if isinstance(values, (int, float)):
+        return f"{values:.4g}"
+    return "[" + ", ".join(f"{v:.3g}" for v in values) + "]"
+
+
+@handle_errors
+def info(
+    path: Path = typer.Argument(..., help="An lssm dataset (.h5)."),
+    json_out: bool = typer.Option(False, "--json", help="Print the description as JSON on stdout."),
+) -> None:
+    """Describe a dataset: episodes, steps, streams with shapes and ranges, robot, policy, seeds."""
+    d = describe_dataset(path)
+    if json_out:
+        print_json(d)
+        return
+    out = Console()
+    out.print(f"[bold]{d['file']}[/bold]: lssm dataset v{d['format_version']}, created {d['created_at']} by lssm {d['lssm_version']}")
+    out.print(f"env {d['env_id']}, robot {d['robot']}, control period {d['control_period_s']} s")
+    ret = d["return"]
+    length = d["episode_length"]
+    out.print(
+        f"{d['episodes']} episodes, {d['steps']} steps"
+        + (f" (length {length['min']:.0f}-{length['max']:.0f}, {d['episodes_terminated']} terminated early)" if length else "")
+        + (f"; return mean {ret['mean']:.2f} ± {ret['std']:.2f}" if ret else "")
+    )
+    runs = Table(title="collection runs", title_justify="left")
+    for col in ("first episode", "episodes", "policy", "params", "seed", "started"):
+        runs.add_column(col)
+    for c in d["collections"]:
+        runs.add_row(str(c.get("first_episode")), str(c.get("episodes")), c["policy"], str(c["params"] or "-"), str(c["seed"]), c["started_at"])
+    out.print(runs)
+    streams = Table(title="sensor streams (raw shape; range per feature)", title_justify="left")
+    for col in ("stream", "shape", "period s", "unit", "transform", "range lo", "range hi", "observed min", "observed max"):
+        streams.add_column(col)
+    for s in d["streams"]:
+        lo = [r[0] for r in s["range"]]
+        hi = [r[1] for r in s["range"]]
+        name = s["name"] + (" (goal)" if s["goal"] else "")
+        streams.add_row(name, str(tuple(s["shape"])), f"{s['period_s']:g}", s["unit"], s["transform"] or "-", _fmt(lo), _fmt(hi), _fmt(s["observed_min"]), _fmt(s["observed_max"]))
+    out.print(streams)
+    actions = Table(title="actions", title_justify="left")
+    for col in ("action", "unit", "limits", "observed min", "observed max"):
+        actions.add_column(col)
+    for a in d["actions"]:
+        actions.add_row(a["name"], a["unit"], _fmt(a["limits"]), _fmt(a["observed_min"]), _fmt(a["observed_max"]))
+    out.print(actions)

@@ -1,0 +1,77 @@
+"""The ``lssm`` Typer app: one subcommand per pipeline stage."""
+
+from __future__ import annotations
+
+import sys
+from typing import Optional
+
+import click
+import typer
+from typer.core import TyperGroup
+
+from lssm_cli import __version__
+
+
+class _OneLineErrors(TyperGroup):
+    """Usage errors print as a single ``error:`` line (exit code 2), never a usage dump."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        try:
+            rv = super().main(
+                args=args, prog_name=prog_name, complete_var=complete_var, standalone_mode=False, **extra
+            )
+        except click.UsageError as e:
+            cmd = e.ctx.command_path if e.ctx is not None else "lssm"
+            msg = " ".join(e.format_message().split())
+            click.echo(f"error: {msg} (see '{cmd} --help')", err=True)
+            sys.exit(2)
+        except click.ClickException as e:
+            click.echo(f"error: {' '.join(e.format_message().split())}", err=True)
+            sys.exit(e.exit_code)
+        except click.Abort:
+            click.echo("error: aborted", err=True)
+            sys.exit(130)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+app = typer.Typer(
+    cls=_OneLineErrors,
+    name="lssm",
+    help=(
+        "Learn to control a robot from its own sensor logs with latent state-space models "
+        "(Becker-Ehmck, 2022). Data on stdout (--json for machines), messages and progress "
+        "on stderr; exit code 0 success, 1 failure, 2 usage error."
+    ),
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"lssm {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Optional[bool] = typer.Option(
+        None, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
+    """Learn to control a robot from its own sensor logs."""
+
+
+from lssm_cli.cli import collect as _collect  # noqa: E402
+from lssm_cli.cli import export as _export  # noqa: E402
+from lssm_cli.cli import info as _info  # noqa: E402
+
+app.command("collect")(_collect.collect)
+app.command("info")(_info.info)
+app.command("export-minari")(_export.export_minari)
+
+
+def run() -> None:
+    """Console-script entry point."""
+    app()

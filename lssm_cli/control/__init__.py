@@ -1,0 +1,1 @@
+"""Controllers: scripted collection policies (later: the model-based actor-critic)."""

@@ -1,0 +1,190 @@
+"""Episode collection: run a policy in an environment and commit episodes to a dataset.
+
+Episode ``i`` of a run with base seed ``S`` always gets the seeds derived from
+``SeedSequence([S, i])``, for the env reset and for the policy alike, so the data does not
+depend on the number of worker processes; episodes are committed in index order.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import numpy as np
+
+from lssm_cli.config.robot import RobotConfig
+from lssm_cli.control.scripted import make_policy
+from lssm_cli.data.store import DatasetWriter, Episode
+
+
+@dataclass(frozen=True)
+class CollectSpec:
+    """Everything a worker needs to reproduce an episode from its index."""
+
+    env: str
+    robot_config: RobotConfig
+    policy: str
+    policy_params: Mapping[str, Any]
+    seed: int
+
+
+def episode_seeds(base_seed: int, index: int) -> tuple[int, np.random.Generator]:
+    """(env reset seed, policy generator) of episode ``index``."""
+    ss = np.random.SeedSequence([base_seed, index])
+    env_ss, policy_ss = ss.spawn(2)
+    return int(env_ss.generate_state(1)[0]), np.random.default_rng(policy_ss)
+
+
+def _scalar_infos(info: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in info.items() if np.ndim(v) == 0 and isinstance(v, (bool, int, float, np.number, np.bool_))}
+
+
+def run_episode(env, policy, env_seed: int, rng: np.random.Generator) -> Episode:
+    """Roll ``policy`` in ``env`` from ``reset(seed=env_seed)`` until it ends."""
+    obs, info = env.reset(seed=env_seed)
+    policy.reset(rng, obs)
+    observations = {k: [np.asarray(v)] for k, v in obs.items()}
+    infos = {k: [v] for k, v in _scalar_infos(info).items()}
+    actions, rewards, terms, truncs = [], [], [], []
+    while True:
+        a = np.asarray(policy.act(obs), dtype=np.float32)
+        obs, r, terminated, truncated, info = env.step(a)
+        for k, v in obs.items():
+            observations[k].append(np.asarray(v))
+        step_infos = _scalar_infos(info)
+        for k in list(infos):
+            if k in step_infos:
+                infos[k].append(step_infos[k])
+            else:
+                del infos[k]
+        actions.append(a)
+        rewards.append(float(r))
+        terms.append(bool(terminated))
+        truncs.append(bool(truncated))
+        if terminated or truncated:
+            break
+    return Episode(
+        observations={k: np.stack(v) for k, v in observations.items()},
+        actions=np.stack(actions),
+        rewards=np.asarray(rewards),
+        terminations=np.asarray(terms),
+        truncations=np.asarray(truncs),
+        infos={k: np.asarray(v) for k, v in infos.items()},
+        seed=env_seed,
+    )
+
+
+class _Worker:
+    """One environment and policy, built once per process."""
+
+    def __init__(self, spec: CollectSpec):
+        from lssm_cli.envs import make_env
+
+        self.spec = spec
+        self.env = make_env(spec.env, robot_config=spec.robot_config)
+        self.policy = make_policy(
+            spec.policy, spec.robot_config.action_low, spec.robot_config.action_high, spec.policy_params
+        )
+
+    def episode(self, index: int) -> Episode:
+        env_seed, rng = episode_seeds(self.spec.seed, index)
+        return run_episode(self.env, self.policy, env_seed, rng)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+_WORKER: Optional[_Worker] = None
+
+
+def _init_worker(spec: CollectSpec) -> None:
+    global _WORKER
+    _WORKER = _Worker(spec)
+
+
+def _work(index: int) -> Episode:
+    assert _WORKER is not None
+    return _WORKER.episode(index)
+
+
+def generate_episodes(spec: CollectSpec, indices: range, workers: int = 1) -> Iterator[Episode]:
+    """Episodes for ``indices``, in order, computed by ``workers`` processes."""
+    if workers <= 1 or len(indices) <= 1:
+        w = _Worker(spec)
+        try:
+            for i in indices:
+                yield w.episode(i)
+        finally:
+            w.close()
+        return
+    ctx = mp.get_context("spawn")
+    pool = ctx.Pool(min(workers, len(indices)), initializer=_init_worker, initargs=(spec,))
+    try:
+        yield from pool.imap(_work, indices, chunksize=1)
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+@dataclass
+class CollectResult:
+    """Summary of a collection run."""
+
+    path: str
+    episodes: int
+    steps: int
+    seconds: float
+    first_episode: int
+    total_episodes: int
+    seed: int
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.steps / self.seconds if self.seconds > 0 else float("nan")
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "file": self.path,
+            "episodes": self.episodes,
+            "steps": self.steps,
+            "seconds": round(self.seconds, 3),
+            "steps_per_s": round(self.steps_per_second, 1),
+            "first_episode": self.first_episode,
+            "total_episodes": self.total_episodes,
+            "seed": self.seed,
+        }
+
+
+def collect(
+    writer: DatasetWriter,
+    spec: CollectSpec,
+    episodes: int,
+    workers: int = 1,
+    on_episode: Callable[[int, Episode], None] | None = None,
+) -> CollectResult:
+    """Collect ``episodes`` new episodes into ``writer``; each is committed as it arrives.
+
+    Episode indices continue the dataset's numbering, so appending with the same base seed
+    adds new episodes rather than repeating old ones.
+    """
+    first = writer.num_episodes
+    start = time.perf_counter()
+    steps = 0
+    for ep in generate_episodes(spec, range(first, first + episodes), workers):
+        i = writer.add(ep)
+        steps += ep.num_steps
+        if on_episode is not None:
+            on_episode(i, ep)
+    return CollectResult(
+        path=str(writer.path),
+        episodes=episodes,
+        steps=steps,
+        seconds=time.perf_counter() - start,
+        first_episode=first,
+        total_episodes=writer.num_episodes,
+        seed=spec.seed,
+    )

@@ -1,0 +1,491 @@
+"""The HDF5 episode store: one file per dataset, one group per episode (Minari's layout).
+
+Layout (format ``lssm-dataset``, version 1; see docs/dataset-format.md)::
+
+    /                      attrs: format, format_version, robot_config (JSON), env_id,
+                                  collection_policy, collection_policy_params (JSON), seed,
+                                  collections (JSON list), created_at, lssm_version,
+                                  total_episodes, total_steps
+    /episode_{i}/          attrs: id, total_steps, seed, collection
+        observations/{stream}   (T+1, dim) float64, raw physical units
+        actions                 (T, action_dim) float32
+        rewards                 (T,) float64
+        terminations            (T,) bool
+        truncations             (T,) bool
+        infos/{key}             (T+1,) optional, from reset and every step
+
+Crash safety: the file at ``path`` is only ever replaced by an atomic rename of a complete,
+closed HDF5 file, never modified in place. The writer keeps a shadow copy that lags one
+commit behind (the previous committed file, kept through a hard link), appends the missing
+episodes to it and renames it over ``path``; each episode is written twice and no copy of
+the whole file is made. A process killed at any moment leaves ``path`` holding exactly the
+episodes committed before the kill. If a reader still holds the previous file open, HDF5's
+file lock refuses the writer and it falls back to a fresh copy, so open readers never see
+a file change under them.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import fcntl
+import glob
+import json
+import os
+import shutil
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Optional
+
+import h5py
+import numpy as np
+
+from lssm_cli.config.robot import RobotConfig
+from lssm_cli.errors import DatasetError, DatasetExistsError, UsageError
+
+FORMAT_NAME = "lssm-dataset"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class Episode:
+    """One episode of T steps.
+
+    Attributes:
+        observations: stream name -> (T+1, dim) raw values, the reset observation first.
+        actions: (T, action_dim) commands in physical units.
+        rewards: (T,) rewards.
+        terminations: (T,) True where the episode ended in a terminal state.
+        truncations: (T,) True where the episode was cut off (time limit).
+        infos: optional key -> (T+1,) scalars from reset and every step.
+        seed: the seed the episode was reset with.
+        id: the episode's index in its dataset (set when read back).
+    """
+
+    observations: dict[str, np.ndarray]
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminations: np.ndarray
+    truncations: np.ndarray
+    infos: dict[str, np.ndarray] = field(default_factory=dict)
+    seed: Optional[int] = None
+    id: Optional[int] = None
+    collection: Optional[int] = None
+
+    @property
+    def num_steps(self) -> int:
+        return int(len(self.actions))
+
+
+@dataclass(frozen=True)
+class DatasetHeader:
+    """File-level metadata of a dataset."""
+
+    path: Path
+    format_version: int
+    robot_config: RobotConfig
+    env_id: str
+    collection_policy: str
+    collection_policy_params: dict[str, Any]
+    seed: Optional[int]
+    collections: list[dict[str, Any]]
+    created_at: str
+    lssm_version: str
+    total_episodes: int
+    total_steps: int
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _lssm_version() -> str:
+    from lssm_cli import __version__
+
+    return __version__
+
+
+def _check_format(path: Path, f: h5py.File) -> int:
+    if f.attrs.get("format") != FORMAT_NAME:
+        raise DatasetError(f"{path}: not an lssm dataset (no '{FORMAT_NAME}' format attribute)")
+    version = int(f.attrs.get("format_version", -1))
+    if version > FORMAT_VERSION:
+        raise DatasetError(
+            f"{path}: dataset format version {version} is newer than this lssm reads "
+            f"({FORMAT_VERSION}); upgrade lssm"
+        )
+    if version < 1:
+        raise DatasetError(f"{path}: invalid dataset format version {version}")
+    return version
+
+
+def _open_read(path: str | Path) -> h5py.File:
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"{path}: no such file")
+    if path.is_dir():
+        raise DatasetError(f"{path}: is a directory, not a dataset file")
+    try:
+        if not h5py.is_hdf5(path):
+            raise DatasetError(f"{path}: not an HDF5 file, so not an lssm dataset")
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot open: {e}") from None
+    try:
+        _check_format(path, f)
+    except DatasetError:
+        f.close()
+        raise
+    return f
+
+
+def _decode(v: Any) -> str:
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def _header(path: Path, f: h5py.File) -> DatasetHeader:
+    a = f.attrs
+    try:
+        robot = RobotConfig.from_json(_decode(a["robot_config"]))
+        seed = int(a["seed"]) if "seed" in a and int(a["seed"]) >= 0 else None
+        return DatasetHeader(
+            path=path,
+            format_version=int(a["format_version"]),
+            robot_config=robot,
+            env_id=_decode(a["env_id"]),
+            collection_policy=_decode(a["collection_policy"]),
+            collection_policy_params=json.loads(_decode(a["collection_policy_params"])),
+            seed=seed,
+            collections=json.loads(_decode(a["collections"])),
+            created_at=_decode(a["created_at"]),
+            lssm_version=_decode(a["lssm_version"]),
+            total_episodes=int(a["total_episodes"]),
+            total_steps=int(a["total_steps"]),
+        )
+    except (KeyError, ValueError) as e:
+        raise DatasetError(f"{path}: damaged dataset header: {e}") from None
+
+
+def _read_episode(g: h5py.Group) -> Episode:
+    infos = {k: g["infos"][k][()] for k in g["infos"]} if "infos" in g else {}
+    seed = g.attrs.get("seed", -1)
+    return Episode(
+        observations={k: g["observations"][k][()] for k in g["observations"]},
+        actions=g["actions"][()],
+        rewards=g["rewards"][()],
+        terminations=g["terminations"][()],
+        truncations=g["truncations"][()],
+        infos=infos,
+        seed=int(seed) if int(seed) >= 0 else None,
+        id=int(g.attrs["id"]),
+        collection=int(g.attrs.get("collection", 0)),
+    )
+
+
+class DatasetReader:
+    """Read-only access to a dataset file. Use as a context manager; close promptly."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._f = _open_read(self.path)
+        self.header = _header(self.path, self._f)
+
+    def __enter__(self) -> "DatasetReader":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __len__(self) -> int:
+        return self.header.total_episodes
+
+    def episode(self, i: int) -> Episode:
+        name = f"episode_{i}"
+        if name not in self._f:
+            raise DatasetError(f"{self.path}: no episode {i} (it has {len(self)})")
+        return _read_episode(self._f[name])
+
+    def episodes(self) -> Iterator[Episode]:
+        for i in range(len(self)):
+            yield self.episode(i)
+
+
+def read_header(path: str | Path) -> DatasetHeader:
+    """Validate a dataset file and return its metadata."""
+    with DatasetReader(path) as r:
+        return r.header
+
+
+def load_episodes(path: str | Path) -> list[Episode]:
+    """Read every episode of a dataset into memory."""
+    with DatasetReader(path) as r:
+        return list(r.episodes())
+
+
+def _validate_episode(ep: Episode, robot: RobotConfig) -> None:
+    t = ep.num_steps
+    if t < 1:
+        raise DatasetError("episode has no steps")
+    for s in robot.streams:
+        if s.name not in ep.observations:
+            raise DatasetError(f"episode lacks stream '{s.name}'")
+        shape = np.shape(ep.observations[s.name])
+        if shape != (t + 1, s.dim):
+            raise DatasetError(f"stream '{s.name}' has shape {shape}, expected {(t + 1, s.dim)}")
+    if np.shape(ep.actions) != (t, robot.action_dim):
+        raise DatasetError(f"actions have shape {np.shape(ep.actions)}, expected {(t, robot.action_dim)}")
+    for name in ("rewards", "terminations", "truncations"):
+        if np.shape(getattr(ep, name)) != (t,):
+            raise DatasetError(f"{name} have shape {np.shape(getattr(ep, name))}, expected {(t,)}")
+    for k, v in ep.infos.items():
+        if np.shape(v)[:1] != (t + 1,):
+            raise DatasetError(f"info '{k}' has {np.shape(v)[:1]} rows, expected {t + 1}")
+
+
+def _write_episode(f: h5py.File, i: int, ep: Episode, collection: int) -> None:
+    name = f"episode_{i}"
+    if name in f:  # left by an interrupted write into this shadow copy
+        del f[name]
+    g = f.create_group(name)
+    g.attrs["id"] = i
+    g.attrs["total_steps"] = ep.num_steps
+    g.attrs["seed"] = -1 if ep.seed is None else int(ep.seed)
+    g.attrs["collection"] = collection
+    obs = g.create_group("observations")
+    for k, v in ep.observations.items():
+        obs.create_dataset(k, data=np.asarray(v, dtype=np.float64))
+    g.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float32))
+    g.create_dataset("rewards", data=np.asarray(ep.rewards, dtype=np.float64))
+    g.create_dataset("terminations", data=np.asarray(ep.terminations, dtype=bool))
+    g.create_dataset("truncations", data=np.asarray(ep.truncations, dtype=bool))
+    if ep.infos:
+        infos = g.create_group("infos")
+        for k, v in ep.infos.items():
+            infos.create_dataset(k, data=np.asarray(v))
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+Mode = Literal["create", "append", "overwrite"]
+
+
+class DatasetWriter:
+    """Adds episodes to a dataset file, committing each one atomically (see module doc).
+
+    Args:
+        path: the dataset file.
+        robot_config: the robot the episodes come from (stored as JSON).
+        env_id: the environment or robot the data was recorded on.
+        policy: name of the collection policy; ``policy_params`` its parameters.
+        seed: base seed of this collection run (None when not seeded).
+        mode: ``create`` refuses an existing file; ``append`` adds to it after checking
+            that robot config and env match (and creates it when missing); ``overwrite``
+            replaces it, the old file staying in place until the first episode commits.
+        durable: fsync every commit, so a power loss (not only a killed process) keeps it.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        robot_config: RobotConfig,
+        env_id: str,
+        policy: str,
+        policy_params: Mapping[str, Any] | None = None,
+        seed: Optional[int] = None,
+        mode: Mode = "create",
+        durable: bool = True,
+    ):
+        self.path = Path(path)
+        self.robot_config = robot_config
+        self.durable = durable
+        d = self.path.parent
+        self._shadow = d / f".{self.path.name}.{os.getpid()}.shadow"
+        self._spare = d / f".{self.path.name}.{os.getpid()}.spare"
+        self._lockfile = d / f".{self.path.name}.lock"
+        self._pending: list[tuple[int, Episode, int]] = []
+        self._closed = False
+        check_writable(self.path, mode)
+        self._lock_fd = self._acquire_lock()
+        try:
+            self._start(robot_config, env_id, policy, dict(policy_params or {}), seed, mode)
+        except BaseException:
+            self._release_lock()
+            raise
+
+    # -- setup ------------------------------------------------------------------------
+    def _acquire_lock(self) -> int:
+        try:
+            fd = os.open(self._lockfile, os.O_CREAT | os.O_RDWR, 0o644)
+        except OSError as e:
+            raise DatasetError(f"{self.path}: cannot write here: {e.strerror}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise DatasetError(f"{self.path}: another lssm process is writing this dataset") from None
+        return fd
+
+    def _release_lock(self) -> None:
+        if self._lock_fd is not None:
+            try:
+                self._lockfile.unlink(missing_ok=True)
+            finally:
+                os.close(self._lock_fd)
+                self._lock_fd = None
+
+    def _remove_stale(self) -> None:
+        # Holding the lock, no other writer of this file is alive: shadows left by a
+        # killed writer are garbage.
+        pattern = f".{glob.escape(self.path.name)}.*[0-9].s[hp]a*"
+        for p in self.path.parent.glob(pattern):
+            if p.name.endswith((".shadow", ".spare")):
+                p.unlink(missing_ok=True)
+
+    def _start(self, robot, env_id, policy, params, seed, mode: Mode) -> None:
+        self._remove_stale()
+        run = {
+            "policy": policy,
+            "params": params,
+            "seed": seed,
+            "started_at": _now(),
+            "lssm_version": _lssm_version(),
+        }
+        if mode == "append" and self.path.exists():
+            header = read_header(self.path)
+            if header.env_id != env_id:
+                raise UsageError(
+                    f"{self.path}: cannot append: dataset env is {header.env_id!r}, not {env_id!r}"
+                )
+            if header.robot_config != robot:
+                raise UsageError(
+                    f"{self.path}: cannot append: robot config differs from the dataset's "
+                    f"(compare with 'lssm info {self.path}')"
+                )
+            shutil.copyfile(self.path, self._shadow)
+            self._next_id = header.total_episodes
+            self._total_steps = header.total_steps
+            self._collections = header.collections + [dict(run, first_episode=self._next_id)]
+        else:
+            self._next_id = 0
+            self._total_steps = 0
+            self._collections = [dict(run, first_episode=0)]
+            with h5py.File(self._shadow, "w") as f:
+                a = f.attrs
+                a["format"] = FORMAT_NAME
+                a["format_version"] = FORMAT_VERSION
+                a["robot_config"] = robot.to_json()
+                a["env_id"] = env_id
+                a["collection_policy"] = policy
+                a["collection_policy_params"] = json.dumps(params, sort_keys=True)
+                a["seed"] = -1 if seed is None else int(seed)
+                a["created_at"] = run["started_at"]
+                a["lssm_version"] = run["lssm_version"]
+        # The file at `path` is this writer's last commit from here on only when appending;
+        # an overwritten file must never become the shadow.
+        self._path_is_ours = mode == "append" and self._next_id > 0
+        self._collection = len(self._collections) - 1
+        self._collections[-1]["episodes"] = 0
+
+    # -- writing ----------------------------------------------------------------------
+    @property
+    def num_episodes(self) -> int:
+        """Episodes in the dataset, committed ones included."""
+        return self._next_id
+
+    def add(self, episode: Episode) -> int:
+        """Validate, write and atomically commit one episode; returns its id."""
+        if self._closed:
+            raise DatasetError(f"{self.path}: writer is closed")
+        _validate_episode(episode, self.robot_config)
+        i = self._next_id
+        self._pending.append((i, episode, self._collection))
+        self._collections[-1]["episodes"] += 1
+        self._total_steps += episode.num_steps
+        self._next_id += 1
+        self._commit()
+        return i
+
+    def _open_shadow(self) -> h5py.File:
+        try:
+            return h5py.File(self._shadow, "a")
+        except OSError:
+            # A reader still holds the previous commit open (HDF5 file lock): leave it
+            # to the reader and start the shadow afresh from the committed file.
+            self._shadow.unlink(missing_ok=True)
+            shutil.copyfile(self.path, self._shadow)
+            self._pending = self._pending[-1:]
+            return h5py.File(self._shadow, "a")
+
+    def _commit(self) -> None:
+        with self._open_shadow() as f:
+            for i, ep, c in self._pending:
+                _write_episode(f, i, ep, c)
+            f.attrs["total_episodes"] = self._next_id
+            f.attrs["total_steps"] = self._total_steps
+            f.attrs["collections"] = json.dumps(self._collections, sort_keys=True)
+        if self.durable:
+            with open(self._shadow, "rb+") as fh:
+                os.fsync(fh.fileno())
+        linked = False
+        if self._path_is_ours:
+            try:
+                os.link(self.path, self._spare)
+                linked = True
+            except OSError:
+                linked = False
+        os.replace(self._shadow, self.path)
+        if self.durable:
+            _fsync_dir(self.path.parent)
+        self._path_is_ours = True
+        last = self._pending[-1]
+        if linked:
+            os.replace(self._spare, self._shadow)
+            self._pending = [last]
+        else:
+            shutil.copyfile(self.path, self._shadow)
+            self._pending = []
+
+    def close(self) -> None:
+        """Remove the shadow copy and release the lock; committed episodes stay."""
+        if self._closed:
+            return
+        self._closed = True
+        for p in (self._shadow, self._spare):
+            p.unlink(missing_ok=True)
+        self._release_lock()
+
+    def __enter__(self) -> "DatasetWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def check_writable(path: Path, mode: Mode) -> None:
+    """Raise a usage error if ``mode`` cannot write ``path``; creates and changes nothing."""
+    if mode not in ("create", "append", "overwrite"):
+        raise UsageError(f"unknown write mode {mode!r}")
+    if path.is_dir():
+        raise UsageError(f"{path}: is a directory; give a file name for the dataset")
+    if path.exists() and mode == "create":
+        raise DatasetExistsError(f"{path}: already exists; pass --append or --overwrite")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise UsageError(f"{path}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"{path}: directory {parent} is not writable")
+    if path.exists() and mode in ("append", "overwrite"):
+        if mode == "append":
+            read_header(path)  # refuses files that are not (readable) lssm datasets
+        elif not os.access(path, os.W_OK):
+            raise UsageError(f"{path}: file is not writable")

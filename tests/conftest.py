@@ -1,0 +1,41 @@
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+
+
+@pytest.fixture
+def panda_config():
+    from lssm_cli.config import builtin_robot_config
+
+    return builtin_robot_config("panda-sim")
+
+
+def synthetic_episode(robot, steps, rng, terminated=False, seed=None):
+    """An episode of random values shaped like ``robot``'s streams (raw units)."""
+    import numpy as np
+
+    from lssm_cli.data import Episode
+
+    obs = {s.name: rng.standard_normal((steps + 1, s.dim)) for s in robot.streams}
+    term = np.zeros(steps, bool)
+    trunc = np.zeros(steps, bool)
+    (term if terminated else trunc)[-1] = True
+    return Episode(
+        observations=obs,
+        actions=rng.uniform(-0.6, 0.6, (steps, robot.action_dim)).astype(np.float32),
+        rewards=-rng.random(steps),
+        terminations=term,
+        truncations=trunc,
+        infos={"position_error": rng.random(steps + 1), "collision": np.zeros(steps + 1, bool)},
+        seed=seed,
+    )
+
+
+@pytest.fixture
+def make_episode():
+    return synthetic_episode
