@@ -18,7 +18,7 @@ def export_minari(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing non-empty directory."),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
 ) -> None:
-    """Export a dataset to a directory that minari.MinariDataset(DIR) loads (needs lssm[minari])."""
+    """Export a dataset to a directory that minari.MinariDataset(DIR) loads (needs the minari extra)."""
     from lssm_cli.data.minari_export import export_minari as export
 
     out = export(dataset, out_dir, dataset_id=dataset_id, overwrite=overwrite)

@@ -46,15 +46,20 @@ def info(
     for c in d["collections"]:
         runs.add_row(str(c.get("first_episode")), str(c.get("episodes")), c["policy"], str(c["params"] or "-"), str(c["seed"]), c["started_at"])
     out.print(runs)
-    streams = Table(title="sensor streams (raw shape; range per feature)", title_justify="left")
-    for col in ("stream", "shape", "period s", "unit", "transform", "range lo", "range hi", "observed min", "observed max"):
+    streams = Table(title="sensor streams", title_justify="left")
+    for col in ("stream", "raw shape", "period s", "unit", "transform"):
         streams.add_column(col)
     for s in d["streams"]:
-        lo = [r[0] for r in s["range"]]
-        hi = [r[1] for r in s["range"]]
         name = s["name"] + (" (goal)" if s["goal"] else "")
-        streams.add_row(name, str(tuple(s["shape"])), f"{s['period_s']:g}", s["unit"], s["transform"] or "-", _fmt(lo), _fmt(hi), _fmt(s["observed_min"]), _fmt(s["observed_max"]))
+        streams.add_row(name, str(tuple(s["shape"])), f"{s['period_s']:g}", s["unit"] or "-", s["transform"] or "-")
     out.print(streams)
+    ranges = Table(title="features against their normalisation ranges", title_justify="left")
+    for col in ("stream", "dim", "range", "observed min", "observed max", "clipped"):
+        ranges.add_column(col)
+    for s in d["streams"]:
+        for f in s["features"]:
+            ranges.add_row(s["name"], f["label"], _fmt(f["range"]), _fmt(f["observed_min"]), _fmt(f["observed_max"]), f"{100 * f['outside_range']:.1f}%")
+    out.print(ranges)
     actions = Table(title="actions", title_justify="left")
     for col in ("action", "unit", "limits", "observed min", "observed max"):
         actions.add_column(col)

@@ -5,11 +5,15 @@ from __future__ import annotations
 import sys
 from typing import Optional
 
-import click
 import typer
 from typer.core import TyperGroup
 
 from lssm_cli import __version__
+
+# Typer re-exports click's BadParameter (vendored click in typer >= 0.2x, click before):
+# its bases are the UsageError and ClickException classes the parser raises.
+_UsageError = typer.BadParameter.__mro__[1]
+_ClickException = _UsageError.__mro__[1]
 
 
 class _OneLineErrors(TyperGroup):
@@ -20,16 +24,20 @@ class _OneLineErrors(TyperGroup):
             rv = super().main(
                 args=args, prog_name=prog_name, complete_var=complete_var, standalone_mode=False, **extra
             )
-        except click.UsageError as e:
-            cmd = e.ctx.command_path if e.ctx is not None else "lssm"
+        except _UsageError as e:
+            ctx = getattr(e, "ctx", None)
+            cmd = ctx.command_path if ctx is not None else "lssm"
             msg = " ".join(e.format_message().split())
-            click.echo(f"error: {msg} (see '{cmd} --help')", err=True)
+            if not msg and ctx is not None:  # no arguments at all: show the help
+                typer.echo(ctx.get_help(), err=True)
+                sys.exit(2)
+            typer.echo(f"error: {msg} (see '{cmd} --help')", err=True)
             sys.exit(2)
-        except click.ClickException as e:
-            click.echo(f"error: {' '.join(e.format_message().split())}", err=True)
+        except _ClickException as e:
+            typer.echo(f"error: {' '.join(e.format_message().split())}", err=True)
             sys.exit(e.exit_code)
-        except click.Abort:
-            click.echo("error: aborted", err=True)
+        except typer.Abort:
+            typer.echo("error: aborted", err=True)
             sys.exit(130)
         sys.exit(rv if isinstance(rv, int) else 0)
 

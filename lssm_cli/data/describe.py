@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from lssm_cli.config.normalise import Normaliser
 from lssm_cli.data.store import DatasetReader
 
 
@@ -19,18 +20,34 @@ def _minmax(lo: np.ndarray | None, hi: np.ndarray | None, x: np.ndarray):
 
 def describe_dataset(path: str | Path) -> dict[str, Any]:
     """Episodes, steps, streams (shapes, configured and observed ranges), actions, returns,
-    robot, collection runs and seeds of the dataset at ``path``."""
+    robot, collection runs and seeds of the dataset at ``path``.
+
+    Per stream, ``observed_min``/``observed_max`` are over the raw values; ``features``
+    compares each feature dimension (after the transform) with its normalisation range,
+    ``outside_range`` being the share of values the normaliser clips.
+    """
     with DatasetReader(path) as r:
         h = r.header
         robot = h.robot_config
         obs_lo: dict[str, Any] = {s.name: None for s in robot.streams}
         obs_hi: dict[str, Any] = dict(obs_lo)
+        feat_lo: dict[str, Any] = dict(obs_lo)
+        feat_hi: dict[str, Any] = dict(obs_lo)
+        outside = {s.name: np.zeros(s.feature_dim) for s in robot.streams}
+        count = 0
+        norm = Normaliser(robot)
         act_lo = act_hi = None
         lengths, returns = [], []
         terminated = truncated = 0
         for ep in r.episodes():
             for s in robot.streams:
-                obs_lo[s.name], obs_hi[s.name] = _minmax(obs_lo[s.name], obs_hi[s.name], ep.observations[s.name])
+                raw = ep.observations[s.name]
+                obs_lo[s.name], obs_hi[s.name] = _minmax(obs_lo[s.name], obs_hi[s.name], raw)
+                f = norm.features(s.name, raw)
+                feat_lo[s.name], feat_hi[s.name] = _minmax(feat_lo[s.name], feat_hi[s.name], f)
+                lo, hi = np.array(s.ranges).T
+                outside[s.name] += ((f < lo) | (f > hi)).sum(axis=0)
+            count += len(ep.actions) + 1
             act_lo, act_hi = _minmax(act_lo, act_hi, ep.actions)
             lengths.append(ep.num_steps)
             returns.append(float(np.sum(ep.rewards)))
@@ -58,6 +75,16 @@ def describe_dataset(path: str | Path) -> dict[str, Any]:
                 "range": [list(rg) for rg in s.ranges],
                 "observed_min": None if obs_lo[s.name] is None else obs_lo[s.name].tolist(),
                 "observed_max": None if obs_hi[s.name] is None else obs_hi[s.name].tolist(),
+                "features": [
+                    {
+                        "label": s.label(j),
+                        "range": list(s.ranges[j]),
+                        "observed_min": None if feat_lo[s.name] is None else float(feat_lo[s.name][j]),
+                        "observed_max": None if feat_hi[s.name] is None else float(feat_hi[s.name][j]),
+                        "outside_range": float(outside[s.name][j] / count) if count else 0.0,
+                    }
+                    for j in range(s.feature_dim)
+                ],
             }
         )
     actions = [

@@ -1,0 +1,54 @@
+"""Simulated environments, registered with gymnasium on import.
+
+``lssm/PandaReach-v0`` is the Panda reaching task of thesis section 3.6 (``panda-sim``).
+pybullet is imported only when an env is built, so importing ``lssm_cli`` stays fast.
+"""
+
+from __future__ import annotations
+
+import gymnasium
+
+PANDA_REACH_ID = "lssm/PandaReach-v0"
+
+ENV_ALIASES = {"panda-sim": PANDA_REACH_ID}
+"""Short names accepted by ``make_env`` (the builtin robot config of the same name)."""
+
+_ENTRY_POINTS = {PANDA_REACH_ID: "lssm_cli.envs.panda:PandaReachEnv"}
+_ROBOT_CONFIGS = {PANDA_REACH_ID: "panda-sim"}
+
+for _id, _entry in _ENTRY_POINTS.items():
+    if _id not in gymnasium.registry:
+        # no max_episode_steps: the env truncates itself after ``episode_steps``
+        gymnasium.register(id=_id, entry_point=_entry)
+
+
+def resolve_env_id(name: str) -> str:
+    """Registered gymnasium id of an alias or lssm id, else ``UsageError``."""
+    env_id = ENV_ALIASES.get(name, name)
+    if env_id not in _ENTRY_POINTS:
+        from lssm_cli.errors import UsageError
+
+        known = ", ".join([*ENV_ALIASES, *_ENTRY_POINTS])
+        raise UsageError(f"unknown env {name!r}; known: {known}")
+    return env_id
+
+
+def make_env(name: str, robot_config=None, **kwargs) -> gymnasium.Env:
+    """``gymnasium.make`` of an alias (``panda-sim``) or lssm id, kwargs passed through.
+
+    ``robot_config`` (a ``RobotConfig``) replaces the env's builtin config when given.
+    """
+    env_id = resolve_env_id(name)
+    if robot_config is not None:
+        kwargs["robot_config"] = robot_config
+    return gymnasium.make(env_id, **kwargs)
+
+
+def default_robot_config(name: str):
+    """The builtin ``RobotConfig`` an env alias or id uses by default."""
+    from lssm_cli.config import builtin_robot_config
+
+    return builtin_robot_config(_ROBOT_CONFIGS[resolve_env_id(name)])
+
+
+__all__ = ["ENV_ALIASES", "PANDA_REACH_ID", "make_env", "default_robot_config", "resolve_env_id"]
