@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.table import Table
 
 from lssm_cli.cli.common import handle_errors, print_json
-from lssm_cli.data.describe import describe_dataset
+from lssm_cli.data.describe import describe_checkpoint, describe_dataset
 
 
 def _fmt(values) -> str:
@@ -22,15 +22,21 @@ def _fmt(values) -> str:
 
 @handle_errors
 def info(
-    path: Path = typer.Argument(..., help="An lssm dataset (.h5)."),
+    path: Path = typer.Argument(..., help="An lssm dataset (.h5) or checkpoint (.ckpt)."),
     json_out: bool = typer.Option(False, "--json", help="Print the description as JSON on stdout."),
 ) -> None:
-    """Describe a dataset: episodes, steps, streams with shapes and ranges, robot, policy, seeds."""
-    d = describe_dataset(path)
+    """Describe a dataset (episodes, steps, streams with shapes and ranges, robot, policy,
+    seeds) or a checkpoint (model, hyperparameters, training progress, data)."""
+    from lssm_cli.models.checkpoint import is_checkpoint
+
+    d = describe_checkpoint(path) if is_checkpoint(path) else describe_dataset(path)
     if json_out:
         print_json(d)
         return
     out = Console()
+    if d["kind"] != "dataset":
+        _print_checkpoint(out, d)
+        return
     out.print(f"[bold]{d['file']}[/bold]: lssm dataset v{d['format_version']}, created {d['created_at']} by lssm {d['lssm_version']}")
     out.print(f"env {d['env_id']}, robot {d['robot']}, control period {d['control_period_s']} s")
     ret = d["return"]
@@ -66,3 +72,17 @@ def info(
     for a in d["actions"]:
         actions.add_row(a["name"], a["unit"], _fmt(a["limits"]), _fmt(a["observed_min"]), _fmt(a["observed_max"]))
     out.print(actions)
+
+
+def _print_checkpoint(out: Console, d: dict) -> None:
+    out.print(f"[bold]{d['file']}[/bold]: lssm {d['kind']} checkpoint v{d['format_version']}, saved {d['saved_at']} by lssm {d['lssm_version']} (torch {d['torch_version']})")
+    out.print(f"model {d['model']}, step {d['step']}, robot {d['robot']}, state dim {d['dims']['state']}, seed {d['seed']}")
+    out.print(f"data: {', '.join(d['datasets'])} ({d['train_episodes']} train / {d['val_episodes']} validation episodes)")
+    if d.get("val"):
+        out.print("validation: " + ", ".join(f"{k} {v:.4g}" for k, v in d["val"].items()))
+    t = Table(title="hyperparameters", title_justify="left")
+    t.add_column("name")
+    t.add_column("value")
+    for k, v in {**d["params"], **{f"train.{k}": v for k, v in d["train"].items()}}.items():
+        t.add_row(k, str(v))
+    out.print(t)

@@ -73,9 +73,11 @@ def _root(
 
 from lssm_cli.cli import collect as _collect  # noqa: E402
 from lssm_cli.cli import export as _export  # noqa: E402
+from lssm_cli.cli import fit_model as _fit_model  # noqa: E402
 from lssm_cli.cli import info as _info  # noqa: E402
 
 app.command("collect")(_collect.collect)
+app.command("fit-model")(_fit_model.fit_model)
 app.command("info")(_info.info)
 app.command("export-minari")(_export.export_minari)
 

@@ -119,3 +119,16 @@ def describe_dataset(path: str | Path) -> dict[str, Any]:
         "streams": streams,
         "actions": actions,
     }
+
+
+def describe_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Kind, model, hyperparameters, training progress, data and versions of a checkpoint."""
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    meta = read_checkpoint(path).meta
+    keys = ("kind", "format_version", "model", "step", "seed", "params", "train", "dims", "datasets",
+            "train_episodes", "val_episodes", "val", "saved_at", "lssm_version", "torch_version")
+    d = {"file": str(path), **{k: meta.get(k) for k in keys}}
+    d["robot"] = meta.get("robot_config", {}).get("name")
+    d["fit_config"] = meta.get("fit_config")
+    return d

@@ -1,0 +1,139 @@
+"""Normalised episodes as model inputs, and training windows (section 3.5.1).
+
+Observations are split by the robot config into state streams (the model's x) and goal
+streams (g, given to reward head and policy). Windows are sliding windows of a length drawn
+per batch from [min_len, max_len] (thesis: 40-80 steps), clipped to the episodes available.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lssm_cli.config.normalise import Normaliser
+from lssm_cli.config.robot import RobotConfig
+from lssm_cli.data.store import DatasetReader, Episode
+from lssm_cli.errors import DatasetError, UsageError
+from lssm_cli.models.base import Batch
+
+
+@dataclass
+class Sequences:
+    """Normalised episodes: per episode x (T+1, obs_dim), u (T, act_dim), r (T,),
+    g (T+1, goal_dim)."""
+
+    robot: RobotConfig
+    x: list[np.ndarray]
+    u: list[np.ndarray]
+    r: list[np.ndarray]
+    g: list[np.ndarray]
+
+    @property
+    def obs_dim(self) -> int:
+        return sum(s.feature_dim for s in self.robot.streams if not s.goal)
+
+    @property
+    def act_dim(self) -> int:
+        return self.robot.action_dim
+
+    @property
+    def goal_dim(self) -> int:
+        return sum(s.feature_dim for s in self.robot.streams if s.goal)
+
+    @property
+    def stream_slices(self) -> dict[str, slice]:
+        """Columns of x belonging to each state stream."""
+        out, i = {}, 0
+        for s in self.robot.streams:
+            if not s.goal:
+                out[s.name] = slice(i, i + s.feature_dim)
+                i += s.feature_dim
+        return out
+
+    def __len__(self) -> int:
+        return len(self.u)
+
+    @property
+    def num_steps(self) -> int:
+        return int(sum(len(u) for u in self.u))
+
+    @classmethod
+    def from_episodes(cls, robot: RobotConfig, episodes: Sequence[Episode]) -> "Sequences":
+        norm = Normaliser(robot)
+        has_goal = any(s.goal for s in robot.streams)
+        xs, us, rs, gs = [], [], [], []
+        for ep in episodes:
+            xs.append(norm.flatten(ep.observations, goal=False).astype(np.float32))
+            n = len(ep.actions) + 1
+            gs.append(
+                norm.flatten(ep.observations, goal=True).astype(np.float32) if has_goal else np.zeros((n, 0), np.float32)
+            )
+            us.append(norm.normalise_action(ep.actions).astype(np.float32))
+            rs.append(np.asarray(ep.rewards, dtype=np.float32))
+        return cls(robot, xs, us, rs, gs)
+
+    @classmethod
+    def from_datasets(cls, paths: Sequence[str | Path]) -> "Sequences":
+        """Read and normalise the episodes of one or more datasets of the same robot."""
+        if not paths:
+            raise UsageError("no dataset given")
+        robot, episodes = None, []
+        for p in paths:
+            with DatasetReader(p) as r:
+                if robot is None:
+                    robot = r.header.robot_config
+                elif r.header.robot_config != robot:
+                    raise UsageError(f"{p}: robot config differs from {paths[0]}; fit one robot at a time")
+                episodes.extend(r.episodes())
+        if not episodes:
+            raise DatasetError(f"{paths[0]}: dataset holds no episodes")
+        return cls.from_episodes(robot, episodes)
+
+    def subset(self, idx: Sequence[int]) -> "Sequences":
+        return Sequences(self.robot, [self.x[i] for i in idx], [self.u[i] for i in idx], [self.r[i] for i in idx], [self.g[i] for i in idx])
+
+    def split(self, val_fraction: float, seed: int) -> tuple["Sequences", "Sequences"]:
+        """Train/validation split by episode; at least one episode each when possible."""
+        n = len(self)
+        order = np.random.default_rng(seed).permutation(n)
+        n_val = int(round(val_fraction * n))
+        if val_fraction > 0 and n >= 2:
+            n_val = min(max(n_val, 1), n - 1)
+        else:
+            n_val = 0
+        return self.subset(sorted(order[n_val:])), self.subset(sorted(order[:n_val]))
+
+    def window_length(self, length: int) -> int:
+        """``length`` clipped to the longest episode (in steps)."""
+        return max(1, min(length, max(len(u) for u in self.u)))
+
+    def sample(self, rng: np.random.Generator, batch_size: int, length: int) -> Batch:
+        """``batch_size`` random windows of ``length`` steps (x, u, r, g each ``length`` rows),
+        episodes drawn in proportion to the windows they hold."""
+        length = self.window_length(length)
+        counts = np.array([max(len(u) - length + 1, 0) for u in self.u], dtype=float)
+        probs = counts / counts.sum()
+        eps = rng.choice(len(self.u), size=batch_size, p=probs)
+        starts = [int(rng.integers(0, counts[e])) for e in eps]
+        return self._stack(eps, starts, length)
+
+    def windows(self, length: int, stride: int | None = None) -> Iterator[tuple[int, int]]:
+        """(episode, start) of every window of ``length`` steps, in order."""
+        stride = stride or length
+        for e, u in enumerate(self.u):
+            for s in range(0, len(u) - length + 1, stride):
+                yield e, s
+
+    def batch(self, spans: Sequence[tuple[int, int]], length: int) -> Batch:
+        eps, starts = zip(*spans)
+        return self._stack(eps, starts, length)
+
+    def _stack(self, eps, starts, length: int) -> Batch:
+        def cut(arrs):
+            return torch.from_numpy(np.stack([arrs[e][s : s + length] for e, s in zip(eps, starts)]))
+
+        return Batch(x=cut(self.x), u=cut(self.u), r=cut(self.r), g=cut(self.g))

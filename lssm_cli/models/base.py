@@ -1,0 +1,116 @@
+"""The interface every latent model states once: training loss, batched and online
+filtering, latent imagination, decoding and reward prediction.
+
+Conventions (all tensors float32, normalised to [-1, 1] by the robot config):
+    x: (B, T, obs_dim)   state observations x_t (goal streams excluded)
+    u: (B, T, act_dim)   actions; u[:, t] is applied after observing x[:, t]
+    r: (B, T)            reward of step t (after applying u_t)
+    g: (B, T, goal_dim)  goal features (goal_dim may be 0)
+A model's *state* is one flat vector per time step (B, state_dim): what a policy sees and
+what ``imagine`` propagates (SLDS-DVBF: [z, s]; RSSM: [h, z]; LSTM: [h, c]).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import torch
+from pydantic import BaseModel, ConfigDict
+from torch import Tensor, nn
+
+
+@dataclass
+class Batch:
+    """A batch of training windows (see module doc for shapes)."""
+
+    x: Tensor
+    u: Tensor
+    r: Tensor
+    g: Tensor
+
+    def to(self, device: torch.device | str) -> "Batch":
+        return Batch(*(t.to(device) for t in (self.x, self.u, self.r, self.g)))
+
+
+@dataclass
+class Belief:
+    """Online filter state after t observations.
+
+    Attributes:
+        state: (B, state_dim) the latent state (posterior mean when filtering without noise).
+        memory: model-specific recurrent tensors (LSTM cells, buffered first observations).
+        t: observations consumed so far.
+    """
+
+    state: Tensor
+    memory: tuple[Tensor, ...] = field(default_factory=tuple)
+    t: int = 0
+
+
+class ModelParams(BaseModel):
+    """Base of each model's hyperparameters (pydantic, every field described)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class LatentModel(nn.Module, ABC):
+    """A latent state-space model usable as simulator (``imagine``) and filter."""
+
+    name: ClassVar[str]
+    Params: ClassVar[type[ModelParams]]
+    presets: ClassVar[dict[str, dict]]
+
+    def __init__(self, params: ModelParams, obs_dim: int, act_dim: int, goal_dim: int):
+        super().__init__()
+        self.params = params
+        self.obs_dim, self.act_dim, self.goal_dim = obs_dim, act_dim, goal_dim
+
+    @property
+    @abstractmethod
+    def state_dim(self) -> int:
+        """Width of the flat latent state."""
+
+    @abstractmethod
+    def loss(self, batch: Batch, step: int = 0) -> tuple[Tensor, dict[str, float]]:
+        """Scalar loss to minimise (negative ELBO plus reward NLL, per time step) and
+        metrics (``elbo``, ``recon``, ``kl_z``, ``kl_s``, ``reward_nll`` as apply)."""
+
+    @abstractmethod
+    def filter(self, x: Tensor, u: Tensor, sample: bool = False) -> Tensor:
+        """Batched pass: states (B, T, state_dim), state t having seen x[:, :t+1] and
+        u[:, :t]. ``sample=False`` uses posterior means instead of noise, so the result is
+        deterministic and equals ``filter_step`` applied step by step."""
+
+    @abstractmethod
+    def initial_belief(self, batch_size: int) -> Belief:
+        """The belief before any observation."""
+
+    @abstractmethod
+    def filter_step(self, belief: Belief, u_prev: Tensor, x: Tensor, sample: bool = False) -> Belief:
+        """One online filter step: previous belief, last action (B, act_dim; ignored at
+        t=0) and new observation (B, obs_dim) to the new belief."""
+
+    @abstractmethod
+    def imagine(self, state: Tensor, u: Tensor, sample: bool = True) -> Tensor:
+        """One step of the learned prior transition: state_t, u_t -> state_{t+1}."""
+
+    @abstractmethod
+    def decode(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and standard deviation of p(x_t | state_t), each (..., obs_dim)."""
+
+    @abstractmethod
+    def reward(self, state: Tensor, u: Tensor, g: Tensor) -> Tensor:
+        """Predicted reward r(state_t, u_t, g) (...,)."""
+
+    def predict(self, state: Tensor, u: Tensor, sample: bool = True) -> tuple[Tensor, Tensor]:
+        """Open-loop prediction from ``state`` (B, state_dim) under actions u (B, H, act_dim):
+        decoded means and stds (B, H, obs_dim) of x_{t+1..t+H}."""
+        means, stds = [], []
+        for h in range(u.shape[1]):
+            state = self.imagine(state, u[:, h], sample=sample)
+            m, s = self.decode(state)
+            means.append(m)
+            stds.append(s)
+        return torch.stack(means, 1), torch.stack(stds, 1)

@@ -1,0 +1,116 @@
+"""Model checkpoints: one file, tensors and plain JSON types only, written atomically.
+
+The file is ``torch.save`` of ``{"meta": <JSON str>, "model": state_dict, "optimizer":
+state_dict, "rng": tensor}`` and is always read with ``torch.load(weights_only=True)``,
+which refuses pickled objects (code) instead of running them; there is no unsafe fallback.
+``meta`` holds the format name and version, model kind, hyperparameters, dimensions, robot
+config, training config and progress, and library versions.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import torch
+
+from lssm_cli.errors import LssmError
+
+FORMAT_NAME = "lssm-model"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(LssmError):
+    """A file that is not a loadable lssm checkpoint."""
+
+
+@dataclass
+class Checkpoint:
+    """What a checkpoint file holds, weights not yet put into a model."""
+
+    path: Path
+    meta: dict[str, Any]
+    model_state: dict[str, torch.Tensor]
+    optimizer_state: Optional[dict[str, Any]]
+    rng_state: Optional[torch.Tensor]
+
+
+def save_checkpoint(
+    path: str | Path,
+    meta: dict[str, Any],
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None = None,
+) -> None:
+    """Write atomically: a temporary file beside ``path``, fsync, then rename over it, so a
+    kill at any moment leaves the previous checkpoint or the new one."""
+    path = Path(path)
+    from lssm_cli import __version__
+
+    meta = dict(meta)
+    meta.update(
+        format=FORMAT_NAME,
+        format_version=FORMAT_VERSION,
+        lssm_version=__version__,
+        torch_version=torch.__version__,
+        saved_at=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    )
+    blob = {
+        "meta": json.dumps(meta, sort_keys=True),
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "rng": torch.get_rng_state(),
+    }
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(blob, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def read_checkpoint(path: str | Path) -> Checkpoint:
+    """Load safely (``weights_only=True``) and check the format; errors are one line."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    if not is_checkpoint(path):
+        raise CheckpointError(f"{path}: not an lssm checkpoint")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise CheckpointError(
+            f"{path}: refused to load: it holds pickled objects, not only tensors and plain "
+            "values (loading it could run code)"
+        ) from None
+    except (RuntimeError, EOFError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: not an lssm checkpoint ({type(e).__name__})") from None
+    if not isinstance(blob, dict) or not isinstance(blob.get("meta"), str):
+        raise CheckpointError(f"{path}: not an lssm checkpoint")
+    try:
+        meta = json.loads(blob["meta"])
+    except json.JSONDecodeError:
+        raise CheckpointError(f"{path}: damaged checkpoint metadata") from None
+    if meta.get("format") != FORMAT_NAME:
+        raise CheckpointError(f"{path}: not an lssm model checkpoint")
+    if int(meta.get("format_version", -1)) > FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format version {meta['format_version']} is newer than this lssm reads ({FORMAT_VERSION}); upgrade lssm"
+        )
+    return Checkpoint(path, meta, blob["model"], blob.get("optimizer"), blob.get("rng"))
+
+
+def is_checkpoint(path: str | Path) -> bool:
+    """Cheap test: a zip archive (torch.save's format) rather than HDF5."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(4) == b"PK\x03\x04"
+    except OSError:
+        return False

@@ -1,0 +1,57 @@
+"""Network building blocks (appendix A.1.2): residual MLPs with ReLU."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+class ResBlock(nn.Module):
+    """x + W2 relu(W1 relu(x)) (He et al., 2016)."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.fc1 = nn.Linear(width, width)
+        self.fc2 = nn.Linear(width, width)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.fc2(torch.relu(self.fc1(torch.relu(x))))
+
+
+class ResMLP(nn.Module):
+    """Linear in, ``blocks`` residual blocks of ``width``, ReLU, linear out."""
+
+    def __init__(self, inp: int, out: int, width: int, blocks: int):
+        super().__init__()
+        self.inp = nn.Linear(inp, width)
+        self.blocks = nn.Sequential(*(ResBlock(width) for _ in range(blocks)))
+        self.out = nn.Linear(width, out)
+
+    def features(self, x: Tensor) -> Tensor:
+        """The last hidden layer (after ReLU), width ``width``."""
+        return torch.relu(self.blocks(self.inp(x)))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.out(self.features(x))
+
+
+def gaussian_nll(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """-log N(x; mean, std^2), summed over the last axis."""
+    return (0.5 * ((x - mean) / std) ** 2 + torch.log(std) + 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def kl_normal(mq: Tensor, vq: Tensor, mp: Tensor, vp: Tensor) -> Tensor:
+    """KL(N(mq, vq) || N(mp, vp)) of diagonal Gaussians (variances), summed over the last axis."""
+    return 0.5 * (torch.log(vp / vq) + (vq + (mq - mp) ** 2) / vp - 1.0).sum(-1)
+
+
+def fusion(m_meas: Tensor, v_meas: Tensor, m_trans: Tensor, v_trans: Tensor) -> tuple[Tensor, Tensor]:
+    """Normalised product of two diagonal Gaussians (section 2.3.2, Kalman-style update):
+
+    mu_q = (mu_trans v_meas + mu_meas v_trans) / (v_meas + v_trans),
+    v_q = v_meas v_trans / (v_meas + v_trans).
+    """
+    total = v_meas + v_trans
+    return (m_trans * v_meas + m_meas * v_trans) / total, v_meas * v_trans / total

@@ -1,0 +1,299 @@
+"""Switching Deep Variational Bayes Filter (SLDS-DVBF), thesis chapter 2.
+
+Generative model (eq. 2.3): z_t ~ N(A(s_t) z_{t-1} + B(s_t) u_{t-1}, Q(s_t)) with
+A(s) = sum_i alpha_i(s) A_i and likewise B and Q (eq. 2.4); s_t ~ p(s_t | s_{t-1}, z_{t-1},
+u_{t-1}), Concrete or Gaussian; x_t ~ p(x_t | z_t) (s does not enter the likelihood).
+
+Inference (section 2.3.2): q(z_t) is the normalised product (``fusion``) of the inverse
+measurement model q_meas(z_t | x_t) and q_trans(z_t | z_{t-1}, s_t, u_{t-1}), whose mean is
+the generative transition mean (so reconstruction gradients reach A_i, B_i) and whose
+variance Q_inf(s_t) is separate. Concrete switching: posterior logits
+gamma * alpha_trans + (1 - gamma) * alpha_meas (eq. 2.5); Gaussian switching: the same fusion
+as for z, mixing coefficients softmax(W s + b) (eq. 2.6) or sigmoid (appendix A.1.3).
+q_meas(s) is an LSTM over the features of q_meas(z): forward in filter mode (needed for
+control), optionally backward (smoothing). The first state comes from an auxiliary
+h ~ q(h | x_{1:k}, u_{1:k-1}) with a standard normal prior, z_1 = t(h); the first switching
+variable has its own prior network. Reward head p(r_t | z_t, u_t, g) with the gradient
+stopped into z (eq. 3.6). Objective: the time-factorised ELBO (eq. 2.7), switching KL
+scaled by beta.
+
+State layout: [z, s]. A state with s == 0 (no switching variable yet, the first step) takes
+its next switching variable from the first-step network.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+from pydantic import Field
+from torch import Tensor, nn
+from torch.distributions.relaxed_categorical import ExpRelaxedCategorical
+
+from lssm_cli.errors import UsageError
+from lssm_cli.models.base import Batch, Belief, LatentModel, ModelParams
+from lssm_cli.models.nn import ResMLP, fusion, gaussian_nll, kl_normal
+
+MIN_VAR = 1e-4
+
+
+class SLDSParams(ModelParams):
+    """Hyperparameters of the SLDS-DVBF (Table A.4, appendix A.1.2)."""
+
+    z_dim: int = Field(64, ge=1, description="Dimension of the continuous latent state z.")
+    s_dim: int = Field(64, ge=1, description="Dimension of Gaussian switching variables s (Concrete: s has num_systems entries).")
+    num_systems: int = Field(64, ge=1, description="Number M of base linear systems (A_i, B_i, Q_i).")
+    switching: Literal["concrete", "gaussian"] = Field("gaussian", description="Distribution of the switching variables.")
+    mixing: Literal["softmax", "sigmoid"] = Field("softmax", description="Gaussian switching: alpha = softmax(W s + b) (eq. 2.6) or sigmoid (A.1.3).")
+    hidden: int = Field(256, ge=1, description="Width of the residual MLPs.")
+    blocks: int = Field(2, ge=0, description="Residual blocks of q_meas(z), the decoder and the initial network.")
+    lstm_hidden: int = Field(256, ge=1, description="Hidden units of the LSTM of q_meas(s).")
+    s_meas: Literal["forward", "backward"] = Field("forward", description="q_meas(s) LSTM direction: forward (filter, for control) or backward (smoothing).")
+    init_steps: int = Field(1, ge=1, description="Observations the initial network q(h | x_{1:k}) sees; the online filter is exact from step k on.")
+    temp_prior: float = Field(2.0, gt=0, description="Concrete prior temperature after annealing.")
+    temp_posterior: float = Field(0.75, gt=0, description="Concrete posterior temperature after annealing.")
+    temp_init: float = Field(5.0, gt=0, description="Concrete temperature at step 0, annealed exponentially towards the targets.")
+    temp_anneal_steps: int = Field(100, ge=1, description="Training steps per annealing period.")
+    temp_anneal_rate: float = Field(0.97, gt=0, le=1, description="Temperature factor per annealing period.")
+    kl_samples: int = Field(10, ge=1, description="Monte Carlo samples of the Concrete KL.")
+    beta: float = Field(0.1, ge=0, description="Scale of the switching KL (thesis 0.1).")
+
+
+class SLDSDVBF(LatentModel):
+    """The SLDS-DVBF; see the module doc for the equations."""
+
+    name = "slds-dvbf"
+    Params = SLDSParams
+    presets = {
+        "small": dict(z_dim=8, s_dim=4, num_systems=4, hidden=32, blocks=1, lstm_hidden=32,
+                      temp_init=2.0, temp_anneal_steps=20, kl_samples=4),
+        "thesis": dict(z_dim=64, s_dim=64, num_systems=64, hidden=256, blocks=2, lstm_hidden=256),
+    }
+
+    def __init__(self, params: SLDSParams, obs_dim: int, act_dim: int, goal_dim: int):
+        super().__init__(params, obs_dim, act_dim, goal_dim)
+        p = params
+        self.concrete = p.switching == "concrete"
+        self.z_dim, self.m = p.z_dim, p.num_systems
+        self.s_dim = p.num_systems if self.concrete else p.s_dim
+        sw_out = self.m if self.concrete else 2 * self.s_dim
+        # q_meas(z_t | x_t); its last hidden layer also feeds the LSTM of q_meas(s_t)
+        self.q_meas = ResMLP(obs_dim, 2 * p.z_dim, p.hidden, p.blocks)
+        self.s_lstm = nn.LSTM(p.hidden + act_dim, p.lstm_hidden, batch_first=True)
+        self.s_meas_head = nn.Linear(p.lstm_hidden, 2 * self.m if self.concrete else 2 * self.s_dim)
+        # switching transition g(z_{t-1}, s_{t-1}, u_{t-1}) and its first-step replacement
+        self.s_trans = ResMLP(p.z_dim + self.s_dim + act_dim, sw_out, p.hidden, 1)
+        self.s_first = ResMLP(p.z_dim + act_dim, sw_out, p.hidden, 1)
+        if not self.concrete:
+            self.mix = nn.Linear(self.s_dim, self.m)  # eq. 2.6
+        # base systems (eq. 2.4); A_i start at the identity scaled so the mix is ~identity
+        scale = 1.0 if (self.concrete or p.mixing == "softmax") else 2.0 / self.m
+        self.A = nn.Parameter(scale * torch.eye(p.z_dim).repeat(self.m, 1, 1) + 0.01 * torch.randn(self.m, p.z_dim, p.z_dim))
+        self.B = nn.Parameter(0.1 * torch.randn(self.m, p.z_dim, act_dim) / math.sqrt(max(act_dim, 1)))
+        self.log_q_gen = nn.Parameter(torch.full((self.m, p.z_dim), math.log(0.01)))
+        self.log_q_inf = nn.Parameter(torch.full((self.m, p.z_dim), math.log(0.01)))
+        # initial state: h ~ q(h | x_{1:k}, u_{1:k-1}), z_1 = t(h)
+        k = p.init_steps
+        self.q_init = ResMLP(k * obs_dim + (k - 1) * act_dim, 2 * p.z_dim, p.hidden, p.blocks)
+        self.t_init = ResMLP(p.z_dim, p.z_dim, p.hidden, 1)
+        # likelihood and reward heads
+        self.decoder = ResMLP(p.z_dim, obs_dim, p.hidden, p.blocks)
+        self.log_std_x = nn.Parameter(torch.full((obs_dim,), math.log(0.1)))
+        self.reward_head = ResMLP(p.z_dim + act_dim + goal_dim, 1, p.hidden, 1)
+        self.log_std_r = nn.Parameter(torch.zeros(()))
+        self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
+
+    # -- bookkeeping -------------------------------------------------------------------
+    @property
+    def state_dim(self) -> int:
+        return self.z_dim + self.s_dim
+
+    def temperatures(self) -> tuple[float, float]:
+        """(prior, posterior) Concrete temperatures at the current training step:
+        max(target, temp_init * rate^(step / anneal_steps))."""
+        p = self.params
+        decay = p.temp_init * p.temp_anneal_rate ** (int(self.train_step) / p.temp_anneal_steps)
+        return max(p.temp_prior, decay), max(p.temp_posterior, decay)
+
+    def split(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        return state[..., : self.z_dim], state[..., self.z_dim :]
+
+    @staticmethod
+    def _var(raw: Tensor) -> Tensor:
+        return nn.functional.softplus(raw) + MIN_VAR
+
+    # -- pieces of the model -----------------------------------------------------------
+    def alpha(self, s: Tensor) -> Tensor:
+        """Mixing coefficients of the base systems (B, M): s itself for Concrete, else eq. 2.6."""
+        if self.concrete:
+            return s
+        logits = self.mix(s)
+        return torch.softmax(logits, -1) if self.params.mixing == "softmax" else torch.sigmoid(logits)
+
+    def transition(self, z: Tensor, u: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Eq. 2.4: mean A(s) z + B(s) u (all M systems in one matmul, then mixed), and the
+        generative and inference variances Q_gen(s), Q_inf(s)."""
+        az = torch.einsum("bi,mji->bmj", z, self.A)
+        bu = torch.einsum("bi,mji->bmj", u, self.B)
+        mean = torch.einsum("bm,bmj->bj", alpha, az + bu)
+        return mean, alpha @ self.log_q_gen.exp(), alpha @ self.log_q_inf.exp()
+
+    def s_prior(self, z: Tensor, s: Tensor, u: Tensor) -> Tensor:
+        """Raw prior parameters of s_t from (z_{t-1}, s_{t-1}, u_{t-1}); rows with s == 0 use
+        the first-step network."""
+        trans = self.s_trans(torch.cat([z, s, u], -1))
+        first = (s == 0).all(-1, keepdim=True)
+        if bool(first.any()):
+            trans = torch.where(first, self.s_first(torch.cat([z, u], -1)), trans)
+        return trans
+
+    def s_posterior(self, prior_raw: Tensor, meas_raw: Tensor, sample: bool, kl: bool):
+        """Switching posterior: eq. 2.5 (Concrete, MC KL) or Gaussian fusion (closed-form KL).
+        Returns (s_t, KL or None)."""
+        if self.concrete:
+            t_prior, t_post = self.temperatures()
+            a_meas, gate = meas_raw.chunk(2, -1)
+            gamma = torch.sigmoid(gate)
+            logits = gamma * prior_raw + (1 - gamma) * a_meas
+            q = ExpRelaxedCategorical(torch.tensor(t_post), logits=logits)
+            if not (sample or kl):
+                return torch.softmax(logits / t_post, -1), None
+            ys = q.rsample((self.params.kl_samples,))
+            s = ys[0].exp() if sample else torch.softmax(logits / t_post, -1)
+            if not kl:
+                return s, None
+            p = ExpRelaxedCategorical(torch.tensor(t_prior), logits=prior_raw)
+            return s, (q.log_prob(ys) - p.log_prob(ys)).mean(0)
+        m_p, v_p = prior_raw[..., : self.s_dim], self._var(prior_raw[..., self.s_dim :])
+        m_m, v_m = meas_raw[..., : self.s_dim], self._var(meas_raw[..., self.s_dim :])
+        m_q, v_q = fusion(m_m, v_m, m_p, v_p)
+        s = m_q + v_q.sqrt() * torch.randn_like(m_q) if sample else m_q
+        return s, (kl_normal(m_q, v_q, m_p, v_p) if kl else None)
+
+    def initial(self, x: Tensor, u: Tensor, sample: bool) -> tuple[Tensor, Tensor]:
+        """z_1 = t(h), h ~ q(h | x_{1:k}, u_{1:k-1}); returns (z_1, KL(q(h) || N(0, I)))."""
+        k = self.params.init_steps
+        inp = torch.cat([x[:, :k].flatten(1), u[:, : k - 1].flatten(1)], -1)
+        raw = self.q_init(inp)
+        m, v = raw[:, : self.z_dim], self._var(raw[:, self.z_dim :])
+        h = m + v.sqrt() * torch.randn_like(m) if sample else m
+        return self.t_init(h), kl_normal(m, v, torch.zeros_like(m), torch.ones_like(v))
+
+    def _measure(self, x: Tensor, u_prev: Tensor, lstm_state=None, reverse: bool = False):
+        """q_meas(z_t | x_t) (mean, var) and the raw q_meas(s_t) parameters for a sequence."""
+        feats = self.q_meas.features(x)
+        raw = self.q_meas.out(feats)
+        m, v = raw[..., : self.z_dim], self._var(raw[..., self.z_dim :])
+        inp = torch.cat([feats, u_prev], -1)
+        if reverse:
+            out, lstm_state = self.s_lstm(inp.flip(1))
+            out = out.flip(1)
+        else:
+            out, lstm_state = self.s_lstm(inp, lstm_state)
+        return m, v, self.s_meas_head(out), lstm_state
+
+    def fuse_step(self, z, s, u, m_meas, v_meas, s_meas_raw, sample: bool, kl: bool):
+        """One inference step t >= 2: s_t from eq. 2.5 / fusion, then z_t by fusion of
+        q_meas(z_t) and q_trans(z_t | z_{t-1}, s_t, u_{t-1}). Returns (z_t, s_t, kl_z, kl_s)."""
+        s_t, kl_s = self.s_posterior(self.s_prior(z, s, u), s_meas_raw, sample, kl)
+        mean, v_gen, v_inf = self.transition(z, u, self.alpha(s_t))
+        m_q, v_q = fusion(m_meas, v_meas, mean, v_inf)
+        z_t = m_q + v_q.sqrt() * torch.randn_like(m_q) if sample else m_q
+        kl_z = kl_normal(m_q, v_q, mean, v_gen) if kl else None
+        return z_t, s_t, kl_z, kl_s
+
+    def _run(self, x: Tensor, u: Tensor, sample: bool, kl: bool):
+        """Batched inference over a window: states (B, T, state_dim), per-step KLs, the
+        LSTM state, and the KL of the initial state."""
+        b, t_len, _ = x.shape
+        if t_len < self.params.init_steps:
+            raise UsageError(f"windows need at least init_steps={self.params.init_steps} steps, got {t_len}")
+        u_prev = torch.cat([torch.zeros_like(u[:, :1]), u[:, :-1]], 1)
+        reverse = self.params.s_meas == "backward"
+        m_meas, v_meas, s_raw, lstm_state = self._measure(x, u if reverse else u_prev, reverse=reverse)
+        z, kl_h = self.initial(x, u, sample)
+        s = x.new_zeros(b, self.s_dim)
+        states, kl_z, kl_s = [torch.cat([z, s], -1)], [], []
+        for t in range(1, t_len):
+            z, s, kz, ks = self.fuse_step(z, s, u[:, t - 1], m_meas[:, t], v_meas[:, t], s_raw[:, t], sample, kl)
+            states.append(torch.cat([z, s], -1))
+            if kl:
+                kl_z.append(kz)
+                kl_s.append(ks)
+        return torch.stack(states, 1), kl_z, kl_s, kl_h, lstm_state
+
+    # -- the LatentModel interface -------------------------------------------------------
+    def loss(self, batch: Batch, step: int = 0) -> tuple[Tensor, dict[str, float]]:
+        """Negative ELBO (eq. 2.7) plus reward NLL (eq. 3.6), per time step."""
+        self.train_step.fill_(step)
+        states, kl_z, kl_s, kl_h, _ = self._run(batch.x, batch.u, sample=True, kl=True)
+        b, t_len, _ = batch.x.shape
+        z = states[..., : self.z_dim]
+        mean, std = self.decode(states)
+        recon = gaussian_nll(batch.x, mean, std).sum(1)
+        kz = torch.stack(kl_z, 1).sum(1) if kl_z else torch.zeros(b)
+        ks = torch.stack(kl_s, 1).sum(1) if kl_s else torch.zeros(b)
+        kh = kl_h
+        elbo = -(recon + kz + kh) - self.params.beta * ks
+        r_mean = self.reward_head(torch.cat([z.detach(), batch.u, batch.g], -1)).squeeze(-1)
+        r_nll = gaussian_nll(batch.r.unsqueeze(-1), r_mean.unsqueeze(-1), self.log_std_r.exp().expand(1)).sum(1)
+        n = b * t_len
+        loss = (r_nll.sum() - elbo.sum()) / n
+        parts = {"elbo": elbo, "recon": recon, "kl_z": kz + kh, "kl_s": ks, "reward_nll": r_nll}
+        return loss, {k: float(v.detach().sum()) / n for k, v in parts.items()}
+
+    def filter(self, x: Tensor, u: Tensor, sample: bool = False) -> Tensor:
+        return self._run(x, u, sample=sample, kl=False)[0]
+
+    def initial_belief(self, batch_size: int) -> Belief:
+        return Belief(state=torch.zeros(batch_size, self.state_dim), memory=(), t=0)
+
+    def filter_step(self, belief: Belief, u_prev: Tensor, x: Tensor, sample: bool = False) -> Belief:
+        """Online filter (forward q_meas(s) only). For t < init_steps the observations are
+        buffered and the state is provisional; from then on it equals ``filter``."""
+        if self.params.s_meas != "forward":
+            raise UsageError("online filtering needs s_meas='forward' (a backward LSTM sees the future)")
+        k, t = self.params.init_steps, belief.t
+        x = x.unsqueeze(1)
+        if t < k:
+            xs = x if t == 0 else torch.cat([belief.memory[0], x], 1)
+            us = u_prev.new_zeros(x.shape[0], 0, self.act_dim) if t == 0 else torch.cat([belief.memory[1], u_prev.unsqueeze(1)], 1)
+            if t + 1 < k:  # provisional: pad with the last observation and zero actions
+                pad = k - t - 1
+                xp = torch.cat([xs, xs[:, -1:].expand(-1, pad, -1)], 1)
+                up = torch.cat([us, us.new_zeros(us.shape[0], pad + 1, self.act_dim)], 1)
+                state = self._run(xp, up, sample=sample, kl=False)[0][:, t]
+                return Belief(state=state, memory=(xs, us), t=t + 1)
+            u_full = torch.cat([us, us.new_zeros(us.shape[0], 1, self.act_dim)], 1)
+            states, _, _, _, (h, c) = self._run(xs, u_full, sample=sample, kl=False)
+            return Belief(state=states[:, -1], memory=(h, c), t=t + 1)
+        z, s = self.split(belief.state)
+        m, v, s_raw, (h, c) = self._measure(x, u_prev.unsqueeze(1), lstm_state=belief.memory)
+        z, s, _, _ = self.fuse_step(z, s, u_prev, m[:, 0], v[:, 0], s_raw[:, 0], sample, kl=False)
+        return Belief(state=torch.cat([z, s], -1), memory=(h, c), t=t + 1)
+
+    def imagine(self, state: Tensor, u: Tensor, sample: bool = True) -> Tensor:
+        """Prior step: s_{t+1} ~ p(s | s_t, z_t, u_t), z_{t+1} ~ N(A(s) z + B(s) u, Q_gen(s))."""
+        z, s = self.split(state)
+        raw = self.s_prior(z, s, u)
+        if self.concrete:
+            t_prior, _ = self.temperatures()
+            if sample:
+                s_next = ExpRelaxedCategorical(torch.tensor(t_prior), logits=raw).rsample().exp()
+            else:
+                s_next = torch.softmax(raw / t_prior, -1)
+        else:
+            m, v = raw[..., : self.s_dim], self._var(raw[..., self.s_dim :])
+            s_next = m + v.sqrt() * torch.randn_like(m) if sample else m
+        mean, v_gen, _ = self.transition(z, u, self.alpha(s_next))
+        z_next = mean + v_gen.sqrt() * torch.randn_like(mean) if sample else mean
+        return torch.cat([z_next, s_next], -1)
+
+    def decode(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        mean = self.decoder(state[..., : self.z_dim])
+        std = self.log_std_x.clamp(math.log(1e-3), math.log(10.0)).exp().expand_as(mean)
+        return mean, std
+
+    def reward(self, state: Tensor, u: Tensor, g: Tensor) -> Tensor:
+        return self.reward_head(torch.cat([state[..., : self.z_dim], u, g], -1)).squeeze(-1)

@@ -1,0 +1,282 @@
+"""Fitting a latent model on datasets: config presets, the training loop, resumption.
+
+Adam with exponential learning-rate decay (appendix A.1.2), random sliding windows of
+40-80 steps (section 3.5.1), train/validation split by episode. Checkpoints are written
+atomically every ``checkpoint_every`` steps and at the end; metrics are appended to
+``metrics.jsonl`` beside the checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from lssm_cli.config.loader import format_validation_error
+from lssm_cli.config.robot import RobotConfig
+from lssm_cli.data.sequences import Sequences
+from lssm_cli.errors import ConfigError, LssmError, UsageError
+from lssm_cli.models import model_class
+from lssm_cli.models.base import LatentModel
+from lssm_cli.models.checkpoint import read_checkpoint, save_checkpoint
+
+
+class TrainParams(BaseModel):
+    """Optimisation settings (Table A.4)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    batch_size: int = Field(256, ge=1, description="Windows per batch.")
+    lr: float = Field(3e-4, gt=0, description="Adam learning rate.")
+    lr_decay_rate: float = Field(0.97, gt=0, le=1, description="Learning-rate factor every lr_decay_steps.")
+    lr_decay_steps: int = Field(2000, ge=1, description="Steps between learning-rate decays.")
+    min_window: int = Field(40, ge=1, description="Shortest training window (steps).")
+    max_window: int = Field(80, ge=1, description="Longest training window (steps); clipped to the episodes.")
+    val_fraction: float = Field(0.1, ge=0, lt=1, description="Share of episodes held out for validation.")
+    val_windows: int = Field(64, ge=1, description="Validation windows evaluated at each log step.")
+    log_every: int = Field(50, ge=1, description="Steps between metrics lines (and validation).")
+    checkpoint_every: int = Field(200, ge=1, description="Steps between checkpoints.")
+    grad_clip: float = Field(100.0, gt=0, description="Gradient norm clip.")
+    threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default). Small models run fastest on 1.")
+
+
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    "small": dict(batch_size=16, min_window=16, max_window=24, lr=1e-3, lr_decay_steps=500, log_every=25, checkpoint_every=100, val_windows=32, threads=1),
+    "thesis": dict(batch_size=256, min_window=40, max_window=80, lr=3e-4),
+}
+
+
+class FitConfig(BaseModel):
+    """What ``lssm fit-model`` fits: model kind, preset, overrides and training settings."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    model: str = Field("slds-dvbf", description="Model kind: slds-dvbf, rssm or lstm.")
+    preset: str = Field("small", description="Named sizes: small (tests, CPU demo) or thesis (Table A.4).")
+    params: dict[str, Any] = Field(default_factory=dict, description="Model hyperparameters overriding the preset.")
+    train: dict[str, Any] = Field(default_factory=dict, description="Training settings overriding the preset.")
+
+    def resolve(self) -> tuple[Any, TrainParams]:
+        """Validated (model params, train params): preset, then overrides."""
+        cls = model_class(self.model)
+        if self.preset not in cls.presets or self.preset not in TRAIN_PRESETS:
+            raise UsageError(f"unknown preset {self.preset!r}; known: {', '.join(cls.presets)}")
+        try:
+            params = cls.Params(**{**cls.presets[self.preset], **self.params})
+            train = TrainParams(**{**TRAIN_PRESETS[self.preset], **self.train})
+        except ValidationError as e:
+            raise ConfigError(f"model config: {format_validation_error(e)}") from None
+        return params, train
+
+
+def apply_overrides(config: FitConfig, items: dict[str, str]) -> FitConfig:
+    """``--set`` overrides: ``model=rssm``, ``preset=thesis``, ``z_dim=32`` (a model
+    parameter) or ``train.batch_size=64``; values parsed as JSON where they parse."""
+    data = config.model_dump()
+    for key, raw in items.items():
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        if key in ("model", "preset"):
+            data[key] = value
+        elif key.startswith("train."):
+            data["train"][key[6:]] = value
+        else:
+            data["params"][key.removeprefix("params.")] = value
+    return FitConfig(**data)
+
+
+def build_model(config: FitConfig, obs_dim: int, act_dim: int, goal_dim: int) -> LatentModel:
+    params, _ = config.resolve()
+    return model_class(config.model)(params, obs_dim, act_dim, goal_dim)
+
+
+def model_meta(config: FitConfig, robot: RobotConfig, model: LatentModel) -> dict[str, Any]:
+    params, train = config.resolve()
+    return {
+        "kind": "model",
+        "model": config.model,
+        "fit_config": config.model_dump(),
+        "params": params.model_dump(),
+        "train": train.model_dump(),
+        "dims": {"obs": model.obs_dim, "act": model.act_dim, "goal": model.goal_dim, "state": model.state_dim},
+        "robot_config": json.loads(robot.to_json()),
+    }
+
+
+def load_model(path: str | Path) -> tuple[LatentModel, dict[str, Any]]:
+    """A trained model (eval mode) and its checkpoint metadata."""
+    ck = read_checkpoint(path)
+    meta = ck.meta
+    if meta.get("kind") != "model":
+        raise LssmError(f"{path}: holds a {meta.get('kind')}, not a model")
+    config = FitConfig(**meta["fit_config"])
+    d = meta["dims"]
+    model = build_model(config, d["obs"], d["act"], d["goal"])
+    model.load_state_dict(ck.model_state)
+    model.eval()
+    return model, meta
+
+
+@dataclass
+class FitResult:
+    checkpoint: str
+    model: str
+    steps: int
+    start_step: int
+    seconds: float
+    train: dict[str, float]
+    val: dict[str, float]
+    train_episodes: int
+    val_episodes: int
+
+    @property
+    def steps_per_second(self) -> float:
+        return (self.steps - self.start_step) / self.seconds if self.seconds > 0 else float("nan")
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "checkpoint": self.checkpoint,
+            "model": self.model,
+            "steps": self.steps,
+            "resumed_from": self.start_step,
+            "seconds": round(self.seconds, 2),
+            "steps_per_s": round(self.steps_per_second, 2),
+            "train": self.train,
+            "val": self.val,
+            "train_episodes": self.train_episodes,
+            "val_episodes": self.val_episodes,
+        }
+
+
+@torch.no_grad()
+def evaluate_loss(model: LatentModel, data: Sequences, train: TrainParams, seed: int, step: int) -> dict[str, float]:
+    """Mean metrics over fixed validation windows (same windows at every call)."""
+    if len(data) == 0:
+        return {}
+    rng = np.random.default_rng(seed + 1)
+    length = data.window_length(train.max_window)
+    batch = data.sample(rng, train.val_windows, length)
+    model.eval()
+    with torch.random.fork_rng():  # leaves the training noise stream untouched
+        torch.manual_seed(seed + 1)
+        _, metrics = model.loss(batch, step)
+    model.train()
+    return metrics
+
+
+def fit(
+    datasets: Sequence[str | Path],
+    out: str | Path,
+    config: FitConfig,
+    steps: int,
+    seed: int = 0,
+    resume: bool = False,
+    tensorboard: str | Path | None = None,
+    on_step: Callable[[int, dict[str, float]], None] | None = None,
+) -> FitResult:
+    """Train ``config.model`` on ``datasets`` up to ``steps`` total steps, checkpointing to
+    ``out``; with ``resume`` continue from the checkpoint at ``out`` (same config)."""
+    out = Path(out)
+    data = Sequences.from_datasets(datasets)
+    start_step, optimizer_state, rng_state, np_state = 0, None, None, None
+    if resume:
+        ck = read_checkpoint(out)
+        config = FitConfig(**ck.meta["fit_config"])
+        start_step = int(ck.meta["step"])
+        seed = int(ck.meta["seed"])
+        optimizer_state, rng_state = ck.optimizer_state, ck.rng_state
+        np_state = ck.meta.get("numpy_rng")
+        if json.loads(data.robot.to_json()) != ck.meta["robot_config"]:
+            raise UsageError(f"{out}: cannot resume: datasets come from another robot config")
+    params, train = config.resolve()
+    train_data, val_data = data.split(train.val_fraction, seed)
+    if min(len(u) for u in train_data.u) < getattr(params, "init_steps", 1):
+        raise UsageError("episodes are shorter than the model's init_steps")
+    if train.threads:
+        torch.set_num_threads(train.threads)
+    torch.manual_seed(seed)
+    model = build_model(config, data.obs_dim, data.act_dim, data.goal_dim)
+    opt = torch.optim.Adam(model.parameters(), lr=train.lr)
+    rng = np.random.default_rng(seed)
+    if resume:
+        model.load_state_dict(ck.model_state)
+        opt.load_state_dict(optimizer_state)
+        if rng_state is not None:
+            torch.set_rng_state(rng_state)
+        if np_state is not None:
+            rng.bit_generator.state = np_state
+    meta = model_meta(config, data.robot, model)
+    meta.update(seed=seed, datasets=[str(p) for p in datasets], train_episodes=len(train_data), val_episodes=len(val_data))
+    metrics_path = out.parent / "metrics.jsonl"
+    writer = _tensorboard(tensorboard)
+    if steps < start_step:
+        raise UsageError(f"--steps {steps} is below the checkpoint's step {start_step}")
+
+    def lr_at(step: int) -> float:
+        return train.lr * train.lr_decay_rate ** (step / train.lr_decay_steps)
+
+    def checkpoint(step: int, val: dict[str, float]) -> None:
+        save_checkpoint(out, {**meta, "step": step, "val": val, "numpy_rng": rng.bit_generator.state}, model, opt)
+
+    model.train()
+    t0 = time.perf_counter()
+    last: dict[str, float] = {}
+    val: dict[str, float] = {}
+    window_t0, window_steps = time.perf_counter(), 0
+    for step in range(start_step, steps):
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step)
+        length = int(rng.integers(train.min_window, train.max_window + 1))
+        batch = train_data.sample(rng, train.batch_size, length)
+        loss, metrics = model.loss(batch, step)
+        if not math.isfinite(loss.item()):
+            raise LssmError(f"loss became {loss.item()} at step {step}; the last good checkpoint stays at {out}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), train.grad_clip)
+        opt.step()
+        last = metrics
+        window_steps += 1
+        done = step + 1
+        if on_step is not None:
+            on_step(done, metrics)
+        if done % train.log_every == 0 or done == steps:
+            val = evaluate_loss(model, val_data, train, seed, done)
+            rate = window_steps / max(time.perf_counter() - window_t0, 1e-9)
+            window_t0, window_steps = time.perf_counter(), 0
+            line = {"time": time.time(), "checkpoint": out.name, "model": config.model, "step": done,
+                    "lr": lr_at(step), "steps_per_s": rate, **{f"train_{k}": v for k, v in metrics.items()},
+                    **{f"val_{k}": v for k, v in val.items()}}
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps(line) + "\n")
+            if writer is not None:
+                for k, v in line.items():
+                    if isinstance(v, float) and k != "time":
+                        writer.add_scalar(k, v, done)
+        if done % train.checkpoint_every == 0 or done == steps:
+            checkpoint(done, val)
+    if steps == start_step:
+        checkpoint(steps, val)
+    if writer is not None:
+        writer.close()
+    return FitResult(str(out), config.model, steps, start_step, time.perf_counter() - t0, last, val, len(train_data), len(val_data))
+
+
+def _tensorboard(logdir):
+    if logdir is None:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise UsageError("--tensorboard needs the tensorboard package: pip install 'lssm[tensorboard]'") from None
+    return SummaryWriter(str(logdir))

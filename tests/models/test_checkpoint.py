@@ -1,0 +1,90 @@
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from lssm_cli.data import DatasetWriter
+from lssm_cli.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from lssm_cli.models.train import FitConfig, fit, load_model
+
+torch.set_num_threads(1)
+
+
+class _Evil:
+    def __init__(self, target):
+        self.target = target
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.target}",))
+
+
+def test_malicious_pickle_is_refused(tmp_path):
+    target = tmp_path / "pwned"
+    path = tmp_path / "evil.ckpt"
+    torch.save({"meta": json.dumps({"format": "lssm-model", "format_version": 1}), "model": _Evil(target)}, path)
+    with pytest.raises(CheckpointError, match="refused to load"):
+        read_checkpoint(path)
+    assert not target.exists()
+
+
+def test_not_a_checkpoint_and_newer_version(tmp_path):
+    p = tmp_path / "x.ckpt"
+    p.write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="not an lssm checkpoint"):
+        read_checkpoint(p)
+    model = torch.nn.Linear(2, 2)
+    save_checkpoint(p, {"kind": "model"}, model)
+    blob = torch.load(p, weights_only=True)
+    meta = json.loads(blob["meta"])
+    meta["format_version"] = 99
+    blob["meta"] = json.dumps(meta)
+    torch.save(blob, p)
+    with pytest.raises(CheckpointError, match="newer than this lssm reads"):
+        read_checkpoint(p)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        read_checkpoint(tmp_path / "missing.ckpt")
+
+
+@pytest.fixture
+def tiny_dataset(tmp_path, panda_config, make_episode):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "d.h5"
+    with DatasetWriter(path, robot_config=panda_config, env_id="e", policy="random") as w:
+        for _ in range(6):
+            w.add(make_episode(panda_config, 20, rng))
+    return path
+
+
+@pytest.mark.parametrize("kind", ["slds-dvbf"])
+def test_fit_save_load_round_trip(tmp_path, tiny_dataset, kind):
+    out = tmp_path / "m.ckpt"
+    cfg = FitConfig(model=kind, train={"log_every": 5, "checkpoint_every": 5})
+    r = fit([tiny_dataset], out, cfg, steps=10, seed=0)
+    assert r.steps == 10 and r.train_episodes == 5 and r.val_episodes == 1
+    model, meta = load_model(out)
+    assert meta["step"] == 10 and meta["model"] == kind and meta["robot_config"]["name"] == "panda-sim"
+    lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [5, 10] and "val_elbo" in lines[-1]
+    # resuming to the same total is a no-op that keeps the weights
+    r2 = fit([tiny_dataset], out, FitConfig(), steps=10, resume=True)
+    assert r2.start_step == 10
+    again, _ = load_model(out)
+    for a, b in zip(model.state_dict().values(), again.state_dict().values()):
+        torch.testing.assert_close(a, b)
+
+
+def test_resume_continues_where_an_uninterrupted_run_would_be(tmp_path, tiny_dataset):
+    cfg = FitConfig(train={"log_every": 5, "checkpoint_every": 5})
+    full = tmp_path / "full" / "m.ckpt"
+    part = tmp_path / "part" / "m.ckpt"
+    full.parent.mkdir()
+    part.parent.mkdir()
+    fit([tiny_dataset], full, cfg, steps=12, seed=3)
+    fit([tiny_dataset], part, cfg, steps=6, seed=3)
+    fit([tiny_dataset], part, cfg, steps=12, resume=True)
+    a, _ = load_model(full)
+    b, _ = load_model(part)
+    for (k, x), y in zip(a.state_dict().items(), b.state_dict().values()):
+        torch.testing.assert_close(x, y, msg=k)
