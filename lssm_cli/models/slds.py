@@ -131,45 +131,66 @@ class SLDSDVBF(LatentModel):
         logits = self.mix(s)
         return torch.softmax(logits, -1) if self.params.mixing == "softmax" else torch.sigmoid(logits)
 
-    def transition(self, z: Tensor, u: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def system_weights(self) -> tuple[Tensor, Tensor]:
+        """Constants of a window: all [A_i | B_i] as one (z_dim + act_dim, M * z_dim) matrix
+        and the base variances [Q_gen,i | Q_inf,i] (M, 2 z_dim)."""
+        w = torch.cat([self.A, self.B], 2).permute(2, 0, 1).reshape(self.z_dim + self.act_dim, self.m * self.z_dim)
+        return w, torch.cat([self.log_q_gen, self.log_q_inf], 1).exp()
+
+    def transition(self, z: Tensor, u: Tensor, alpha: Tensor, weights=None) -> tuple[Tensor, Tensor, Tensor]:
         """Eq. 2.4: mean A(s) z + B(s) u (all M systems in one matmul, then mixed), and the
         generative and inference variances Q_gen(s), Q_inf(s)."""
-        az = torch.einsum("bi,mji->bmj", z, self.A)
-        bu = torch.einsum("bi,mji->bmj", u, self.B)
-        mean = torch.einsum("bm,bmj->bj", alpha, az + bu)
-        return mean, alpha @ self.log_q_gen.exp(), alpha @ self.log_q_inf.exp()
+        w, q = weights if weights is not None else self.system_weights()
+        each = (torch.cat([z, u], -1) @ w).view(-1, self.m, self.z_dim)
+        mean = torch.bmm(alpha.unsqueeze(1), each).squeeze(1)
+        var = alpha @ q
+        return mean, var[:, : self.z_dim], var[:, self.z_dim :]
 
-    def s_prior(self, z: Tensor, s: Tensor, u: Tensor) -> Tensor:
-        """Raw prior parameters of s_t from (z_{t-1}, s_{t-1}, u_{t-1}); rows with s == 0 use
-        the first-step network."""
+    def s_prior(self, z: Tensor, s: Tensor, u: Tensor, first: bool | None = None) -> Tensor:
+        """Raw prior parameters of s_t from (z_{t-1}, s_{t-1}, u_{t-1}). The first switching
+        variable has its own network: used when ``first``, or (``first=None``) for rows
+        with s == 0."""
+        if first is True:
+            return self.s_first(torch.cat([z, u], -1))
         trans = self.s_trans(torch.cat([z, s, u], -1))
-        first = (s == 0).all(-1, keepdim=True)
-        if bool(first.any()):
-            trans = torch.where(first, self.s_first(torch.cat([z, u], -1)), trans)
+        if first is None:
+            is_first = (s == 0).all(-1, keepdim=True)
+            if bool(is_first.any()):
+                trans = torch.where(is_first, self.s_first(torch.cat([z, u], -1)), trans)
         return trans
 
-    def s_posterior(self, prior_raw: Tensor, meas_raw: Tensor, sample: bool, kl: bool):
-        """Switching posterior: eq. 2.5 (Concrete, MC KL) or Gaussian fusion (closed-form KL).
-        Returns (s_t, KL or None)."""
+    def s_posterior(self, prior_raw: Tensor, meas_raw: Tensor, noise: Tensor | None):
+        """Switching posterior s_t: eq. 2.5 (Concrete) or Gaussian fusion. ``noise`` (Gumbel
+        or standard normal, shaped like s) draws a reparameterised sample; None gives the
+        noise-free value. Returns (s_t, posterior parameters for the KL)."""
         if self.concrete:
-            t_prior, t_post = self.temperatures()
+            _, t_post = self.temperatures()
             a_meas, gate = meas_raw.chunk(2, -1)
             gamma = torch.sigmoid(gate)
             logits = gamma * prior_raw + (1 - gamma) * a_meas
-            q = ExpRelaxedCategorical(torch.tensor(t_post), logits=logits)
-            if not (sample or kl):
-                return torch.softmax(logits / t_post, -1), None
-            ys = q.rsample((self.params.kl_samples,))
-            s = ys[0].exp() if sample else torch.softmax(logits / t_post, -1)
-            if not kl:
-                return s, None
-            p = ExpRelaxedCategorical(torch.tensor(t_prior), logits=prior_raw)
-            return s, (q.log_prob(ys) - p.log_prob(ys)).mean(0)
+            s = torch.softmax((logits if noise is None else logits + noise) / t_post, -1)
+            return s, (logits,)
         m_p, v_p = prior_raw[..., : self.s_dim], self._var(prior_raw[..., self.s_dim :])
         m_m, v_m = meas_raw[..., : self.s_dim], self._var(meas_raw[..., self.s_dim :])
         m_q, v_q = fusion(m_m, v_m, m_p, v_p)
-        s = m_q + v_q.sqrt() * torch.randn_like(m_q) if sample else m_q
-        return s, (kl_normal(m_q, v_q, m_p, v_p) if kl else None)
+        s = m_q if noise is None else m_q + v_q.sqrt() * noise
+        return s, (m_q, v_q, m_p, v_p)
+
+    def concrete_kl(self, q_logits: Tensor, p_logits: Tensor) -> Tensor:
+        """KL(Concrete(q, temp_post) || Concrete(p, temp_prior)) by Monte Carlo with
+        ``kl_samples`` reparameterised samples, in log space (Maddison et al., 2017)."""
+        t_prior, t_post = self.temperatures()
+        q = ExpRelaxedCategorical(torch.tensor(t_post), logits=q_logits)
+        p = ExpRelaxedCategorical(torch.tensor(t_prior), logits=p_logits)
+        ys = q.rsample((self.params.kl_samples,))
+        return (q.log_prob(ys) - p.log_prob(ys)).mean(0)
+
+    def _noise(self, shape: tuple[int, ...], like: Tensor) -> Tensor:
+        """Noise of the switching sample: Gumbel (Concrete) or standard normal."""
+        if self.concrete:
+            u = torch.rand(shape, dtype=like.dtype).clamp_(1e-10, 1 - 1e-7)
+            return -torch.log(-torch.log(u))
+        return torch.randn(shape, dtype=like.dtype)
 
     def initial(self, x: Tensor, u: Tensor, sample: bool) -> tuple[Tensor, Tensor]:
         """z_1 = t(h), h ~ q(h | x_{1:k}, u_{1:k-1}); returns (z_1, KL(q(h) || N(0, I)))."""
@@ -193,19 +214,19 @@ class SLDSDVBF(LatentModel):
             out, lstm_state = self.s_lstm(inp, lstm_state)
         return m, v, self.s_meas_head(out), lstm_state
 
-    def fuse_step(self, z, s, u, m_meas, v_meas, s_meas_raw, sample: bool, kl: bool):
+    def fuse_step(self, z, s, u, m_meas, v_meas, s_meas_raw, first: bool, weights=None, s_noise=None, z_noise=None):
         """One inference step t >= 2: s_t from eq. 2.5 / fusion, then z_t by fusion of
-        q_meas(z_t) and q_trans(z_t | z_{t-1}, s_t, u_{t-1}). Returns (z_t, s_t, kl_z, kl_s)."""
-        s_t, kl_s = self.s_posterior(self.s_prior(z, s, u), s_meas_raw, sample, kl)
-        mean, v_gen, v_inf = self.transition(z, u, self.alpha(s_t))
+        q_meas(z_t) and q_trans(z_t | z_{t-1}, s_t, u_{t-1}). Returns (z_t, s_t, KL stats)."""
+        prior_raw = self.s_prior(z, s, u, first=first)
+        s_t, s_stats = self.s_posterior(prior_raw, s_meas_raw, s_noise)
+        mean, v_gen, v_inf = self.transition(z, u, self.alpha(s_t), weights)
         m_q, v_q = fusion(m_meas, v_meas, mean, v_inf)
-        z_t = m_q + v_q.sqrt() * torch.randn_like(m_q) if sample else m_q
-        kl_z = kl_normal(m_q, v_q, mean, v_gen) if kl else None
-        return z_t, s_t, kl_z, kl_s
+        z_t = m_q if z_noise is None else m_q + v_q.sqrt() * z_noise
+        return z_t, s_t, (m_q, v_q, mean, v_gen, prior_raw, s_stats)
 
     def _run(self, x: Tensor, u: Tensor, sample: bool, kl: bool):
-        """Batched inference over a window: states (B, T, state_dim), per-step KLs, the
-        LSTM state, and the KL of the initial state."""
+        """Batched inference over a window: states (B, T, state_dim), the summed KLs of z and
+        s per sequence (when ``kl``), the KL of the initial state and the LSTM state."""
         b, t_len, _ = x.shape
         if t_len < self.params.init_steps:
             raise UsageError(f"windows need at least init_steps={self.params.init_steps} steps, got {t_len}")
@@ -214,27 +235,39 @@ class SLDSDVBF(LatentModel):
         m_meas, v_meas, s_raw, lstm_state = self._measure(x, u if reverse else u_prev, reverse=reverse)
         z, kl_h = self.initial(x, u, sample)
         s = x.new_zeros(b, self.s_dim)
-        states, kl_z, kl_s = [torch.cat([z, s], -1)], [], []
+        weights = self.system_weights()
+        s_noise = self._noise((t_len, b, self.s_dim), x) if sample else None
+        z_noise = torch.randn(t_len, b, self.z_dim, dtype=x.dtype) if sample else None
+        states, stats = [torch.cat([z, s], -1)], []
         for t in range(1, t_len):
-            z, s, kz, ks = self.fuse_step(z, s, u[:, t - 1], m_meas[:, t], v_meas[:, t], s_raw[:, t], sample, kl)
+            z, s, st = self.fuse_step(
+                z, s, u[:, t - 1], m_meas[:, t], v_meas[:, t], s_raw[:, t], first=t == 1, weights=weights,
+                s_noise=None if s_noise is None else s_noise[t], z_noise=None if z_noise is None else z_noise[t],
+            )
             states.append(torch.cat([z, s], -1))
-            if kl:
-                kl_z.append(kz)
-                kl_s.append(ks)
+            stats.append(st)
+        kl_z = kl_s = x.new_zeros(b)
+        if kl and stats:
+            m_q, v_q, mean, v_gen = (torch.stack([st[i] for st in stats]) for i in range(4))
+            kl_z = kl_normal(m_q, v_q, mean, v_gen).sum(0)
+            if self.concrete:
+                q_logits = torch.stack([st[5][0] for st in stats])
+                p_logits = torch.stack([st[4] for st in stats])
+                kl_s = self.concrete_kl(q_logits, p_logits).sum(0)
+            else:
+                sm_q, sv_q, sm_p, sv_p = (torch.stack([st[5][i] for st in stats]) for i in range(4))
+                kl_s = kl_normal(sm_q, sv_q, sm_p, sv_p).sum(0)
         return torch.stack(states, 1), kl_z, kl_s, kl_h, lstm_state
 
     # -- the LatentModel interface -------------------------------------------------------
     def loss(self, batch: Batch, step: int = 0) -> tuple[Tensor, dict[str, float]]:
         """Negative ELBO (eq. 2.7) plus reward NLL (eq. 3.6), per time step."""
         self.train_step.fill_(step)
-        states, kl_z, kl_s, kl_h, _ = self._run(batch.x, batch.u, sample=True, kl=True)
+        states, kz, ks, kh, _ = self._run(batch.x, batch.u, sample=True, kl=True)
         b, t_len, _ = batch.x.shape
         z = states[..., : self.z_dim]
         mean, std = self.decode(states)
         recon = gaussian_nll(batch.x, mean, std).sum(1)
-        kz = torch.stack(kl_z, 1).sum(1) if kl_z else torch.zeros(b)
-        ks = torch.stack(kl_s, 1).sum(1) if kl_s else torch.zeros(b)
-        kh = kl_h
         elbo = -(recon + kz + kh) - self.params.beta * ks
         r_mean = self.reward_head(torch.cat([z.detach(), batch.u, batch.g], -1)).squeeze(-1)
         r_nll = gaussian_nll(batch.r.unsqueeze(-1), r_mean.unsqueeze(-1), self.log_std_r.exp().expand(1)).sum(1)
@@ -270,7 +303,8 @@ class SLDSDVBF(LatentModel):
             return Belief(state=states[:, -1], memory=(h, c), t=t + 1)
         z, s = self.split(belief.state)
         m, v, s_raw, (h, c) = self._measure(x, u_prev.unsqueeze(1), lstm_state=belief.memory)
-        z, s, _, _ = self.fuse_step(z, s, u_prev, m[:, 0], v[:, 0], s_raw[:, 0], sample, kl=False)
+        noise = (self._noise(s.shape, s), torch.randn_like(z)) if sample else (None, None)
+        z, s, _ = self.fuse_step(z, s, u_prev, m[:, 0], v[:, 0], s_raw[:, 0], first=t == 1, s_noise=noise[0], z_noise=noise[1])
         return Belief(state=torch.cat([z, s], -1), memory=(h, c), t=t + 1)
 
     def imagine(self, state: Tensor, u: Tensor, sample: bool = True) -> Tensor:
@@ -279,10 +313,7 @@ class SLDSDVBF(LatentModel):
         raw = self.s_prior(z, s, u)
         if self.concrete:
             t_prior, _ = self.temperatures()
-            if sample:
-                s_next = ExpRelaxedCategorical(torch.tensor(t_prior), logits=raw).rsample().exp()
-            else:
-                s_next = torch.softmax(raw / t_prior, -1)
+            s_next = torch.softmax((raw + self._noise(raw.shape, raw) if sample else raw) / t_prior, -1)
         else:
             m, v = raw[..., : self.s_dim], self._var(raw[..., self.s_dim :])
             s_next = m + v.sqrt() * torch.randn_like(m) if sample else m

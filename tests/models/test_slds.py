@@ -99,11 +99,12 @@ def test_online_filter_equals_batched_pass(over):
 def test_concrete_kl_estimate_vanishes_when_posterior_is_prior():
     m = _model(switching="concrete", temp_init=0.75, temp_prior=0.75, temp_posterior=0.75, kl_samples=200)
     logits = torch.randn(64, m.m)
-    gate = torch.full((64, m.m), 30.0)  # gamma -> 1: the posterior is the prior
-    _, kl = m.s_posterior(logits, torch.cat([torch.zeros_like(logits), gate], -1), sample=True, kl=True)
-    assert float(kl.mean()) == pytest.approx(0.0, abs=1e-3)
-    _, kl2 = m.s_posterior(logits, torch.cat([5 * torch.randn_like(logits), -gate], -1), sample=True, kl=True)
-    assert float(kl2.mean()) > 0.1
+    gate = torch.full((64, m.m), 30.0)  # gamma -> 1: the posterior logits are the prior's
+    s, (q_logits,) = m.s_posterior(logits, torch.cat([5 * torch.randn_like(logits), gate], -1), noise=None)
+    torch.testing.assert_close(q_logits, logits)
+    assert float(m.concrete_kl(q_logits, logits).abs().max()) < 1e-5
+    assert float(m.concrete_kl(5 * torch.randn_like(logits), logits).mean()) > 0.1
+    torch.testing.assert_close(s.sum(-1), torch.ones(64))
 
 
 def test_temperature_anneals_to_the_targets():
