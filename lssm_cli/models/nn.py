@@ -33,6 +33,10 @@ class ResMLP(nn.Module):
         """The last hidden layer (after ReLU), width ``width``."""
         return torch.relu(self.blocks(self.inp(x)))
 
+    def head(self, pre: Tensor) -> Tensor:
+        """The network from the first layer's output ``pre`` = inp(x) on."""
+        return self.out(torch.relu(self.blocks(pre)))
+
     def forward(self, x: Tensor) -> Tensor:
         return self.out(self.features(x))
 
@@ -55,3 +59,12 @@ def fusion(m_meas: Tensor, v_meas: Tensor, m_trans: Tensor, v_trans: Tensor) -> 
     """
     total = v_meas + v_trans
     return (m_trans * v_meas + m_meas * v_trans) / total, v_meas * v_trans / total
+
+
+def fusion_precision(pm_meas: Tensor, p_meas: Tensor, m_trans: Tensor, v_trans: Tensor) -> tuple[Tensor, Tensor]:
+    """``fusion`` with the measurement in precision form (pm = mean / var, p = 1 / var),
+    which a filter computes once per sequence: v_q = 1 / (p_meas + 1 / v_trans),
+    mu_q = v_q (pm_meas + mu_trans / v_trans)."""
+    p_trans = v_trans.reciprocal()
+    v_q = (p_meas + p_trans).reciprocal()
+    return v_q * torch.addcmul(pm_meas, m_trans, p_trans), v_q

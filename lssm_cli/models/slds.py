@@ -33,7 +33,7 @@ from torch.distributions.relaxed_categorical import ExpRelaxedCategorical
 
 from lssm_cli.errors import UsageError
 from lssm_cli.models.base import Batch, Belief, LatentModel, ModelParams
-from lssm_cli.models.nn import ResMLP, fusion, gaussian_nll, kl_normal
+from lssm_cli.models.nn import ResMLP, fusion_precision, gaussian_nll, kl_normal
 
 MIN_VAR = 1e-4
 
@@ -146,34 +146,34 @@ class SLDSDVBF(LatentModel):
         var = alpha @ q
         return mean, var[:, : self.z_dim], var[:, self.z_dim :]
 
-    def s_prior(self, z: Tensor, s: Tensor, u: Tensor, first: bool | None = None) -> Tensor:
-        """Raw prior parameters of s_t from (z_{t-1}, s_{t-1}, u_{t-1}). The first switching
-        variable has its own network: used when ``first``, or (``first=None``) for rows
-        with s == 0."""
-        if first is True:
-            return self.s_first(torch.cat([z, u], -1))
+    def s_prior(self, z: Tensor, s: Tensor, u: Tensor) -> Tensor:
+        """Raw prior parameters of s_t from (z_{t-1}, s_{t-1}, u_{t-1}); rows with s == 0 (no
+        switching variable yet) use the first-step network."""
         trans = self.s_trans(torch.cat([z, s, u], -1))
-        if first is None:
-            is_first = (s == 0).all(-1, keepdim=True)
-            if bool(is_first.any()):
-                trans = torch.where(is_first, self.s_first(torch.cat([z, u], -1)), trans)
+        is_first = (s == 0).all(-1, keepdim=True)
+        if bool(is_first.any()):
+            trans = torch.where(is_first, self.s_first(torch.cat([z, u], -1)), trans)
         return trans
 
-    def s_posterior(self, prior_raw: Tensor, meas_raw: Tensor, noise: Tensor | None):
-        """Switching posterior s_t: eq. 2.5 (Concrete) or Gaussian fusion. ``noise`` (Gumbel
-        or standard normal, shaped like s) draws a reparameterised sample; None gives the
-        noise-free value. Returns (s_t, posterior parameters for the KL)."""
+    def s_trans_action_term(self, u: Tensor) -> Tensor:
+        """The action's share of the first layer of g(z, s, u), computed once per sequence."""
+        w = self.s_trans.inp.weight[:, self.z_dim + self.s_dim :]
+        return nn.functional.linear(u, w, self.s_trans.inp.bias)
+
+    def s_posterior(self, prior_raw: Tensor, meas: tuple[Tensor, Tensor], noise: Tensor | None):
+        """Switching posterior s_t: eq. 2.5 (Concrete; ``meas`` = (alpha_meas, gamma)) or
+        Gaussian fusion (``meas`` in precision form). ``noise`` (Gumbel or standard normal,
+        shaped like s) draws a reparameterised sample; None gives the noise-free value.
+        Returns (s_t, the posterior and prior parameters for the KL)."""
         if self.concrete:
             _, t_post = self.temperatures()
-            a_meas, gate = meas_raw.chunk(2, -1)
-            gamma = torch.sigmoid(gate)
-            logits = gamma * prior_raw + (1 - gamma) * a_meas
+            a_meas, gamma = meas
+            logits = torch.lerp(a_meas, prior_raw, gamma)  # gamma alpha_trans + (1 - gamma) alpha_meas
             s = torch.softmax((logits if noise is None else logits + noise) / t_post, -1)
             return s, (logits,)
         m_p, v_p = prior_raw[..., : self.s_dim], self._var(prior_raw[..., self.s_dim :])
-        m_m, v_m = meas_raw[..., : self.s_dim], self._var(meas_raw[..., self.s_dim :])
-        m_q, v_q = fusion(m_m, v_m, m_p, v_p)
-        s = m_q if noise is None else m_q + v_q.sqrt() * noise
+        m_q, v_q = fusion_precision(meas[0], meas[1], m_p, v_p)
+        s = m_q if noise is None else torch.addcmul(m_q, v_q.sqrt(), noise)
         return s, (m_q, v_q, m_p, v_p)
 
     def concrete_kl(self, q_logits: Tensor, p_logits: Tensor) -> Tensor:
@@ -202,26 +202,39 @@ class SLDSDVBF(LatentModel):
         return self.t_init(h), kl_normal(m, v, torch.zeros_like(m), torch.ones_like(v))
 
     def _measure(self, x: Tensor, u_prev: Tensor, lstm_state=None, reverse: bool = False):
-        """q_meas(z_t | x_t) (mean, var) and the raw q_meas(s_t) parameters for a sequence."""
+        """Everything the observations give, for a whole sequence at once: q_meas(z_t | x_t)
+        in precision form (mean / var, 1 / var), q_meas(s_t) ((alpha_meas, gamma) or
+        precision form), the LSTM state and the action term of the switching transition."""
         feats = self.q_meas.features(x)
         raw = self.q_meas.out(feats)
-        m, v = raw[..., : self.z_dim], self._var(raw[..., self.z_dim :])
+        p_z = self._var(raw[..., self.z_dim :]).reciprocal()
         inp = torch.cat([feats, u_prev], -1)
         if reverse:
             out, lstm_state = self.s_lstm(inp.flip(1))
             out = out.flip(1)
         else:
             out, lstm_state = self.s_lstm(inp, lstm_state)
-        return m, v, self.s_meas_head(out), lstm_state
+        s_raw = self.s_meas_head(out)
+        if self.concrete:
+            a_meas, gate = s_raw.chunk(2, -1)
+            s_meas = (a_meas, torch.sigmoid(gate))
+        else:
+            p_s = self._var(s_raw[..., self.s_dim :]).reciprocal()
+            s_meas = (s_raw[..., : self.s_dim] * p_s, p_s)
+        return (raw[..., : self.z_dim] * p_z, p_z), s_meas, lstm_state, self.s_trans_action_term(u_prev)
 
-    def fuse_step(self, z, s, u, m_meas, v_meas, s_meas_raw, first: bool, weights=None, s_noise=None, z_noise=None):
+    def fuse_step(self, state, z, u, z_meas, s_meas, u_term, first: bool, weights, s_noise=None, z_noise=None):
         """One inference step t >= 2: s_t from eq. 2.5 / fusion, then z_t by fusion of
-        q_meas(z_t) and q_trans(z_t | z_{t-1}, s_t, u_{t-1}). Returns (z_t, s_t, KL stats)."""
-        prior_raw = self.s_prior(z, s, u, first=first)
-        s_t, s_stats = self.s_posterior(prior_raw, s_meas_raw, s_noise)
+        q_meas(z_t) and q_trans(z_t | z_{t-1}, s_t, u_{t-1}). ``state`` = [z_{t-1}, s_{t-1}];
+        ``u_term`` the action term of g. Returns (z_t, s_t, KL stats)."""
+        if first:
+            prior_raw = self.s_first(torch.cat([z, u], -1))
+        else:
+            prior_raw = self.s_trans.head(torch.addmm(u_term, state, self.s_trans.inp.weight[:, : self.z_dim + self.s_dim].t()))
+        s_t, s_stats = self.s_posterior(prior_raw, s_meas, s_noise)
         mean, v_gen, v_inf = self.transition(z, u, self.alpha(s_t), weights)
-        m_q, v_q = fusion(m_meas, v_meas, mean, v_inf)
-        z_t = m_q if z_noise is None else m_q + v_q.sqrt() * z_noise
+        m_q, v_q = fusion_precision(z_meas[0], z_meas[1], mean, v_inf)
+        z_t = m_q if z_noise is None else torch.addcmul(m_q, v_q.sqrt(), z_noise)
         return z_t, s_t, (m_q, v_q, mean, v_gen, prior_raw, s_stats)
 
     def _run(self, x: Tensor, u: Tensor, sample: bool, kl: bool):
@@ -232,19 +245,23 @@ class SLDSDVBF(LatentModel):
             raise UsageError(f"windows need at least init_steps={self.params.init_steps} steps, got {t_len}")
         u_prev = torch.cat([torch.zeros_like(u[:, :1]), u[:, :-1]], 1)
         reverse = self.params.s_meas == "backward"
-        m_meas, v_meas, s_raw, lstm_state = self._measure(x, u if reverse else u_prev, reverse=reverse)
+        z_meas, s_meas, lstm_state, u_term = self._measure(x, u if reverse else u_prev, reverse=reverse)
+        if reverse:
+            u_term = self.s_trans_action_term(u_prev)
         z, kl_h = self.initial(x, u, sample)
-        s = x.new_zeros(b, self.s_dim)
+        state = torch.cat([z, x.new_zeros(b, self.s_dim)], -1)
         weights = self.system_weights()
         s_noise = self._noise((t_len, b, self.s_dim), x) if sample else None
         z_noise = torch.randn(t_len, b, self.z_dim, dtype=x.dtype) if sample else None
-        states, stats = [torch.cat([z, s], -1)], []
+        states, stats = [state], []
         for t in range(1, t_len):
             z, s, st = self.fuse_step(
-                z, s, u[:, t - 1], m_meas[:, t], v_meas[:, t], s_raw[:, t], first=t == 1, weights=weights,
+                state, z, u[:, t - 1], (z_meas[0][:, t], z_meas[1][:, t]), (s_meas[0][:, t], s_meas[1][:, t]),
+                u_term[:, t], first=t == 1, weights=weights,
                 s_noise=None if s_noise is None else s_noise[t], z_noise=None if z_noise is None else z_noise[t],
             )
-            states.append(torch.cat([z, s], -1))
+            state = torch.cat([z, s], -1)
+            states.append(state)
             stats.append(st)
         kl_z = kl_s = x.new_zeros(b)
         if kl and stats:
@@ -302,9 +319,12 @@ class SLDSDVBF(LatentModel):
             states, _, _, _, (h, c) = self._run(xs, u_full, sample=sample, kl=False)
             return Belief(state=states[:, -1], memory=(h, c), t=t + 1)
         z, s = self.split(belief.state)
-        m, v, s_raw, (h, c) = self._measure(x, u_prev.unsqueeze(1), lstm_state=belief.memory)
+        z_meas, s_meas, (h, c), u_term = self._measure(x, u_prev.unsqueeze(1), lstm_state=belief.memory)
         noise = (self._noise(s.shape, s), torch.randn_like(z)) if sample else (None, None)
-        z, s, _ = self.fuse_step(z, s, u_prev, m[:, 0], v[:, 0], s_raw[:, 0], first=t == 1, s_noise=noise[0], z_noise=noise[1])
+        z, s, _ = self.fuse_step(
+            belief.state, z, u_prev, (z_meas[0][:, 0], z_meas[1][:, 0]), (s_meas[0][:, 0], s_meas[1][:, 0]),
+            u_term[:, 0], first=t == 1, weights=self.system_weights(), s_noise=noise[0], z_noise=noise[1],
+        )
         return Belief(state=torch.cat([z, s], -1), memory=(h, c), t=t + 1)
 
     def imagine(self, state: Tensor, u: Tensor, sample: bool = True) -> Tensor:

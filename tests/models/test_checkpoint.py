@@ -57,7 +57,7 @@ def tiny_dataset(tmp_path, panda_config, make_episode):
     return path
 
 
-@pytest.mark.parametrize("kind", ["slds-dvbf"])
+@pytest.mark.parametrize("kind", ["slds-dvbf", "rssm", "lstm"])
 def test_fit_save_load_round_trip(tmp_path, tiny_dataset, kind):
     out = tmp_path / "m.ckpt"
     cfg = FitConfig(model=kind, train={"log_every": 5, "checkpoint_every": 5})

@@ -100,7 +100,7 @@ def test_concrete_kl_estimate_vanishes_when_posterior_is_prior():
     m = _model(switching="concrete", temp_init=0.75, temp_prior=0.75, temp_posterior=0.75, kl_samples=200)
     logits = torch.randn(64, m.m)
     gate = torch.full((64, m.m), 30.0)  # gamma -> 1: the posterior logits are the prior's
-    s, (q_logits,) = m.s_posterior(logits, torch.cat([5 * torch.randn_like(logits), gate], -1), noise=None)
+    s, (q_logits,) = m.s_posterior(logits, (5 * torch.randn_like(logits), torch.sigmoid(gate)), noise=None)
     torch.testing.assert_close(q_logits, logits)
     assert float(m.concrete_kl(q_logits, logits).abs().max()) < 1e-5
     assert float(m.concrete_kl(5 * torch.randn_like(logits), logits).mean()) > 0.1
