@@ -10,11 +10,16 @@ import gymnasium
 
 PANDA_REACH_ID = "lssm/PandaReach-v0"
 
-ENV_ALIASES = {"panda-sim": PANDA_REACH_ID}
+POINT_MASS_ID = "lssm/PointMass-v0"
+
+ENV_ALIASES = {"panda-sim": PANDA_REACH_ID, "point-mass": POINT_MASS_ID}
 """Short names accepted by ``make_env`` (the builtin robot config of the same name)."""
 
-_ENTRY_POINTS = {PANDA_REACH_ID: "lssm_cli.envs.panda:PandaReachEnv"}
-_ROBOT_CONFIGS = {PANDA_REACH_ID: "panda-sim"}
+_ENTRY_POINTS = {
+    PANDA_REACH_ID: "lssm_cli.envs.panda:PandaReachEnv",
+    POINT_MASS_ID: "lssm_cli.envs.point_mass:PointMassEnv",
+}
+_ROBOT_CONFIGS = {PANDA_REACH_ID: "panda-sim", POINT_MASS_ID: "point-mass"}
 
 for _id, _entry in _ENTRY_POINTS.items():
     if _id not in gymnasium.registry:

@@ -1,0 +1,359 @@
+"""Model-Based Actor-Critic (MBAC), thesis chapter 3 and Algorithm 1.
+
+Policy and value function are trained only on short imagined rollouts in a frozen learned
+model (section 3.3): a rollout starts from a latent state filtered from real data at a
+random step of a random episode, follows the policy for H steps through ``model.imagine``
+with reparameterised samples, and collects the model's predicted rewards.
+
+- Policy (eq. 3.11): a diagonal Gaussian on [state, goal], squashed by tanh; actions are in
+  the normalised [-1, 1] space and scaled to the robot's limits at run time.
+- Policy objective (eq. 3.13): sum_{i<H} gamma^i r(z_i, u_i) + gamma^H V(z_H), maximised by
+  back-propagating through the model (its weights frozen). ``critic="mc"`` drops the value
+  term: the Monte Carlo sum of rewards over the horizon (the thesis's ablation).
+- Value (eq. 3.9): regression on n-step targets y_t = sum_{i=t}^{H-1} gamma^{i-t} r_i +
+  gamma^{H-t} V'(z_H) for every imagined state, V' a target network updated by
+  phi' <- a phi + (1 - a) phi' (eq. 3.10).
+Networks are dense with tanh activations (appendix A.2.1).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, Optional
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from torch import Tensor, nn
+
+from lssm_cli.config.loader import format_validation_error
+from lssm_cli.config.normalise import Normaliser
+from lssm_cli.config.robot import RobotConfig
+from lssm_cli.data.sequences import Sequences
+from lssm_cli.errors import ConfigError, LssmError, UsageError
+from lssm_cli.models.base import LatentModel
+from lssm_cli.models.checkpoint import read_checkpoint, save_checkpoint
+from lssm_cli.models.train import FitConfig, build_model, load_model
+
+
+class MBACParams(BaseModel):
+    """Hyperparameters of the actor-critic (Table A.4, Panda column by default)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    hidden: int = Field(256, ge=1, description="Width of the policy and value networks.")
+    layers: int = Field(2, ge=1, description="Hidden layers of the policy and value networks (tanh).")
+    batch_size: int = Field(256, ge=1, description="Imagined rollouts per update.")
+    horizon: int = Field(10, ge=1, description="Imagined rollout horizon H (policy and value).")
+    gamma: float = Field(0.99, gt=0, le=1, description="Discount factor.")
+    policy_lr: float = Field(1e-4, gt=0, description="Adam learning rate of the policy.")
+    value_lr: float = Field(3e-4, gt=0, description="Adam learning rate of the value function.")
+    target_rate: float = Field(5e-3, gt=0, le=1, description="Target network rate alpha in eq. 3.10.")
+    critic: Literal["value", "mc"] = Field("value", description="value: eq. 3.13 with V; mc: Monte Carlo sum over the horizon.")
+    init_std: float = Field(0.5, gt=0, description="Initial policy standard deviation (before tanh).")
+    min_std: float = Field(0.01, gt=0, description="Smallest policy standard deviation.")
+    log_every: int = Field(50, ge=1, description="Steps between metrics lines.")
+    checkpoint_every: int = Field(200, ge=1, description="Steps between checkpoints.")
+    threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default).")
+
+
+MBAC_PRESETS: dict[str, dict[str, Any]] = {
+    "small": dict(hidden=64, batch_size=64, horizon=5, gamma=0.95, policy_lr=1e-3, value_lr=1e-3, target_rate=0.01, log_every=25, checkpoint_every=100, threads=1),
+    "thesis": dict(),
+}
+
+
+def resolve_params(preset: str, overrides: dict[str, Any]) -> MBACParams:
+    if preset not in MBAC_PRESETS:
+        raise UsageError(f"unknown preset {preset!r}; known: {', '.join(MBAC_PRESETS)}")
+    try:
+        return MBACParams(**{**MBAC_PRESETS[preset], **overrides})
+    except ValidationError as e:
+        raise ConfigError(f"policy config: {format_validation_error(e)}") from None
+
+
+def mlp(inp: int, out: int, hidden: int, layers: int) -> nn.Sequential:
+    """Dense network with tanh activations."""
+    mods: list[nn.Module] = []
+    for i in range(layers):
+        mods += [nn.Linear(inp if i == 0 else hidden, hidden), nn.Tanh()]
+    mods.append(nn.Linear(hidden, out))
+    return nn.Sequential(*mods)
+
+
+class Policy(nn.Module):
+    """pi(u | state, goal): tanh-squashed diagonal Gaussian (eq. 3.11), u in [-1, 1]."""
+
+    def __init__(self, state_dim: int, goal_dim: int, act_dim: int, p: MBACParams):
+        super().__init__()
+        self.net = mlp(state_dim + goal_dim, 2 * act_dim, p.hidden, p.layers)
+        self.act_dim = act_dim
+        self.min_std = p.min_std
+        self.std_offset = math.log(math.expm1(p.init_std))  # softplus(offset) = init_std
+
+    def dist(self, state: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+        mean, raw = self.net(torch.cat([state, goal], -1)).chunk(2, -1)
+        return mean, nn.functional.softplus(raw + self.std_offset) + self.min_std
+
+    def forward(self, state: Tensor, goal: Tensor, sample: bool = True, generator: torch.Generator | None = None) -> Tensor:
+        mean, std = self.dist(state, goal)
+        if not sample:
+            return torch.tanh(mean)
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        return torch.tanh(mean + std * eps)
+
+
+class Value(nn.Module):
+    """V(state, goal), dense with tanh."""
+
+    def __init__(self, state_dim: int, goal_dim: int, p: MBACParams):
+        super().__init__()
+        self.net = mlp(state_dim + goal_dim, 1, p.hidden, p.layers)
+
+    def forward(self, state: Tensor, goal: Tensor) -> Tensor:
+        return self.net(torch.cat([state, goal], -1)).squeeze(-1)
+
+
+class MBACAgent(nn.Module):
+    """The frozen model, policy, value function and its target: one checkpointable module."""
+
+    def __init__(self, model: LatentModel, p: MBACParams):
+        super().__init__()
+        self.model = model
+        for q in model.parameters():
+            q.requires_grad_(False)
+        self.policy = Policy(model.state_dim, model.goal_dim, model.act_dim, p)
+        self.value = Value(model.state_dim, model.goal_dim, p)
+        self.target = Value(model.state_dim, model.goal_dim, p)
+        self.target.load_state_dict(self.value.state_dict())
+        for q in self.target.parameters():
+            q.requires_grad_(False)
+
+
+def n_step_targets(rewards: Tensor, last_value: Tensor, gamma: float) -> Tensor:
+    """Eq. 3.9 for every step of a rollout: y_t = sum_{i=t}^{H-1} gamma^{i-t} r_i +
+    gamma^{H-t} V'(z_H). rewards (B, H), last_value (B,) -> (B, H)."""
+    y = last_value
+    out = []
+    for t in reversed(range(rewards.shape[1])):
+        y = rewards[:, t] + gamma * y
+        out.append(y)
+    return torch.stack(out[::-1], 1)
+
+
+def discounted_return(rewards: Tensor, last_value: Tensor | None, gamma: float) -> Tensor:
+    """Eq. 3.13: sum_{i<H} gamma^i r_i (+ gamma^H V(z_H)). rewards (B, H) -> (B,)."""
+    h = rewards.shape[1]
+    disc = gamma ** torch.arange(h, dtype=rewards.dtype)
+    ret = (rewards * disc).sum(1)
+    return ret if last_value is None else ret + gamma**h * last_value
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, rate: float) -> None:
+    """Eq. 3.10: phi' <- rate phi + (1 - rate) phi'."""
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.mul_(1.0 - rate).add_(s, alpha=rate)
+
+
+def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Roll the policy through the model for ``horizon`` steps (eq. 3.7) with reparameterised
+    samples. Returns states (B, H+1, S), actions (B, H, A), rewards (B, H)."""
+    states, actions, rewards = [state], [], []
+    for _ in range(horizon):
+        u = agent.policy(state, goal)
+        rewards.append(agent.model.reward(state, u, goal))
+        actions.append(u)
+        state = agent.model.imagine(state, u, sample=True)
+        states.append(state)
+    return torch.stack(states, 1), torch.stack(actions, 1), torch.stack(rewards, 1)
+
+
+@torch.no_grad()
+def filtered_start_states(model: LatentModel, data: Sequences) -> tuple[Tensor, Tensor]:
+    """Latent states filtered (posterior means) at every step of every episode, and the goal
+    at each: the pool imagined rollouts start from. (N, state_dim), (N, goal_dim)."""
+    states, goals = [], []
+    k = getattr(model.params, "init_steps", 1)
+    for x, u, g in zip(data.x, data.u, data.g):
+        t = len(u)
+        if t < k:
+            continue
+        xs = torch.from_numpy(x[:t]).unsqueeze(0)
+        us = torch.from_numpy(u).unsqueeze(0)
+        states.append(model.filter(xs, us, sample=False)[0, k - 1 :])
+        goals.append(torch.from_numpy(g[k - 1 : t]))
+    if not states:
+        raise UsageError("no episode is long enough to filter a start state")
+    return torch.cat(states), torch.cat(goals)
+
+
+@dataclass
+class PolicyFitResult:
+    checkpoint: str
+    steps: int
+    start_step: int
+    seconds: float
+    metrics: dict[str, float]
+
+    def as_dict(self) -> dict[str, Any]:
+        rate = (self.steps - self.start_step) / self.seconds if self.seconds > 0 else float("nan")
+        return {"checkpoint": self.checkpoint, "algo": "mbac", "steps": self.steps, "resumed_from": self.start_step,
+                "seconds": round(self.seconds, 2), "steps_per_s": round(rate, 2), **self.metrics}
+
+
+def build_agent(meta: dict[str, Any]) -> MBACAgent:
+    """An agent with the architecture a policy checkpoint's metadata describes."""
+    d = meta["model_dims"]
+    model = build_model(FitConfig(**meta["model_fit_config"]), d["obs"], d["act"], d["goal"])
+    return MBACAgent(model, MBACParams(**meta["params"]))
+
+
+def fit_policy(
+    model_path: str | Path,
+    datasets: Sequence[str | Path],
+    out: str | Path,
+    steps: int,
+    preset: str = "small",
+    overrides: dict[str, Any] | None = None,
+    seed: int = 0,
+    resume: bool = False,
+    on_step: Callable[[int, dict[str, float]], None] | None = None,
+) -> PolicyFitResult:
+    """Train an MBAC policy offline on a fixed model and dataset (Algorithm 1's inner loop)."""
+    out = Path(out)
+    start_step, opt_state = 0, None
+    if resume:
+        ck = read_checkpoint(out)
+        meta = ck.meta
+        if meta.get("kind") != "mbac-policy":
+            raise UsageError(f"{out}: not an MBAC policy checkpoint")
+        params = MBACParams(**meta["params"])
+        agent = build_agent(meta)
+        agent.load_state_dict(ck.model_state)
+        start_step, seed = int(meta["step"]), int(meta["seed"])
+        opt_state = ck.optimizer_state
+    else:
+        params = resolve_params(preset, overrides or {})
+        model, model_meta = load_model(model_path)
+        agent = MBACAgent(model, params)
+        meta = {
+            "kind": "mbac-policy",
+            "params": params.model_dump(),
+            "model_checkpoint": str(model_path),
+            "model_kind": model_meta["model"],
+            "model_fit_config": model_meta["fit_config"],
+            "model_dims": model_meta["dims"],
+            "model_step": model_meta["step"],
+            "robot_config": model_meta["robot_config"],
+            "seed": seed,
+        }
+    if params.threads:
+        torch.set_num_threads(params.threads)
+    data = Sequences.from_datasets(datasets)
+    if json.loads(data.robot.to_json()) != meta["robot_config"]:
+        raise UsageError(f"{datasets[0]}: recorded with another robot config than the model was trained on")
+    from lssm_cli.data.store import read_header
+
+    meta.update(datasets=[str(p) for p in datasets], env_id=read_header(datasets[0]).env_id)
+    agent.model.eval()
+    pool_states, pool_goals = filtered_start_states(agent.model, data)
+    torch.manual_seed(seed + start_step)
+    rng = np.random.default_rng([seed, start_step])
+    opt_pi = torch.optim.Adam(agent.policy.parameters(), lr=params.policy_lr)
+    opt_v = torch.optim.Adam(agent.value.parameters(), lr=params.value_lr)
+    if opt_state is not None:
+        opt_pi.load_state_dict(opt_state["policy"])
+        opt_v.load_state_dict(opt_state["value"])
+
+    class _Opts:  # save_checkpoint wants one optimizer-like object
+        def state_dict(self):
+            return {"policy": opt_pi.state_dict(), "value": opt_v.state_dict()}
+
+    metrics_path = out.parent / "metrics.jsonl"
+    t0 = time.perf_counter()
+    last: dict[str, float] = {}
+    for step in range(start_step, steps):
+        idx = torch.from_numpy(rng.integers(0, len(pool_states), params.batch_size))
+        z0, goal = pool_states[idx], pool_goals[idx]
+        states, actions, rewards = imagine_rollout(agent, z0, goal, params.horizon)
+        last_v = agent.value(states[:, -1], goal) if params.critic == "value" else None
+        ret = discounted_return(rewards, last_v, params.gamma)
+        policy_loss = -ret.mean()
+        if not math.isfinite(policy_loss.item()):
+            raise LssmError(f"policy objective became {policy_loss.item()} at step {step}; the last good checkpoint stays at {out}")
+        opt_pi.zero_grad(set_to_none=True)
+        policy_loss.backward()
+        opt_pi.step()
+        value_loss = torch.zeros(())
+        if params.critic == "value":
+            with torch.no_grad():
+                y = n_step_targets(rewards, agent.target(states[:, -1], goal), params.gamma)
+            g = goal.unsqueeze(1).expand(-1, params.horizon, -1)
+            value_loss = ((agent.value(states[:, :-1].detach(), g) - y) ** 2).mean()
+            opt_v.zero_grad(set_to_none=True)
+            value_loss.backward()
+            opt_v.step()
+            soft_update(agent.target, agent.value, params.target_rate)
+        done = step + 1
+        with torch.no_grad():
+            _, std = agent.policy.dist(z0, goal)
+        last = {"imagined_return": ret.mean().item(), "imagined_reward": rewards.mean().item(),
+                "value_loss": value_loss.item(), "policy_std": std.mean().item()}
+        if on_step is not None:
+            on_step(done, last)
+        if done % params.log_every == 0 or done == steps:
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps({"time": time.time(), "checkpoint": out.name, "algo": "mbac", "step": done, **last}) + "\n")
+        if done % params.checkpoint_every == 0 or done == steps:
+            save_checkpoint(out, {**meta, "step": done, "metrics": last}, agent, _Opts())
+    if steps <= start_step:
+        save_checkpoint(out, {**meta, "step": start_step, "metrics": meta.get("metrics", {})}, agent, _Opts())
+    return PolicyFitResult(str(out), max(steps, start_step), start_step, time.perf_counter() - t0, last)
+
+
+class MBACRuntime:
+    """An MBAC policy acting in an environment: the model's online filter gives the belief,
+    the policy acts on [belief state, goal] (collector ``CollectionPolicy`` protocol)."""
+
+    name = "mbac"
+
+    def __init__(self, agent: MBACAgent, robot: RobotConfig, deterministic: bool, source: str):
+        self.agent = agent.eval()
+        self.norm = Normaliser(robot)
+        self.deterministic = deterministic
+        self.source = source
+        self._gen = torch.Generator().manual_seed(0)
+        self.reset(np.random.default_rng(0), None)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, deterministic: bool = True) -> "MBACRuntime":
+        ck = read_checkpoint(path)
+        if ck.meta.get("kind") != "mbac-policy":
+            raise UsageError(f"{path}: not an MBAC policy checkpoint")
+        agent = build_agent(ck.meta)
+        agent.load_state_dict(ck.model_state)
+        return cls(agent, RobotConfig.model_validate(ck.meta["robot_config"]), deterministic, str(path))
+
+    def params(self) -> dict[str, Any]:
+        return {"checkpoint": self.source, "deterministic": self.deterministic}
+
+    def reset(self, rng: np.random.Generator, observation) -> None:
+        self._gen.manual_seed(int(rng.integers(2**62)))
+        self.belief = self.agent.model.initial_belief(1)
+        self.prev = torch.zeros(1, self.agent.model.act_dim)
+
+    @torch.inference_mode()
+    def act(self, observation) -> np.ndarray:
+        x = torch.as_tensor(self.norm.flatten(observation, goal=False), dtype=torch.float32).reshape(1, -1)
+        has_goal = any(s.goal for s in self.norm.config.streams)
+        g = torch.as_tensor(self.norm.flatten(observation, goal=True), dtype=torch.float32).reshape(1, -1) if has_goal else torch.zeros(1, 0)
+        self.belief = self.agent.model.filter_step(self.belief, self.prev, x)
+        u = self.agent.policy(self.belief.state, g, sample=not self.deterministic, generator=self._gen)
+        self.prev = u
+        return self.norm.denormalise_action(u[0].numpy())

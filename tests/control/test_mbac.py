@@ -1,0 +1,135 @@
+import numpy as np
+import pytest
+import torch
+
+from lssm_cli.control.mbac import (
+    MBACAgent,
+    MBACParams,
+    MBACRuntime,
+    discounted_return,
+    fit_policy,
+    imagine_rollout,
+    n_step_targets,
+    soft_update,
+)
+from lssm_cli.control.scripted import make_policy
+from lssm_cli.data.collect import CollectSpec, collect, episode_seeds, run_episode
+from lssm_cli.data.store import DatasetWriter
+from lssm_cli.envs import default_robot_config, make_env
+from lssm_cli.models.slds import SLDSDVBF, SLDSParams
+from lssm_cli.models.train import FitConfig, fit
+
+torch.set_num_threads(1)
+
+
+def _agent(**over):
+    torch.manual_seed(0)
+    model = SLDSDVBF(SLDSParams(**SLDSDVBF.presets["small"]), obs_dim=4, act_dim=2, goal_dim=3)
+    return MBACAgent(model, MBACParams(hidden=16, **over))
+
+
+def test_n_step_targets_match_a_hand_computation():
+    r = torch.tensor([[1.0, 2.0, 3.0]])
+    v = torch.tensor([10.0])
+    g = 0.9
+    y = n_step_targets(r, v, g)
+    expected = [1 + g * 2 + g**2 * 3 + g**3 * 10, 2 + g * 3 + g**2 * 10, 3 + g * 10]
+    torch.testing.assert_close(y, torch.tensor([expected]))
+    torch.testing.assert_close(discounted_return(r, v, g), torch.tensor([expected[0]]))
+    torch.testing.assert_close(discounted_return(r, None, g), torch.tensor([1 + g * 2 + g**2 * 3]))
+
+
+def test_target_network_moves_by_the_stated_rate():
+    agent = _agent()
+    with torch.no_grad():
+        for p in agent.value.parameters():
+            p.fill_(1.0)
+        for p in agent.target.parameters():
+            p.fill_(3.0)
+    soft_update(agent.target, agent.value, 0.01)
+    for p in agent.target.parameters():
+        torch.testing.assert_close(p, torch.full_like(p, 0.01 * 1.0 + 0.99 * 3.0))
+
+
+def test_rollout_gradients_reach_the_policy_through_the_model():
+    agent = _agent()
+    z0 = torch.randn(8, agent.model.state_dim)
+    goal = torch.randn(8, 3)
+    torch.manual_seed(1)
+    states, actions, rewards = imagine_rollout(agent, z0, goal, horizon=4)
+    assert states.shape == (8, 5, agent.model.state_dim) and actions.shape == (8, 4, 2) and rewards.shape == (8, 4)
+    assert bool((actions.abs() <= 1).all())
+    rewards.sum().backward()
+    through_model = [p.grad.clone() for p in agent.policy.parameters()]
+    assert all(float(g.abs().sum()) > 0 for g in through_model)
+    assert all(p.grad is None for p in agent.model.parameters()), "the model must stay frozen"
+    # cutting the path through the model's transition changes the policy gradient: it did flow there
+    agent.policy.zero_grad()
+    real_imagine = agent.model.imagine
+    agent.model.imagine = lambda s, u, sample=True: real_imagine(s, u.detach(), sample)
+    torch.manual_seed(1)
+    _, _, rewards2 = imagine_rollout(agent, z0, goal, horizon=4)
+    torch.testing.assert_close(rewards2, rewards.detach())
+    rewards2.sum().backward()
+    cut = [p.grad for p in agent.policy.parameters()]
+    assert any(not torch.allclose(a, b) for a, b in zip(through_model, cut))
+
+
+@pytest.fixture(scope="module")
+def point_mass_run(tmp_path_factory):
+    """Random data on the point mass, a small SLDS-DVBF, and an MBAC policy trained on it."""
+    d = tmp_path_factory.mktemp("pm")
+    robot = default_robot_config("point-mass")
+    with DatasetWriter(d / "pm.h5", robot_config=robot, env_id="lssm/PointMass-v0", policy="random", seed=0, durable=False) as w:
+        collect(w, CollectSpec("point-mass", robot, "random", {}, 0), 150)
+    fit([d / "pm.h5"], d / "m.ckpt", FitConfig(train={"log_every": 200}), steps=800, seed=0)
+    fit_policy(d / "m.ckpt", [d / "pm.h5"], d / "p.ckpt", steps=400, seed=0)
+    return d
+
+
+def _mean_return(policy, n=30):
+    env = make_env("point-mass")
+    rets = []
+    for i in range(n):
+        seed, rng = episode_seeds(123, i)
+        rets.append(run_episode(env, policy, seed, rng).rewards.sum())
+    return float(np.mean(rets)), env
+
+
+class _Oracle:
+    name = "oracle"
+
+    def __init__(self, env):
+        self.env = env
+
+    def params(self):
+        return {}
+
+    def reset(self, rng, obs):
+        pass
+
+    def act(self, obs):
+        return np.array([self.env.unwrapped.optimal_action()])
+
+
+def test_mbac_reaches_near_optimal_return_on_the_point_mass(point_mass_run):
+    mbac, _ = _mean_return(MBACRuntime.from_checkpoint(point_mass_run / "p.ckpt"))
+    rand, _ = _mean_return(make_policy("random", [-1.0], [1.0]))
+    env = make_env("point-mass")
+    oracle = _Oracle(env)
+    rets = []
+    for i in range(30):
+        seed, rng = episode_seeds(123, i)
+        rets.append(run_episode(env, oracle, seed, rng).rewards.sum())
+    best = float(np.mean(rets))
+    # measured: random -12.3, oracle -0.55, MBAC -0.72 (98% of the gap closed)
+    assert (mbac - rand) / (best - rand) > 0.9, (rand, mbac, best)
+
+
+def test_policy_resume_continues(point_mass_run, tmp_path):
+    import shutil
+
+    p = tmp_path / "p.ckpt"
+    shutil.copy(point_mass_run / "p.ckpt", p)
+    r = fit_policy(point_mass_run / "m.ckpt", [point_mass_run / "pm.h5"], p, steps=410, resume=True)
+    assert r.start_step == 400 and r.steps == 410
