@@ -11,7 +11,7 @@ import typer
 
 from lssm_cli.cli.common import handle_errors, parse_assignments, print_json, progress, stderr
 from lssm_cli.config import load_robot_config
-from lssm_cli.control.scripted import make_policy
+from lssm_cli.control.runtime import make_collection_policy
 from lssm_cli.data.collect import CollectSpec, collect as collect_episodes
 from lssm_cli.data.store import DatasetWriter
 from lssm_cli.envs import ENV_ALIASES, default_robot_config, make_env, resolve_env_id
@@ -25,9 +25,9 @@ def collect(
         "panda-sim", "--env", help=f"Environment: {', '.join(ENV_ALIASES)} or a registered lssm/ id."
     ),
     episodes: int = typer.Option(10, "--episodes", "-n", min=1, help="Number of episodes to collect."),
-    policy: str = typer.Option("random", "--policy", help="Collection policy: random (uniform in the limits) or ou (Ornstein-Uhlenbeck)."),
+    policy: str = typer.Option("random", "--policy", help="Collection policy: random (uniform in the limits), ou (Ornstein-Uhlenbeck) or a policy checkpoint (MBAC or SAC)."),
     policy_param: Optional[list[str]] = typer.Option(
-        None, "--policy-param", "-p", help="Policy parameter KEY=VALUE, repeatable (ou: damping=0.05, std=0.2)."
+        None, "--policy-param", "-p", help="Policy parameter KEY=VALUE, repeatable (ou: damping=0.05, std=0.2; checkpoints: deterministic=1)."
     ),
     seed: Optional[int] = typer.Option(
         None, "--seed", min=0, help="Base seed; episode i is seeded from (seed, i). Drawn at random and recorded when omitted."
@@ -45,13 +45,13 @@ def collect(
     env_id = resolve_env_id(env)
     robot = load_robot_config(config) if config is not None else default_robot_config(env_id)
     params = parse_assignments(policy_param, "--policy-param")
-    pol = make_policy(policy, robot.action_low, robot.action_high, params)
+    pol = make_collection_policy(policy, robot, params)
     make_env(env_id, robot_config=robot).close()  # validates the config against the env
     base_seed = seed if seed is not None else secrets.randbits(31)
     mode = "append" if append else "overwrite" if overwrite else "create"
-    spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params=pol.params(), seed=base_seed)
+    spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params=params, seed=base_seed)
     with DatasetWriter(
-        out, robot_config=robot, env_id=env_id, policy=policy, policy_params=pol.params(), seed=base_seed, mode=mode
+        out, robot_config=robot, env_id=env_id, policy=getattr(pol, 'name', policy), policy_params=pol.params(), seed=base_seed, mode=mode
     ) as writer, progress(quiet) as bar:
         task = bar.add_task("collect", total=episodes, rate="")
         steps = [0]

@@ -25,8 +25,12 @@ def _horizons(text: str) -> list[int]:
 
 @handle_errors
 def evaluate(
-    checkpoint: Path = typer.Argument(..., help="A model checkpoint written by lssm fit-model."),
-    data: list[Path] = typer.Option(..., "--data", "-d", help="Dataset(s) to evaluate on (repeatable)."),
+    checkpoint: Path = typer.Argument(..., help="A model checkpoint (with --data), a policy checkpoint (with --env), or random / ou for a scripted baseline."),
+    data: Optional[list[Path]] = typer.Option(None, "--data", "-d", help="Model: dataset(s) to evaluate on (repeatable)."),
+    env: Optional[str] = typer.Option(None, "--env", help="Policy: environment (default: the one the policy was trained for)."),
+    episodes: int = typer.Option(100, "--episodes", min=1, help="Policy: evaluation episodes."),
+    success_cm: float = typer.Option(5.0, "--success-cm", min=0, help="Policy: success when the final position error is within this (cm)..."),
+    success_deg: float = typer.Option(15.0, "--success-deg", min=0, help="...and the final orientation error within this (degrees)."),
     filter_steps: int = typer.Option(10, "--filter-steps", "-k", min=1, help="Observations filtered before predicting open loop."),
     horizons: str = typer.Option("1,5,10", "--horizons", help="Prediction horizons, comma-separated."),
     samples: int = typer.Option(20, "--samples", min=1, help="Sampled rollouts per window."),
@@ -35,8 +39,19 @@ def evaluate(
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write prediction plots (PNG) into this directory."),
     json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
-    """Filter K steps, predict open loop under the recorded actions, and report MSE/RMSE per
-    horizon (model and static baseline, overall and per stream) and calibration."""
+    """Evaluate a model (filter K steps, predict open loop under the recorded actions: MSE/RMSE
+    per horizon against the static baseline, calibration) or a policy (average return over
+    fixed evaluation seeds, final errors, success rate)."""
+    from lssm_cli.control.scripted import POLICIES
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    scripted = str(checkpoint) in POLICIES and not checkpoint.exists()
+    kind = "policy" if scripted else read_checkpoint(checkpoint).meta.get("kind")
+    if kind != "model":
+        _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out)
+        return
+    if not data:
+        raise UsageError("evaluating a model needs --data")
     from lssm_cli.data.sequences import Sequences
     from lssm_cli.evaluate.model_eval import evaluate_model, prediction_examples
     from lssm_cli.models.train import load_model
@@ -72,3 +87,47 @@ def evaluate(
     out.print(f"filter reconstruction MSE {metrics['filter']['mse']:.4g}; calibration ideal 0.68 / 0.95")
     if plots is not None:
         stderr.print(f"wrote {len(metrics['plots'])} plots to {plots}")
+
+
+def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out) -> None:
+    from lssm_cli.control.runtime import load_policy, make_collection_policy
+    from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
+    from lssm_cli.evaluate.policy_eval import evaluate_policy
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    if scripted:
+        if env is None:
+            raise UsageError(f"evaluating the {checkpoint} policy needs --env")
+        env_id = resolve_env_id(env)
+        policy = make_collection_policy(str(checkpoint), default_robot_config(env_id))
+    else:
+        meta = read_checkpoint(checkpoint).meta
+        env_id = resolve_env_id(env or meta.get("env_id") or "")
+        policy = load_policy(checkpoint, deterministic=True)
+    robot = getattr(policy, "robot_config", None)
+    e = make_env(env_id, robot_config=robot)
+    try:
+        summary, eps = evaluate_policy(policy, e, episodes=episodes, seed=seed, success_cm=success_cm, success_deg=success_deg)
+    finally:
+        e.close()
+    summary.update(policy=str(checkpoint), env=env_id)
+    if plots is not None:
+        from lssm_cli.evaluate.policy_plots import plot_returns, plot_trajectories
+
+        paths = plot_trajectories(eps, plots)
+        metrics = Path(checkpoint).parent / "metrics.jsonl"
+        if not scripted and metrics.exists():
+            r = plot_returns(metrics, Path(plots) / "return_vs_env_steps.png")
+            paths += [r] if r else []
+        summary["plots"] = [str(p) for p in paths]
+    if json_out:
+        print_json(summary)
+        return
+    line = f"{checkpoint} on {env_id}: return {summary['return_mean']:.2f} ± {summary['return_std']:.2f} over {episodes} episodes (seed {seed})"
+    if "final_position_error_cm" in summary:
+        line += f"; final position error {summary['final_position_error_cm']['mean']:.1f} cm"
+    if "final_orientation_error_deg" in summary:
+        line += f", orientation {summary['final_orientation_error_deg']['mean']:.1f} deg"
+    if "success" in summary:
+        line += f"; success {100 * summary['success']['rate']:.0f}%"
+    Console().print(line)

@@ -325,6 +325,7 @@ class MBACRuntime:
 
     def __init__(self, agent: MBACAgent, robot: RobotConfig, deterministic: bool, source: str):
         self.agent = agent.eval()
+        self.robot_config = robot
         self.norm = Normaliser(robot)
         self.deterministic = deterministic
         self.source = source

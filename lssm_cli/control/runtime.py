@@ -42,3 +42,26 @@ def load_policy(path: str | Path, deterministic: bool = True):
     except ImportError as e:
         raise LssmError(f"{path}: cannot load a {kind}: {e}") from None
     return runtime.from_checkpoint(path, deterministic=deterministic)
+
+
+def make_collection_policy(name: str, robot, params: dict | None = None):
+    """A scripted policy by name (``random``, ``ou``) or a learned one from a checkpoint
+    path. Learned policies sample from their action distribution while collecting unless
+    ``params`` sets ``deterministic=1``."""
+    from lssm_cli.control.scripted import POLICIES, make_policy
+
+    params = dict(params or {})
+    if name in POLICIES:
+        return make_policy(name, robot.action_low, robot.action_high, params)
+    path = Path(name)
+    if not path.is_file():
+        raise UsageError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}, or a policy checkpoint file")
+    unknown = sorted(set(params) - {"deterministic"})
+    if unknown:
+        raise UsageError(f"learned policies take only the parameter 'deterministic', not {unknown[0]!r}")
+    deterministic = str(params.get("deterministic", "0")).lower() in ("1", "true", "yes")
+    policy = load_policy(path, deterministic=deterministic)
+    expected = getattr(policy, "robot_config", None)
+    if expected is not None and expected != robot:
+        raise UsageError(f"{path}: the policy was trained for another robot config")
+    return policy

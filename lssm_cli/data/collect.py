@@ -16,7 +16,6 @@ from typing import Any, Optional
 import numpy as np
 
 from lssm_cli.config.robot import RobotConfig
-from lssm_cli.control.scripted import make_policy
 from lssm_cli.data.store import DatasetWriter, Episode
 
 
@@ -85,9 +84,9 @@ class _Worker:
 
         self.spec = spec
         self.env = make_env(spec.env, robot_config=spec.robot_config)
-        self.policy = make_policy(
-            spec.policy, spec.robot_config.action_low, spec.robot_config.action_high, spec.policy_params
-        )
+        from lssm_cli.control.runtime import make_collection_policy
+
+        self.policy = make_collection_policy(spec.policy, spec.robot_config, spec.policy_params)
 
     def episode(self, index: int) -> Episode:
         env_seed, rng = episode_seeds(self.spec.seed, index)

@@ -1,0 +1,78 @@
+"""End-to-end: `lssm fit-policy` (MBAC), `lssm evaluate POLICY --env`, `lssm collect --policy`."""
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from lssm_cli.cli.main import app
+from lssm_cli.data import load_episodes, read_header
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pipe")
+    assert invoke("collect", "--env", "point-mass", "-n", 20, "--out", d / "d.h5", "--seed", 0, "-q").exit_code == 0
+    assert invoke("fit-model", d / "d.h5", "--out", d / "m.ckpt", "--steps", 30, "-q").exit_code == 0
+    r = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", d / "p.ckpt", "--steps", 20, "--set", "log_every=10", "--json")
+    assert r.exit_code == 0, r.output
+    return d, json.loads(r.stdout)
+
+
+def test_fit_policy_summary(pipeline):
+    d, summary = pipeline
+    assert summary["steps"] == 20 and summary["algo"] == "mbac" and "imagined_return" in summary
+    info = json.loads(invoke("info", d / "p.ckpt", "--json").stdout)
+    assert info["kind"] == "mbac-policy" and info["step"] == 20
+
+
+def test_evaluate_policy_and_scripted_baseline(pipeline):
+    d, _ = pipeline
+    r = invoke("evaluate", d / "p.ckpt", "--episodes", 3, "--seed", 4, "--json")
+    assert r.exit_code == 0, r.output
+    m = json.loads(r.stdout)
+    assert m["env"] == "lssm/PointMass-v0" and len(m["returns"]) == 3 and "return_mean" in m
+    assert 0 <= m["success"]["rate"] <= 1 and m["final_position_error_cm"]["mean"] >= 0
+    again = json.loads(invoke("evaluate", d / "p.ckpt", "--episodes", 3, "--seed", 4, "--json").stdout)
+    assert again["returns"] == m["returns"], "evaluation seeds must fix the episodes"
+    rnd = invoke("evaluate", "random", "--env", "point-mass", "--episodes", 3, "--seed", 4, "--json")
+    assert rnd.exit_code == 0 and len(json.loads(rnd.stdout)["returns"]) == 3
+    assert invoke("evaluate", "random", "--episodes", 3).exit_code == 2
+
+
+def test_collect_with_the_learned_policy(pipeline):
+    d, _ = pipeline
+    out = d / "more.h5"
+    r = invoke("collect", "--env", "point-mass", "--policy", d / "p.ckpt", "-n", 2, "--workers", 2, "--out", out, "--seed", 1, "--json")
+    assert r.exit_code == 0, r.output
+    h = read_header(out)
+    assert h.collection_policy == "mbac" and h.collection_policy_params["checkpoint"] == str(d / "p.ckpt")
+    assert all(abs(e.actions).max() <= 1.0 for e in load_episodes(out))
+    # appending learned-policy episodes to the training data, as a cron job would
+    r = invoke("collect", "--env", "point-mass", "--policy", d / "p.ckpt", "-n", 1, "--out", d / "d.h5", "--append", "-q")
+    assert r.exit_code == 0, r.output
+    assert read_header(d / "d.h5").total_episodes == 21
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--critic", "both"], "--critic"),
+    (["--set", "horizon=0"], "horizon"),
+    (["--algo", "ppo"], "unknown --algo"),
+])
+def test_fit_policy_usage_errors(pipeline, tmp_path, args, message):
+    d, _ = pipeline
+    r = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", tmp_path / "x.ckpt", "--steps", 2, *args)
+    assert r.exit_code == 2 and message in r.output, r.output
+    assert not (tmp_path / "x.ckpt").exists()
+
+
+def test_collect_refuses_a_model_checkpoint_as_policy(pipeline, tmp_path):
+    d, _ = pipeline
+    r = invoke("collect", "--env", "point-mass", "--policy", d / "m.ckpt", "-n", 1, "--out", tmp_path / "x.h5")
+    assert r.exit_code == 2 and "not a policy" in r.output
