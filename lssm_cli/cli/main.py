@@ -77,11 +77,13 @@ from lssm_cli.cli import export as _export  # noqa: E402
 from lssm_cli.cli import fit_model as _fit_model  # noqa: E402
 from lssm_cli.cli import fit_policy as _fit_policy  # noqa: E402
 from lssm_cli.cli import info as _info  # noqa: E402
+from lssm_cli.cli import train as _train  # noqa: E402
 
 app.command("collect")(_collect.collect)
 app.command("fit-model")(_fit_model.fit_model)
 app.command("fit-policy")(_fit_policy.fit_policy)
 app.command("evaluate")(_evaluate.evaluate)
+app.command("train")(_train.train)
 app.command("info")(_info.info)
 app.command("export-minari")(_export.export_minari)
 

@@ -224,8 +224,11 @@ def fit_policy(
     seed: int = 0,
     resume: bool = False,
     on_step: Callable[[int, dict[str, float]], None] | None = None,
+    refresh_model: bool = False,
 ) -> PolicyFitResult:
-    """Train an MBAC policy offline on a fixed model and dataset (Algorithm 1's inner loop)."""
+    """Train an MBAC policy offline on a fixed model and dataset (Algorithm 1's inner loop).
+    With ``resume`` the policy continues from ``out``; ``refresh_model`` then also swaps in
+    the current weights of the model checkpoint (the learn-to-control loop refits both)."""
     out = Path(out)
     start_step, opt_state = 0, None
     if resume:
@@ -236,6 +239,10 @@ def fit_policy(
         params = MBACParams(**meta["params"])
         agent = build_agent(meta)
         agent.load_state_dict(ck.model_state)
+        if refresh_model:
+            model, model_meta = load_model(model_path)
+            agent.model.load_state_dict(model.state_dict())
+            meta["model_step"] = model_meta["step"]
         start_step, seed = int(meta["step"]), int(meta["seed"])
         opt_state = ck.optimizer_state
     else:

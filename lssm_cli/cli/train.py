@@ -1,0 +1,50 @@
+"""``lssm train``: the full learn-to-control loop (Algorithm 1) in one resumable command."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from lssm_cli.cli.common import handle_errors, parse_assignments, print_json, stderr
+
+
+@handle_errors
+def train(
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder (data.h5, model.ckpt, policy.ckpt, metrics.jsonl); rerun to resume."),
+    env: str = typer.Option("panda-sim", "--env", help="Environment."),
+    env_steps: Optional[int] = typer.Option(None, "--env-steps", min=1, help="Environment steps in total (thesis: 60,000)."),
+    set_: Optional[list[str]] = typer.Option(None, "--set", help="Loop setting KEY=VALUE, repeatable: collect_steps=200, iterations=100, eval_every=5000."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed."),
+    json_out: bool = typer.Option(False, "--json", help="Print the last metrics line as JSON on stdout."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No per-cycle messages."),
+) -> None:
+    """Collect with a random policy, then alternate model fitting, policy fitting and
+    collection with the current policy, evaluating on fixed seeds as it goes. Rerunning on
+    the same --out resumes (with its saved settings; --env-steps raises the budget)."""
+    import json
+
+    from lssm_cli.config.loader import format_validation_error
+    from lssm_cli.control.loop import LoopParams, run_loop
+    from lssm_cli.errors import ConfigError
+
+    values = {}
+    for k, v in parse_assignments(set_, "--set").items():
+        try:
+            values[k] = json.loads(v)
+        except json.JSONDecodeError:
+            values[k] = v
+    try:
+        params = LoopParams(**values)
+    except Exception as e:  # pydantic ValidationError
+        raise ConfigError(f"loop settings: {format_validation_error(e) if hasattr(e, 'errors') else e}") from None
+
+    def on_event(line):
+        if not quiet:
+            ev = f", eval return {line['eval_return_mean']:.2f}" if "eval_return_mean" in line else ""
+            stderr.print(f"cycle {line['cycle']}: {line['env_steps']} env steps{ev}")
+
+    last = run_loop(env, out, params, seed=seed, on_event=on_event, env_steps=env_steps)
+    if json_out:
+        print_json(last)

@@ -1,0 +1,136 @@
+"""The learn-to-control loop of Algorithm 1, resumable from its run folder.
+
+1. An initial dataset from a randomly initialised policy (``initial_steps`` env steps;
+   Table A.4: replay buffer initial size 1,000), a first model fit.
+2. Then, until ``env_steps``: ``iterations`` steps of model fitting and of policy fitting
+   (Table A.4: collect every 100 iterations), then ``collect_steps`` env steps (Table A.4:
+   200) with the current policy, sampling its actions; every ``eval_every`` env steps an
+   evaluation on fixed seeds.
+
+Everything lives in the run folder: ``data.h5`` (the growing dataset), ``model.ckpt``,
+``policy.ckpt``, ``metrics.jsonl`` (one line per cycle with ``env_steps`` and, at
+evaluations, ``eval_return_mean``) and ``loop.json`` (the resolved parameters). Each stage
+commits atomically, so a killed run restarts where it stopped: the dataset's step count
+tells how many cycles are done, and fitting resumes each checkpoint to its target step.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from lssm_cli.errors import UsageError
+
+
+class LoopParams(BaseModel):
+    """Settings of the learn-to-control loop (Table A.4, Panda column by default)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    env_steps: int = Field(60000, ge=1, description="Environment steps in total (thesis: 60,000).")
+    initial_steps: int = Field(1000, ge=1, description="Env steps of the initial random-policy dataset.")
+    collect_steps: int = Field(200, ge=1, description="Env steps per collection with the current policy.")
+    iterations: int = Field(100, ge=1, description="Model and policy updates between collections.")
+    initial_model_steps: int = Field(1000, ge=0, description="Model updates on the initial dataset before the loop.")
+    eval_every: int = Field(5000, ge=1, description="Env steps between evaluations.")
+    eval_episodes: int = Field(10, ge=1, description="Episodes per evaluation (fixed seeds).")
+    model: str = Field("slds-dvbf", description="Model kind.")
+    model_preset: str = Field("small", description="Model preset.")
+    policy_preset: str = Field("small", description="MBAC preset.")
+    critic: str = Field("value", description="value or mc.")
+
+
+def _episodes_for(steps: int, episode_steps: int) -> int:
+    return max(1, -(-steps // episode_steps))
+
+
+def run_loop(
+    env: str,
+    out_dir: str | Path,
+    params: LoopParams,
+    seed: int = 0,
+    on_event: Callable[[dict[str, Any]], None] | None = None,
+    env_steps: int | None = None,
+) -> dict[str, Any]:
+    """Run (or resume) Algorithm 1 in ``out_dir``; returns the last metrics line. A resumed
+    run keeps its saved settings; ``env_steps`` (when given) sets a new total budget."""
+    from lssm_cli.control.mbac import MBACRuntime, fit_policy
+    from lssm_cli.control.runtime import make_collection_policy
+    from lssm_cli.data.collect import CollectSpec, collect
+    from lssm_cli.data.store import DatasetWriter, read_header
+    from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
+    from lssm_cli.evaluate.policy_eval import evaluate_policy
+    from lssm_cli.models.checkpoint import read_checkpoint
+    from lssm_cli.models.train import FitConfig, fit
+
+    env_id = resolve_env_id(env)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    state_file = out / "loop.json"
+    if state_file.exists():
+        saved = json.loads(state_file.read_text())
+        if saved["env"] != env_id:
+            raise UsageError(f"{out}: holds a run on {saved['env']}, not {env_id}")
+        params, seed = LoopParams(**saved["params"]), int(saved["seed"])
+    if env_steps is not None:
+        params = params.model_copy(update={"env_steps": env_steps})
+    state_file.write_text(json.dumps({"env": env_id, "seed": seed, "params": params.model_dump()}, indent=2))
+    robot = default_robot_config(env_id)
+    probe = make_env(env_id)
+    episode_steps = int(getattr(probe.unwrapped, "episode_steps", 50))
+    probe.close()
+    data, model_ckpt, policy_ckpt = out / "data.h5", out / "model.ckpt", out / "policy.ckpt"
+    metrics = out / "metrics.jsonl"
+    fit_config = FitConfig(model=params.model, preset=params.model_preset)
+
+    def emit(line: dict[str, Any]) -> None:
+        line = {"time": time.time(), **line}
+        with open(metrics, "a") as f:
+            f.write(json.dumps(line) + "\n")
+        if on_event is not None:
+            on_event(line)
+
+    def collect_with(policy: str, episodes: int) -> None:
+        mode = "append" if data.exists() else "create"
+        pol = make_collection_policy(policy, robot)
+        with DatasetWriter(data, robot_config=robot, env_id=env_id, policy=pol.name, policy_params=pol.params(), seed=seed, mode=mode) as w:
+            spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params={}, seed=seed)
+            collect(w, spec, episodes)
+
+    if not data.exists():
+        collect_with("random", _episodes_for(params.initial_steps, episode_steps))
+    header = read_header(data)
+    initial_eps = _episodes_for(params.initial_steps, episode_steps)
+    per_collect = _episodes_for(params.collect_steps, episode_steps)
+    cycle = max(0, (header.total_episodes - initial_eps) // per_collect)
+    last: dict[str, Any] = {}
+    eval_env = make_env(env_id)
+    try:
+        while True:
+            env_steps = read_header(data).total_steps
+            model_target = params.initial_model_steps + (cycle + 1) * params.iterations
+            model_step = int(read_checkpoint(model_ckpt).meta["step"]) if model_ckpt.exists() else 0
+            if model_step < model_target:
+                fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists())
+            policy_target = (cycle + 1) * params.iterations
+            fit_policy(model_ckpt, [data], policy_ckpt, policy_target, preset=params.policy_preset,
+                       overrides={"critic": params.critic}, seed=seed, resume=policy_ckpt.exists(), refresh_model=True)
+            line: dict[str, Any] = {"cycle": cycle, "env_steps": env_steps, "model_step": model_target, "policy_step": policy_target}
+            due = cycle == 0 or env_steps // params.eval_every > (env_steps - params.collect_steps) // params.eval_every
+            if due or env_steps >= params.env_steps:
+                summary, _ = evaluate_policy(MBACRuntime.from_checkpoint(policy_ckpt), eval_env, params.eval_episodes, seed=10_000 + seed)
+                line["eval_return_mean"] = summary["return_mean"]
+            emit(line)
+            last = line
+            if env_steps >= params.env_steps:
+                break
+            collect_with(str(policy_ckpt), per_collect)
+            cycle += 1
+    finally:
+        eval_env.close()
+    return last

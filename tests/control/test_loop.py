@@ -1,0 +1,29 @@
+import json
+
+from typer.testing import CliRunner
+
+from lssm_cli.cli.main import app
+from lssm_cli.data import read_header
+
+runner = CliRunner()
+SETTINGS = ["--set", "initial_steps=100", "--set", "collect_steps=20", "--set", "iterations=10",
+            "--set", "initial_model_steps=20", "--set", "eval_every=40", "--set", "eval_episodes=2"]
+
+
+def test_train_loop_runs_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "140", "-q", "--json", *SETTINGS])
+    assert r.exit_code == 0, r.output
+    last = json.loads(r.stdout)
+    assert last["env_steps"] == 140 and "eval_return_mean" in last
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    loop_lines = [x for x in lines if "cycle" in x]  # model and policy fits log beside them
+    assert [x["env_steps"] for x in loop_lines] == [100, 120, 140]
+    h = read_header(out / "data.h5")
+    assert [c["policy"] for c in h.collections] == ["random", "mbac", "mbac"]
+    # a second call with a larger budget resumes from the files, keeping the settings
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "160", "-q", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["env_steps"] == 160
+    assert read_header(out / "data.h5").total_steps == 160
+    assert json.loads((out / "loop.json").read_text())["params"]["collect_steps"] == 20
