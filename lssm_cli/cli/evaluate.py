@@ -102,7 +102,7 @@ def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, succ
         policy = make_collection_policy(str(checkpoint), default_robot_config(env_id))
     else:
         meta = read_checkpoint(checkpoint).meta
-        env_id = resolve_env_id(env or meta.get("env_id") or "")
+        env_id = resolve_env_id(env or meta.get("env_id") or meta.get("env") or "")
         policy = load_policy(checkpoint, deterministic=True)
     robot = getattr(policy, "robot_config", None)
     e = make_env(env_id, robot_config=robot)

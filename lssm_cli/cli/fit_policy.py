@@ -106,7 +106,7 @@ def _fit_sac(env, env_steps, out, seed, overrides, json_out, quiet):
         task = bar.add_task("sac", total=env_steps, rate="")
 
         def on_progress(step, info):
-            bar.update(task, completed=step, rate=f"return {info.get('episode_return_mean', float('nan')):.3g}")
+            bar.update(task, completed=step, rate=f"return {info.get('return_mean', float('nan')):.3g}")
 
         result = train_sac(env, env_steps, out, seed=seed, params=overrides or None, on_progress=on_progress)
     if json_out:

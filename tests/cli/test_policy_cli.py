@@ -76,3 +76,21 @@ def test_collect_refuses_a_model_checkpoint_as_policy(pipeline, tmp_path):
     d, _ = pipeline
     r = invoke("collect", "--env", "point-mass", "--policy", d / "m.ckpt", "-n", 1, "--out", tmp_path / "x.h5")
     assert r.exit_code == 2 and "not a policy" in r.output
+
+
+def test_sac_baseline_fits_evaluates_and_collects(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    import torch
+
+    torch.set_num_threads(1)
+    out = tmp_path / "sac"
+    r = invoke("fit-policy", "--algo", "sac", "--env", "point-mass", "--env-steps", 120, "--set", "learning_starts=40",
+               "--set", "net_arch=[16,16]", "--set", "batch_size=32", "--out", out, "--json")
+    assert r.exit_code == 0, r.output
+    ckpt = out / "policy.ckpt"
+    assert json.loads(r.stdout)["env_steps"] == 120 and ckpt.exists()
+    m = json.loads(invoke("evaluate", ckpt, "--episodes", 2, "--seed", 4, "--json").stdout)
+    assert m["env"] == "lssm/PointMass-v0" and len(m["returns"]) == 2
+    r = invoke("collect", "--env", "point-mass", "--policy", ckpt, "-n", 2, "--out", tmp_path / "c.h5", "-q")
+    assert r.exit_code == 0, r.output
+    assert read_header(tmp_path / "c.h5").collection_policy == "sac"

@@ -1,0 +1,502 @@
+"""Model-free baseline: stable-baselines3 SAC on the lssm envs (thesis 3.6.2, Table A.5).
+
+SAC itself is stable-baselines3's; this module only adapts the env and the checkpoints:
+
+* Observations: ``Normaliser.flatten`` of every stream of the robot config (goal streams
+  included), as float32, and the last ``frame_stack`` (3) of them concatenated, oldest
+  first (velocities are not observed; 3.6.2). At reset the stack is filled with copies of
+  the reset observation.
+* Actions: SAC acts in [-1, 1]^n (a symmetric box, as SB3 expects) and the wrapper maps them
+  affinely to the env's physical limits, ``low + (a + 1) / 2 * (high - low)``.
+* Reward, termination and truncation: the env's, unchanged (SB3 bootstraps over time-limit
+  truncations).
+
+Checkpoints are lssm checkpoints (``save_checkpoint``: tensors and JSON only, read with
+``weights_only=True``): the state dict of the SB3 actor (``model.policy.actor``) and meta
+describing the spaces and the actor's architecture, from which the actor is rebuilt at load
+time. SB3's own ``.zip`` (cloudpickle) is never written or read.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from lssm_cli.config import Normaliser, RobotConfig
+from lssm_cli.errors import LssmError, UsageError
+
+KIND = "sac-policy"
+FRAME_STACK = 3
+
+DEFAULT_PARAMS: dict[str, Any] = {
+    "batch_size": 256,
+    "net_arch": [512, 512],
+    "gamma": 0.99,
+    "ent_coef": 0.001,
+    "learning_rate": 3e-4,
+    "tau": 5e-3,
+    "learning_starts": 1000,
+    "buffer_size": 60_000,
+    "train_freq": 200,
+    "gradient_steps": 100,
+    "frame_stack": FRAME_STACK,
+    "activation": "relu",
+}
+"""Table A.5 (Panda). ``net_arch`` is used for the policy and both critics; ``train_freq``
+is in env steps; ``activation`` is SB3's default (the thesis does not state one)."""
+
+ACTIVATIONS = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
+
+
+def _sb3():
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        raise LssmError(
+            "SAC needs stable-baselines3: pip install 'lssm[sac]' "
+            "(or pip install 'stable-baselines3>=2.3')"
+        ) from None
+    return stable_baselines3
+
+
+# ---------------------------------------------------------------------------- spaces
+
+
+def to_physical(a: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Normalised actions in [-1, 1] (clipped) to physical units in [low, high]."""
+    a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
+    return np.clip(low + (a + 1.0) * 0.5 * (high - low), low, high)
+
+
+class FrameStack:
+    """The last ``k`` feature vectors, concatenated oldest first."""
+
+    def __init__(self, k: int):
+        if k < 1:
+            raise UsageError(f"frame_stack must be >= 1, got {k}")
+        self.k = int(k)
+        self._frames: deque[np.ndarray] = deque(maxlen=self.k)
+
+    def reset(self, x: np.ndarray) -> np.ndarray:
+        self._frames.clear()
+        for _ in range(self.k):
+            self._frames.append(np.array(x, copy=True))
+        return self.get()
+
+    def push(self, x: np.ndarray) -> np.ndarray:
+        if len(self._frames) < self.k:
+            return self.reset(x)
+        self._frames.append(np.array(x, copy=True))
+        return self.get()
+
+    def get(self) -> np.ndarray:
+        return np.concatenate(list(self._frames), axis=-1)
+
+
+def _features(normaliser: Normaliser, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+    return normaliser.flatten(obs).astype(np.float32)
+
+
+def _obs_space(dim: int) -> spaces.Box:
+    return spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
+
+
+def _act_space(dim: int) -> spaces.Box:
+    return spaces.Box(-1.0, 1.0, shape=(dim,), dtype=np.float32)
+
+
+class StackedFeatures(gymnasium.Wrapper):
+    """An lssm env seen by SAC: stacked normalised flat features, actions in [-1, 1].
+
+    Observations are ``Normaliser.flatten`` of all streams (goal included, float32), the
+    last ``frame_stack`` concatenated oldest first; ``reset`` fills the stack with copies
+    of the reset observation. Actions in [-1, 1] are clipped and scaled to the action
+    limits of the robot config (the env's limits). Rewards, terminations, truncations and infos are the env's.
+    """
+
+    def __init__(self, env: gymnasium.Env, frame_stack: int = FRAME_STACK,
+                 robot_config: RobotConfig | None = None):
+        super().__init__(env)
+        robot = robot_config if robot_config is not None else env.unwrapped.robot_config
+        self.robot_config = robot
+        self.normaliser = Normaliser(robot)
+        self.stack = FrameStack(frame_stack)
+        self.feature_dim = sum(s.feature_dim for s in robot.streams)
+        self.action_low = np.asarray(robot.action_low, dtype=np.float64)
+        self.action_high = np.asarray(robot.action_high, dtype=np.float64)
+        self.observation_space = _obs_space(self.feature_dim * self.stack.k)
+        self.action_space = _act_space(self.action_low.size)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self.stack.reset(_features(self.normaliser, obs)), info
+
+    def step(self, action):
+        u = to_physical(action, self.action_low, self.action_high)
+        obs, reward, terminated, truncated, info = self.env.step(u)
+        return self.stack.push(_features(self.normaliser, obs)), reward, terminated, truncated, info
+
+
+# ---------------------------------------------------------------------------- params
+
+
+def resolve_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Table A.5 defaults updated by ``params``, checked; unknown names are usage errors."""
+    out = dict(DEFAULT_PARAMS)
+    params = dict(params or {})
+    unknown = sorted(set(params) - set(out))
+    if unknown:
+        raise UsageError(
+            f"sac has no parameter {unknown[0]!r} (parameters: {', '.join(DEFAULT_PARAMS)})"
+        )
+    out.update(params)
+    try:
+        arch = out["net_arch"]
+        if isinstance(arch, (int, float)):
+            arch = [arch]
+        out["net_arch"] = [int(n) for n in arch]
+        for k in ("batch_size", "learning_starts", "buffer_size", "train_freq",
+                  "gradient_steps", "frame_stack"):
+            out[k] = int(out[k])
+        for k in ("gamma", "ent_coef", "learning_rate", "tau"):
+            out[k] = float(out[k])
+        out["activation"] = str(out["activation"]).lower()
+    except (TypeError, ValueError):
+        raise UsageError(f"sac: bad parameter values {params}") from None
+    checks = [
+        (all(n >= 1 for n in out["net_arch"]), "net_arch: layer sizes must be >= 1"),
+        (out["batch_size"] >= 1, "batch_size must be >= 1"),
+        (out["learning_starts"] >= 0, "learning_starts must be >= 0"),
+        (out["buffer_size"] >= 1, "buffer_size must be >= 1"),
+        (out["train_freq"] >= 1, "train_freq must be >= 1"),
+        (out["gradient_steps"] >= 0, "gradient_steps must be >= 0"),
+        (out["frame_stack"] >= 1, "frame_stack must be >= 1"),
+        (0.0 <= out["gamma"] <= 1.0, "gamma must be in [0, 1]"),
+        (out["ent_coef"] >= 0.0, "ent_coef must be >= 0"),
+        (out["learning_rate"] > 0.0, "learning_rate must be > 0"),
+        (0.0 < out["tau"] <= 1.0, "tau must be in (0, 1]"),
+        (out["activation"] in ACTIVATIONS, f"activation must be one of {', '.join(ACTIVATIONS)}"),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise UsageError(f"sac: {msg}")
+    return out
+
+
+# ---------------------------------------------------------------------------- training
+
+
+def _make_callback(on_progress, t0: float):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Progress(BaseCallback):
+        """Sums episode returns (the env's rewards) and reports after collection rounds."""
+
+        def __init__(self):
+            super().__init__()
+            self.returns: list[float] = []
+            self._ret = 0.0
+            self._reported = (0, -1)
+
+        def _on_step(self) -> bool:
+            self._ret += float(self.locals["rewards"][0])
+            if self.locals["dones"][0]:
+                self.returns.append(self._ret)
+                self._ret = 0.0
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if len(self.returns) > self._reported[0]:
+                self.report()
+
+        def report(self) -> None:
+            """Call ``on_progress`` unless this step was reported already."""
+            if on_progress is None or self.num_timesteps == self._reported[1]:
+                return
+            self._reported = (len(self.returns), self.num_timesteps)
+            recent = self.returns[-100:]
+            on_progress(self.num_timesteps, {
+                "episodes": len(self.returns),
+                "return_mean": float(np.mean(recent)) if recent else None,
+                "return_last": self.returns[-1] if self.returns else None,
+                "wall_s": time.perf_counter() - t0,
+            })
+
+    return Progress()
+
+
+def train_sac(
+    env: str,
+    env_steps: int,
+    out: Path,
+    seed: int = 0,
+    robot_config: RobotConfig | None = None,
+    params: dict | None = None,
+    on_progress: Callable[[int, dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Train stable-baselines3 SAC for ``env_steps`` env steps and save the actor to ``out``.
+
+    ``env`` is an lssm env name (``panda-sim``) or id; ``robot_config`` replaces its builtin
+    config. The env is wrapped in ``StackedFeatures`` (normalised flat features of all
+    streams, goal included, last ``frame_stack`` = 3 stacked; actions in [-1, 1] scaled to
+    the limits; the env's reward).
+
+    Hyperparameters (``params`` overrides any; Table A.5): ``batch_size`` 256, ``net_arch``
+    [512, 512] for the policy and the two critics, ``gamma`` 0.99, ``ent_coef`` 0.001
+    (fixed, not tuned), ``learning_rate`` 3e-4, ``tau`` 5e-3 (target network rate),
+    ``learning_starts`` 1000 (replay buffer initial size: the first 1000 steps use uniform
+    random actions, no updates), ``buffer_size`` 60,000. Table A.5's "collect 200 env steps
+    every 100 iterations" maps to SB3's ``train_freq=(200, "step"), gradient_steps=100``:
+    rounds of 200 env steps with the current policy, each followed by 100 gradient updates
+    (one update per two env steps). The budget is exact: when ``env_steps`` is not a
+    multiple of ``train_freq`` the last round is shorter and followed by proportionally
+    fewer updates.
+
+    Seeded by ``seed`` (SB3 seeds python, numpy, torch, the action space and the env's
+    first reset). ``on_progress(step, info)`` is called after every collection round that
+    finished episodes, with ``episodes``, ``return_mean`` (last 100 episodes),
+    ``return_last`` and ``wall_s``. ``out`` is the checkpoint file (an existing directory
+    gets ``policy.ckpt`` inside). Returns a summary:
+    ``path``, ``env_steps``, ``episodes``, ``return_mean``, ``wall_time_s``, ``steps_per_s``
+    (``learn_sac`` also returns the SB3 model).
+    """
+    return learn_sac(env, env_steps, out, seed, robot_config, params, on_progress)[1]
+
+
+def learn_sac(
+    env: str,
+    env_steps: int,
+    out: Path,
+    seed: int = 0,
+    robot_config: RobotConfig | None = None,
+    params: dict | None = None,
+    on_progress: Callable[[int, dict[str, Any]], None] | None = None,
+):
+    """``train_sac`` that also returns the trained SB3 ``SAC`` model (its env closed):
+    ``(model, summary)``."""
+    _sb3()
+    import stable_baselines3
+    from stable_baselines3 import SAC
+
+    from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
+    from lssm_cli.models.checkpoint import save_checkpoint
+
+    env_id = resolve_env_id(env)
+    env_steps = int(env_steps)
+    if env_steps < 1:
+        raise UsageError(f"env_steps must be >= 1, got {env_steps}")
+    hp = resolve_params(params)
+    robot = robot_config if robot_config is not None else default_robot_config(env_id)
+    out = Path(out)
+    if out.is_dir():
+        out = out / "policy.ckpt"
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    venv = StackedFeatures(make_env(env_id, robot_config=robot), hp["frame_stack"], robot)
+    try:
+        model = SAC(
+            "MlpPolicy",
+            venv,
+            learning_rate=hp["learning_rate"],
+            buffer_size=hp["buffer_size"],
+            learning_starts=hp["learning_starts"],
+            batch_size=hp["batch_size"],
+            tau=hp["tau"],
+            gamma=hp["gamma"],
+            train_freq=(hp["train_freq"], "step"),
+            gradient_steps=hp["gradient_steps"],
+            ent_coef=hp["ent_coef"],
+            policy_kwargs={"net_arch": list(hp["net_arch"]),
+                           "activation_fn": ACTIVATIONS[hp["activation"]]},
+            seed=int(seed),
+            device="cpu",
+            verbose=0,
+        )
+        t0 = time.perf_counter()
+        cb = _make_callback(on_progress, t0)
+        rounds, rest = divmod(env_steps, hp["train_freq"])
+        if rounds:
+            model.learn(total_timesteps=rounds * hp["train_freq"], callback=cb)
+        if rest:
+            # exact budget: a last, shorter round with proportionally fewer updates
+            from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+
+            model.train_freq = TrainFreq(rest, TrainFrequencyUnit.STEP)
+            model.gradient_steps = int(round(hp["gradient_steps"] * rest / hp["train_freq"]))
+            model.learn(total_timesteps=rest, callback=cb, reset_num_timesteps=not rounds)
+        wall = time.perf_counter() - t0
+        cb.report()
+        trained = int(model.num_timesteps)
+    finally:
+        venv.close()
+
+    actor = model.policy.actor
+    returns = cb.returns
+    meta = {
+        "kind": KIND,
+        "algo": "sac",
+        "env": env_id,
+        "robot_config": json.loads(robot.to_json()),
+        "hyperparameters": hp,
+        "seed": int(seed),
+        "env_steps": trained,
+        "episodes": len(returns),
+        "return_mean_last100": float(np.mean(returns[-100:])) if returns else None,
+        "wall_time_s": wall,
+        "frame_stack": hp["frame_stack"],
+        "observation": {
+            "streams": [s.name for s in robot.streams],
+            "feature_dim": venv.feature_dim,
+            "dim": venv.feature_dim * hp["frame_stack"],
+            "dtype": "float32",
+            "layout": "Normaliser.flatten of all streams (goal included) per frame, "
+            "frames concatenated oldest first; reset fills the stack with the first frame",
+        },
+        "action": {
+            "dim": int(venv.action_low.size),
+            "low": venv.action_low.tolist(),
+            "high": venv.action_high.tolist(),
+            "layout": "policy acts in [-1, 1]; physical = low + (a + 1) / 2 * (high - low)",
+        },
+        "actor": {
+            "library": "stable_baselines3",
+            "class": "stable_baselines3.sac.policies.Actor",
+            "policy": "stable_baselines3.sac.policies.SACPolicy",
+            "net_arch": list(actor.net_arch),
+            "activation": hp["activation"],
+            "obs_dim": int(venv.observation_space.shape[0]),
+            "act_dim": int(venv.action_space.shape[0]),
+            "use_sde": bool(actor.use_sde),
+            "log_std_init": float(actor.log_std_init),
+            "clip_mean": float(actor.clip_mean),
+        },
+        "library_versions": {
+            "stable_baselines3": stable_baselines3.__version__,
+            "gymnasium": gymnasium.__version__,
+        },
+    }
+    save_checkpoint(out, meta, actor)
+    return model, {
+        "path": str(out),
+        "env_steps": trained,
+        "episodes": len(returns),
+        "return_mean": meta["return_mean_last100"],
+        "wall_time_s": wall,
+        "steps_per_s": trained / wall if wall > 0 else math.inf,
+    }
+
+
+# ---------------------------------------------------------------------------- runtime
+
+
+def build_policy(meta: Mapping[str, Any]):
+    """An SB3 ``SACPolicy`` (eval mode, random weights) with the spaces and architecture
+    of a ``sac-policy`` checkpoint's meta."""
+    _sb3()
+    from stable_baselines3.sac.policies import SACPolicy
+
+    a = meta["actor"]
+    if a.get("use_sde"):
+        raise LssmError("sac-policy checkpoints with gSDE are not supported")
+    policy = SACPolicy(
+        _obs_space(int(a["obs_dim"])),
+        _act_space(int(a["act_dim"])),
+        lr_schedule=lambda _: 0.0,
+        net_arch=[int(n) for n in a["net_arch"]],
+        activation_fn=ACTIVATIONS[a["activation"]],
+        log_std_init=float(a["log_std_init"]),
+        clip_mean=float(a["clip_mean"]),
+    )
+    policy.set_training_mode(False)
+    return policy
+
+
+class SACRuntime:
+    """A trained SAC actor as a ``CollectionPolicy``: raw dict observations in, physical
+    actions out, with the frame stack of training.
+
+    ``deterministic`` acts with tanh of the Gaussian mean (SB3's deterministic action);
+    otherwise actions are sampled from the squashed Gaussian with a torch generator seeded
+    from the ``rng`` given to ``reset``.
+    """
+
+    name = "sac"
+
+    def __init__(self, policy, meta: Mapping[str, Any], deterministic: bool = True,
+                 path: str | None = None):
+        self.policy = policy
+        self.actor = policy.actor
+        self.meta = dict(meta)
+        self.deterministic = bool(deterministic)
+        self.path = path
+        self.robot_config = RobotConfig.model_validate(meta["robot_config"])
+        self.normaliser = Normaliser(self.robot_config)
+        self.stack = FrameStack(int(meta["frame_stack"]))
+        self.action_low = np.asarray(meta["action"]["low"], dtype=np.float64)
+        self.action_high = np.asarray(meta["action"]["high"], dtype=np.float64)
+        self._gen = torch.Generator().manual_seed(0)
+        self.last_stacked: np.ndarray | None = None
+        self._fresh = False
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, deterministic: bool = True) -> "SACRuntime":
+        """Rebuild the SB3 actor from the meta and load its weights (no unpickling)."""
+        from lssm_cli.models.checkpoint import CheckpointError, read_checkpoint
+
+        ck = read_checkpoint(path)
+        meta = ck.meta
+        if meta.get("kind") != KIND:
+            raise LssmError(f"{path}: holds a {meta.get('kind')} checkpoint, not a {KIND}")
+        try:
+            policy = build_policy(meta)
+            policy.actor.load_state_dict(ck.model_state, strict=True)
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise CheckpointError(f"{path}: damaged {KIND} checkpoint ({msg})") from None
+        return cls(policy, meta, deterministic=deterministic, path=str(path))
+
+    def params(self) -> dict[str, Any]:
+        return {
+            "checkpoint": self.path,
+            "deterministic": self.deterministic,
+            "env_steps": self.meta.get("env_steps"),
+        }
+
+    def reset(self, rng: np.random.Generator, observation: Mapping[str, np.ndarray]) -> None:
+        self._gen = torch.Generator().manual_seed(int(rng.integers(0, 2**63 - 1)))
+        self.last_stacked = self.stack.reset(_features(self.normaliser, observation))
+        self._fresh = True
+
+    def act_normalised(self, stacked: np.ndarray) -> np.ndarray:
+        """Action in [-1, 1] for a stacked feature vector (SB3's ``predict`` path when
+        deterministic)."""
+        if self.deterministic:
+            a, _ = self.policy.predict(stacked, deterministic=True)
+            return np.asarray(a)
+        with torch.no_grad():
+            x = torch.as_tensor(np.asarray(stacked, dtype=np.float32)).reshape(1, -1)
+            mean, log_std, _ = self.actor.get_action_dist_params(x)
+            eps = torch.randn(mean.shape, generator=self._gen, dtype=mean.dtype)
+            a = torch.tanh(mean + log_std.exp() * eps)
+        return self.policy.unscale_action(a.numpy().reshape(-1))
+
+    def act(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
+        if self.last_stacked is None:
+            raise LssmError("SACRuntime.act called before reset")
+        if self._fresh:  # the reset observation is already the newest frame
+            self._fresh = False
+            stacked = self.last_stacked
+        else:
+            stacked = self.stack.push(_features(self.normaliser, observation))
+        self.last_stacked = stacked
+        return to_physical(self.act_normalised(stacked), self.action_low, self.action_high)

@@ -1,0 +1,219 @@
+"""SAC baseline (stable-baselines3) on panda-sim: wrapper, training, safe checkpoints, runtime."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("stable_baselines3")
+
+from lssm_cli.config import Normaliser  # noqa: E402
+from lssm_cli.control import sac  # noqa: E402
+from lssm_cli.control.runtime import load_policy  # noqa: E402
+from lssm_cli.envs import default_robot_config, make_env  # noqa: E402
+from lssm_cli.errors import UsageError  # noqa: E402
+from lssm_cli.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint  # noqa: E402
+
+STEPS = 300  # one full round of 200 steps and a shorter one of 100
+PARAMS = {"learning_starts": 100, "net_arch": [32, 32], "batch_size": 64}
+FEATURES = 25  # joint angles 7, position 3, 6D orientation 6, goal position 3, goal 6D 6
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, one_thread):
+    path = tmp_path_factory.mktemp("sac") / "policy.ckpt"
+    progress = []
+    model, summary = sac.learn_sac(
+        "panda-sim", STEPS, path, seed=0, params=PARAMS,
+        on_progress=lambda step, info: progress.append((step, info)),
+    )
+    return model, summary, path, progress
+
+
+def test_train_uses_table_a5_and_exact_budget(trained):
+    from stable_baselines3.common.type_aliases import TrainFrequencyUnit
+
+    model, summary, path, progress = trained
+    assert summary["env_steps"] == STEPS == model.num_timesteps
+    assert summary["episodes"] == STEPS // 50  # 50-step episodes, no collisions
+    # Table A.5 defaults where not overridden
+    assert model.gamma == 0.99 and model.tau == 5e-3 and model.learning_rate == 3e-4
+    assert model.buffer_size == 60_000 and model.learning_starts == 100
+    assert model.batch_size == 64
+    assert float(model.ent_coef_tensor) == pytest.approx(0.001)
+    assert model.log_ent_coef is None  # fixed, not learned
+    assert model.policy.actor.net_arch == [32, 32]
+    assert model.observation_space.shape == (3 * FEATURES,)
+    assert np.all(model.action_space.low == -1) and np.all(model.action_space.high == 1)
+    hp = read_checkpoint(path).meta["hyperparameters"]
+    assert hp["train_freq"] == 200 and hp["gradient_steps"] == 100
+    # the last, shorter round (100 steps) got proportionally fewer updates
+    assert model.train_freq.unit == TrainFrequencyUnit.STEP
+    assert (model.train_freq.frequency, model.gradient_steps) == (100, 50)
+    assert model._n_updates == 100 + 50
+    assert [s for s, _ in progress] == [200, 300]
+    assert progress[-1][1]["episodes"] == 6 and progress[-1][1]["return_mean"] < 0
+
+
+def test_defaults_are_table_a5():
+    hp = sac.resolve_params(None)
+    assert hp["batch_size"] == 256 and hp["net_arch"] == [512, 512]
+    assert hp["gamma"] == 0.99 and hp["ent_coef"] == 0.001 and hp["learning_rate"] == 3e-4
+    assert hp["tau"] == 5e-3 and hp["learning_starts"] == 1000 and hp["buffer_size"] == 60_000
+    assert (hp["train_freq"], hp["gradient_steps"], hp["frame_stack"]) == (200, 100, 3)
+    with pytest.raises(UsageError, match="no parameter 'lr'"):
+        sac.resolve_params({"lr": 1e-3})
+    with pytest.raises(UsageError, match="tau"):
+        sac.resolve_params({"tau": 0})
+
+
+def test_checkpoint_meta(trained):
+    _, _, path, _ = trained
+    meta = read_checkpoint(path).meta
+    assert meta["kind"] == "sac-policy"
+    assert meta["env"] == "lssm/PandaReach-v0"
+    assert meta["robot_config"] == json.loads(default_robot_config("panda-sim").to_json())
+    assert meta["frame_stack"] == 3 and meta["env_steps"] == STEPS
+    assert meta["observation"]["dim"] == 3 * meta["observation"]["feature_dim"] == 3 * FEATURES
+    assert meta["action"]["low"] == [-0.6] * 7 and meta["action"]["high"] == [0.6] * 7
+    assert meta["actor"]["net_arch"] == [32, 32] and meta["actor"]["obs_dim"] == 75
+    assert meta["wall_time_s"] > 0
+    json.dumps(meta)  # plain JSON
+
+
+def test_wrapper_stacks_and_scales(one_thread):
+    env = sac.StackedFeatures(make_env("panda-sim"))
+    try:
+        assert env.observation_space.shape == (3 * FEATURES,)
+        obs, _ = env.reset(seed=5)
+        frames = obs.reshape(3, FEATURES)
+        assert np.array_equal(frames[0], frames[1]) and np.array_equal(frames[1], frames[2])
+        seen = [frames[0]]
+        for a in (np.ones(7), -np.ones(7)):
+            obs, *_ = env.step(a.astype(np.float32))
+            seen.append(obs.reshape(3, FEATURES)[-1])
+        assert np.array_equal(obs.reshape(3, FEATURES), np.stack(seen))
+    finally:
+        env.close()
+    low, high = np.full(7, -0.6), np.full(7, 0.6)
+    assert np.array_equal(sac.to_physical(np.ones(7), low, high), high)
+    assert np.array_equal(sac.to_physical(-2 * np.ones(7), low, high), low)
+    assert np.allclose(sac.to_physical(np.zeros(7), low, high), 0.0)
+
+
+def test_reloaded_policy_acts_like_the_trained_model(trained):
+    model, _, path, _ = trained
+    policy = load_policy(path)
+    assert isinstance(policy, sac.SACRuntime) and policy.name == "sac"
+    json.dumps(policy.params())
+    for k, v in model.policy.actor.state_dict().items():
+        assert torch.equal(policy.actor.state_dict()[k], v)
+
+    raw = make_env("panda-sim")
+    wrapped = sac.StackedFeatures(make_env("panda-sim"))
+    normaliser = Normaliser(default_robot_config("panda-sim"))
+    low, high = np.full(7, -0.6), np.full(7, 0.6)
+    try:
+        obs, _ = raw.reset(seed=11)
+        w_obs, _ = wrapped.reset(seed=11)
+        policy.reset(np.random.default_rng(0), obs)
+        steps = 0
+        while True:
+            u = policy.act(obs)
+            assert policy.last_stacked.shape == (3 * FEATURES,)
+            assert np.array_equal(policy.last_stacked, w_obs)
+            assert np.array_equal(
+                policy.last_stacked[-FEATURES:], normaliser.flatten(obs).astype(np.float32)
+            )
+            a, _ = model.predict(w_obs, deterministic=True)
+            assert np.array_equal(u, sac.to_physical(a, low, high))
+            assert u.shape == (7,) and np.all(np.abs(u) <= 0.6)
+            obs, _, term, trunc, _ = raw.step(u)
+            w_obs, _, w_term, w_trunc, _ = wrapped.step(a)
+            assert (term, trunc) == (w_term, w_trunc)
+            steps += 1
+            if term or trunc:
+                break
+        assert 1 <= steps <= 50
+    finally:
+        raw.close()
+        wrapped.close()
+
+
+def test_stochastic_policy_is_seeded_by_rng(trained):
+    _, _, path, _ = trained
+    policy = load_policy(path, deterministic=False)
+    mean_policy = load_policy(path)
+    env = make_env("panda-sim")
+    try:
+        obs, _ = env.reset(seed=3)
+        runs = []
+        for seed in (1, 1, 2):
+            policy.reset(np.random.default_rng(seed), obs)
+            runs.append(np.stack([policy.act(obs) for _ in range(5)]))
+        mean_policy.reset(np.random.default_rng(0), obs)
+        mean = mean_policy.act(obs)
+    finally:
+        env.close()
+    assert np.array_equal(runs[0], runs[1])
+    assert not np.array_equal(runs[0], runs[2])
+    assert not np.allclose(runs[0][0], mean)
+    assert np.all(np.abs(np.concatenate(runs)) <= 0.6)
+
+
+_RAN = []
+
+
+def _record(x):
+    _RAN.append(x)
+    return x
+
+
+class _Payload:
+    def __reduce__(self):
+        return (_record, ("code ran",))
+
+
+def test_pickled_payloads_are_refused(trained, tmp_path):
+    model, _, path, _ = trained
+    meta = read_checkpoint(path).meta
+    evil = tmp_path / "evil.ckpt"
+    torch.save({"meta": json.dumps(meta), "model": {"w": _Payload()}, "optimizer": None}, evil)
+    with pytest.raises(CheckpointError, match="pickled"):
+        read_checkpoint(evil)
+    with pytest.raises(CheckpointError):
+        load_policy(evil)
+    # a whole pickled SB3 actor module instead of its state dict
+    whole = tmp_path / "module.ckpt"
+    torch.save({"meta": json.dumps(meta), "model": model.policy.actor}, whole)
+    with pytest.raises(CheckpointError, match="pickled"):
+        read_checkpoint(whole)
+    # SB3's own cloudpickle zip
+    model.save(tmp_path / "sb3.zip")
+    with pytest.raises(CheckpointError):
+        read_checkpoint(tmp_path / "sb3.zip")
+    assert _RAN == []
+
+
+def test_architecture_mismatch_is_a_checkpoint_error(trained, tmp_path):
+    model, _, path, _ = trained
+    meta = read_checkpoint(path).meta
+    meta["actor"]["net_arch"] = [64, 64]
+    bad = tmp_path / "bad.ckpt"
+    save_checkpoint(bad, meta, model.policy.actor)
+    with pytest.raises(CheckpointError, match="damaged sac-policy"):
+        load_policy(bad)
+
+
+def test_bad_budget_is_a_usage_error(tmp_path):
+    with pytest.raises(UsageError):
+        sac.train_sac("panda-sim", 0, tmp_path / "p.ckpt")
