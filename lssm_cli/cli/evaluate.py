@@ -1,4 +1,4 @@
-"""``lssm evaluate``: evaluate a trained model checkpoint on recorded data."""
+"""``lssm evaluate``: a model on recorded data, or a policy in an environment."""
 
 from __future__ import annotations
 
@@ -48,10 +48,14 @@ def evaluate(
     scripted = str(checkpoint) in POLICIES and not checkpoint.exists()
     kind = "policy" if scripted else read_checkpoint(checkpoint).meta.get("kind")
     if kind != "model":
+        if data:
+            raise UsageError("--data is for models; a policy is evaluated in --env")
         _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out)
         return
     if not data:
         raise UsageError("evaluating a model needs --data")
+    if env is not None:
+        raise UsageError("--env is for policies; a model is evaluated on --data")
     from lssm_cli.data.sequences import Sequences
     from lssm_cli.evaluate.model_eval import evaluate_model, prediction_examples
     from lssm_cli.models.train import load_model

@@ -20,7 +20,7 @@ def fit_model(
     preset: Optional[str] = typer.Option(None, "--preset", help="Sizes: small (default; CPU demo) or thesis (Table A.4)."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="Model config file (YAML, TOML or JSON): model, preset, params, train."),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="Override KEY=VALUE, repeatable: z_dim=32, switching=concrete, train.batch_size=64."),
-    steps: int = typer.Option(1000, "--steps", "-n", min=0, help="Total training steps (with --resume: the total to reach)."),
+    steps: Optional[int] = typer.Option(None, "--steps", "-n", min=0, help="Total training steps [default: 1000] (with --resume: the total to reach)."),
     extra_steps: Optional[int] = typer.Option(None, "--extra-steps", min=1, help="With --resume: train this many steps beyond the checkpoint."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of initialisation, windows and noise."),
     resume: bool = typer.Option(False, "--resume", help="Continue the checkpoint at --out with its own config."),
@@ -39,13 +39,19 @@ def fit_model(
     if resume:
         if model or preset or config or set_:
             raise UsageError("--resume continues with the checkpoint's own config; drop --model/--preset/--config/--set")
-        start = int(read_checkpoint(out).meta["step"])
+        ck_meta = read_checkpoint(out).meta
+        if ck_meta.get("kind") != "model":
+            raise UsageError(f"{out}: holds a {ck_meta.get('kind')} checkpoint, not a model to resume")
+        start = int(ck_meta["step"])
+        if (steps is None) == (extra_steps is None):
+            raise UsageError("--resume needs exactly one of --steps (the total) or --extra-steps")
         if extra_steps is not None:
             steps = start + extra_steps
         fit_config = None
     else:
         if extra_steps is not None:
             raise UsageError("--extra-steps needs --resume")
+        steps = 1000 if steps is None else steps
         if out.exists() and not overwrite:
             raise UsageError(f"{out}: already exists; pass --resume or --overwrite")
         if out.is_dir() or not out.parent.is_dir():

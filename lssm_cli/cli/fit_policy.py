@@ -15,11 +15,11 @@ from lssm_cli.errors import UsageError
 
 @handle_errors
 def fit_policy(
-    model: Optional[Path] = typer.Argument(None, help="Model checkpoint (MBAC); omit for --algo sac."),
+    model: Optional[Path] = typer.Argument(None, help="Model checkpoint (MBAC; with --resume: refit on this model's current weights); omit for --algo sac."),
     data: Optional[list[Path]] = typer.Option(None, "--data", "-d", help="Dataset(s) whose filtered states start the imagined rollouts (MBAC)."),
     out: Path = typer.Option(..., "--out", "-o", help="Policy checkpoint to write (SAC: a directory or file)."),
     algo: str = typer.Option("mbac", "--algo", help="mbac (model-based actor-critic) or sac (stable-baselines3, model-free)."),
-    preset: str = typer.Option("small", "--preset", help="MBAC sizes: small (CPU demo) or thesis (Table A.4, Panda)."),
+    preset: Optional[str] = typer.Option(None, "--preset", help="MBAC sizes: small (default; CPU demo) or thesis (Table A.4, Panda)."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="MBAC parameter file (YAML, TOML or JSON), overriding the preset."),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="Parameter override KEY=VALUE, repeatable: horizon=5, gamma=0.95."),
     critic: Optional[str] = typer.Option(None, "--critic", help="value (eq. 3.13 with the learned critic) or mc (Monte Carlo sum, the ablation)."),
@@ -46,22 +46,26 @@ def fit_policy(
         overrides["critic"] = critic
     if out.exists() and not (resume or overwrite):
         raise UsageError(f"{out}: already exists; pass --resume or --overwrite")
+    if resume and overwrite:
+        raise UsageError("--resume and --overwrite exclude each other")
     if algo == "sac":
         _fit_sac(env, env_steps, out, seed, overrides, json_out, quiet)
         return
     if algo != "mbac":
         raise UsageError(f"unknown --algo {algo!r}; known: mbac, sac")
-    if model is None or not data:
+    if not data or (model is None and not resume):
         raise UsageError("MBAC needs a model checkpoint and --data")
-    for p in [model, *data]:
+    for p in [*([model] if model else []), *data]:
         if not p.exists():
             raise UsageError(f"{p}: no such file")
+    if out.is_dir() or not out.parent.is_dir():
+        raise UsageError(f"{out}: not a file path in an existing directory")
     from lssm_cli.control.mbac import fit_policy as fit, resolve_params
 
     if not resume:
-        resolve_params(preset, overrides)  # validate before loading anything
-    elif overrides:
-        raise UsageError("--resume continues with the checkpoint's own parameters; drop --config/--set/--critic")
+        resolve_params(preset or "small", overrides)  # validate before loading anything
+    elif overrides or preset:
+        raise UsageError("--resume continues with the checkpoint's own parameters; drop --preset/--config/--set/--critic")
     with progress(quiet) as bar:
         task = bar.add_task("fit-policy", total=steps, rate="")
         t0 = time.perf_counter()
@@ -73,7 +77,8 @@ def fit_policy(
                 rate = (step - first[0] + 1) / max(time.perf_counter() - t0, 1e-9)
                 bar.update(task, completed=step, rate=f"imagined return {m['imagined_return']:.3g} value loss {m['value_loss']:.3g} {rate:.1f} steps/s")
 
-        result = fit(model, data, out, steps, preset=preset, overrides=overrides, seed=seed, resume=resume, on_step=on_step)
+        result = fit(model, data, out, steps, preset=preset or "small", overrides=overrides, seed=seed, resume=resume,
+                     on_step=on_step, refresh_model=resume and model is not None)
     if json_out:
         print_json(result.as_dict())
     elif not quiet:

@@ -1,4 +1,4 @@
-"""``lssm info``: describe a dataset file."""
+"""``lssm info``: describe a dataset or a checkpoint (model or policy)."""
 
 from __future__ import annotations
 
@@ -75,6 +75,9 @@ def info(
 
 
 def _print_checkpoint(out: Console, d: dict) -> None:
+    if d["kind"] != "model":
+        _print_policy(out, d)
+        return
     out.print(f"[bold]{d['file']}[/bold]: lssm {d['kind']} checkpoint v{d['format_version']}, saved {d['saved_at']} by lssm {d['lssm_version']} (torch {d['torch_version']})")
     out.print(f"model {d['model']}, step {d['step']}, robot {d['robot']}, state dim {d['dims']['state']}, seed {d['seed']}")
     out.print(f"data: {', '.join(d['datasets'])} ({d['train_episodes']} train / {d['val_episodes']} validation episodes)")
@@ -84,5 +87,26 @@ def _print_checkpoint(out: Console, d: dict) -> None:
     t.add_column("name")
     t.add_column("value")
     for k, v in {**d["params"], **{f"train.{k}": v for k, v in d["train"].items()}}.items():
+        t.add_row(k, str(v))
+    out.print(t)
+
+
+def _print_policy(out: Console, d: dict) -> None:
+    out.print(f"[bold]{d['file']}[/bold]: lssm {d['kind']} checkpoint v{d['format_version']}, saved {d['saved_at']} by lssm {d['lssm_version']}")
+    if d["kind"] == "mbac-policy":
+        out.print(f"MBAC policy, step {d['step']}, env {d['env_id']}, robot {d['robot']}, seed {d['seed']}")
+        out.print(f"model {d['model_kind']} from {d['model_checkpoint']} (step {d['model_step']}); data: {', '.join(d['datasets'] or [])}")
+        if d.get("metrics"):
+            out.print("last update: " + ", ".join(f"{k} {v:.4g}" for k, v in d["metrics"].items()))
+        params = d["params"]
+    else:
+        ret = d.get("return_mean_last100")
+        out.print(f"SAC policy, {d['env_steps']} env steps ({d['episodes']} episodes), env {d['env']}, robot {d['robot']}, seed {d['seed']}"
+                  + (f"; mean return of the last 100 training episodes {ret:.2f}" if ret is not None else ""))
+        params = d["hyperparameters"]
+    t = Table(title="hyperparameters", title_justify="left")
+    t.add_column("name")
+    t.add_column("value")
+    for k, v in (params or {}).items():
         t.add_row(k, str(v))
     out.print(t)

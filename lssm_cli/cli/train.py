@@ -16,7 +16,7 @@ def train(
     env: str = typer.Option("panda-sim", "--env", help="Environment."),
     env_steps: Optional[int] = typer.Option(None, "--env-steps", min=1, help="Environment steps in total (thesis: 60,000)."),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="Loop setting KEY=VALUE, repeatable: collect_steps=200, iterations=100, eval_every=5000."),
-    seed: int = typer.Option(0, "--seed", min=0, help="Seed."),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Seed [default: 0]."),
     json_out: bool = typer.Option(False, "--json", help="Print the last metrics line as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No per-cycle messages."),
 ) -> None:
@@ -27,7 +27,7 @@ def train(
 
     from lssm_cli.config.loader import format_validation_error
     from lssm_cli.control.loop import LoopParams, run_loop
-    from lssm_cli.errors import ConfigError
+    from lssm_cli.errors import ConfigError, UsageError
 
     values = {}
     for k, v in parse_assignments(set_, "--set").items():
@@ -40,11 +40,14 @@ def train(
     except Exception as e:  # pydantic ValidationError
         raise ConfigError(f"loop settings: {format_validation_error(e) if hasattr(e, 'errors') else e}") from None
 
+    if (out / "loop.json").exists() and (values or seed is not None):
+        raise UsageError(f"{out}: resuming keeps the run's own settings and seed; drop --set/--seed (--env-steps may raise the budget)")
+
     def on_event(line):
         if not quiet:
             ev = f", eval return {line['eval_return_mean']:.2f}" if "eval_return_mean" in line else ""
             stderr.print(f"cycle {line['cycle']}: {line['env_steps']} env steps{ev}")
 
-    last = run_loop(env, out, params, seed=seed, on_event=on_event, env_steps=env_steps)
+    last = run_loop(env, out, params, seed=seed or 0, on_event=on_event, env_steps=env_steps)
     if json_out:
         print_json(last)

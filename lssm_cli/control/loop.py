@@ -9,22 +9,24 @@
 
 Everything lives in the run folder: ``data.h5`` (the growing dataset), ``model.ckpt``,
 ``policy.ckpt``, ``metrics.jsonl`` (one line per cycle with ``env_steps`` and, at
-evaluations, ``eval_return_mean``) and ``loop.json`` (the resolved parameters). Each stage
-commits atomically, so a killed run restarts where it stopped: the dataset's step count
-tells how many cycles are done, and fitting resumes each checkpoint to its target step.
+evaluations, ``eval_return_mean``, beside the fits' own lines) and ``loop.json`` (the
+resolved settings and the completed cycles, replaced atomically). Episodes and checkpoints
+commit atomically too, so a killed run restarts where it stopped: an interrupted collection
+is completed, and fitting resumes each checkpoint to its cycle's target step.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from lssm_cli.errors import UsageError
+from lssm_cli.errors import LssmError, UsageError
 
 
 class LoopParams(BaseModel):
@@ -39,10 +41,10 @@ class LoopParams(BaseModel):
     initial_model_steps: int = Field(1000, ge=0, description="Model updates on the initial dataset before the loop.")
     eval_every: int = Field(5000, ge=1, description="Env steps between evaluations.")
     eval_episodes: int = Field(10, ge=1, description="Episodes per evaluation (fixed seeds).")
-    model: str = Field("slds-dvbf", description="Model kind.")
-    model_preset: str = Field("small", description="Model preset.")
-    policy_preset: str = Field("small", description="MBAC preset.")
-    critic: str = Field("value", description="value or mc.")
+    model: Literal["slds-dvbf", "rssm", "lstm"] = Field("slds-dvbf", description="Model kind.")
+    model_preset: Literal["small", "thesis"] = Field("small", description="Model preset.")
+    policy_preset: Literal["small", "thesis"] = Field("small", description="MBAC preset.")
+    critic: Literal["value", "mc"] = Field("value", description="value or mc.")
 
 
 def _episodes_for(steps: int, episode_steps: int) -> int:
@@ -70,16 +72,30 @@ def run_loop(
 
     env_id = resolve_env_id(env)
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{out}: is a file; the run folder must be a directory")
+    FitConfig(model=params.model, preset=params.model_preset).resolve()  # refuse bad settings early
     out.mkdir(parents=True, exist_ok=True)
     state_file = out / "loop.json"
+    state: dict[str, Any] = {"env": env_id, "seed": seed, "params": params.model_dump(), "cycle": 0, "collect_until": None}
     if state_file.exists():
-        saved = json.loads(state_file.read_text())
-        if saved["env"] != env_id:
-            raise UsageError(f"{out}: holds a run on {saved['env']}, not {env_id}")
-        params, seed = LoopParams(**saved["params"]), int(saved["seed"])
+        try:
+            state = json.loads(state_file.read_text())
+        except json.JSONDecodeError:
+            raise LssmError(f"{state_file}: damaged loop state") from None
+        if state["env"] != env_id:
+            raise UsageError(f"{out}: holds a run on {state['env']}, not {env_id}")
+        params, seed = LoopParams(**state["params"]), int(state["seed"])
     if env_steps is not None:
         params = params.model_copy(update={"env_steps": env_steps})
-    state_file.write_text(json.dumps({"env": env_id, "seed": seed, "params": params.model_dump()}, indent=2))
+        state["params"] = params.model_dump()
+
+    def save_state() -> None:  # atomic: a kill leaves the old state or the new one
+        tmp = state_file.with_name(".loop.json.tmp")
+        tmp.write_text(json.dumps(state, indent=2))
+        os.replace(tmp, state_file)
+
+    save_state()
     robot = default_robot_config(env_id)
     probe = make_env(env_id)
     episode_steps = int(getattr(probe.unwrapped, "episode_steps", 50))
@@ -95,24 +111,32 @@ def run_loop(
         if on_event is not None:
             on_event(line)
 
-    def collect_with(policy: str, episodes: int) -> None:
+    def episodes_in_data() -> int:
+        return read_header(data).total_episodes if data.exists() else 0
+
+    def collect_until(policy: str, total_episodes: int) -> None:
+        """Collect until the dataset holds ``total_episodes`` (a killed collection resumes)."""
+        missing = total_episodes - episodes_in_data()
+        if missing <= 0:
+            return
         mode = "append" if data.exists() else "create"
         pol = make_collection_policy(policy, robot)
         with DatasetWriter(data, robot_config=robot, env_id=env_id, policy=pol.name, policy_params=pol.params(), seed=seed, mode=mode) as w:
             spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params={}, seed=seed)
-            collect(w, spec, episodes)
+            collect(w, spec, missing)
 
-    if not data.exists():
-        collect_with("random", _episodes_for(params.initial_steps, episode_steps))
-    header = read_header(data)
-    initial_eps = _episodes_for(params.initial_steps, episode_steps)
+    collect_until("random", _episodes_for(params.initial_steps, episode_steps))
     per_collect = _episodes_for(params.collect_steps, episode_steps)
-    cycle = max(0, (header.total_episodes - initial_eps) // per_collect)
+    if state.get("collect_until"):  # killed while collecting: finish that collection first
+        collect_until(str(policy_ckpt), int(state["collect_until"]))
+        state.update(cycle=int(state["cycle"]) + 1, collect_until=None)
+        save_state()
+    cycle = int(state["cycle"])
     last: dict[str, Any] = {}
     eval_env = make_env(env_id)
     try:
         while True:
-            env_steps = read_header(data).total_steps
+            steps_now = read_header(data).total_steps
             model_target = params.initial_model_steps + (cycle + 1) * params.iterations
             model_step = int(read_checkpoint(model_ckpt).meta["step"]) if model_ckpt.exists() else 0
             if model_step < model_target:
@@ -120,17 +144,21 @@ def run_loop(
             policy_target = (cycle + 1) * params.iterations
             fit_policy(model_ckpt, [data], policy_ckpt, policy_target, preset=params.policy_preset,
                        overrides={"critic": params.critic}, seed=seed, resume=policy_ckpt.exists(), refresh_model=True)
-            line: dict[str, Any] = {"cycle": cycle, "env_steps": env_steps, "model_step": model_target, "policy_step": policy_target}
-            due = cycle == 0 or env_steps // params.eval_every > (env_steps - params.collect_steps) // params.eval_every
-            if due or env_steps >= params.env_steps:
+            line: dict[str, Any] = {"cycle": cycle, "env_steps": steps_now, "model_step": model_target, "policy_step": policy_target}
+            due = cycle == 0 or steps_now // params.eval_every > (steps_now - params.collect_steps) // params.eval_every
+            if due or steps_now >= params.env_steps:
                 summary, _ = evaluate_policy(MBACRuntime.from_checkpoint(policy_ckpt), eval_env, params.eval_episodes, seed=10_000 + seed)
                 line["eval_return_mean"] = summary["return_mean"]
             emit(line)
             last = line
-            if env_steps >= params.env_steps:
+            if steps_now >= params.env_steps:
                 break
-            collect_with(str(policy_ckpt), per_collect)
+            state["collect_until"] = episodes_in_data() + per_collect
+            save_state()
+            collect_until(str(policy_ckpt), state["collect_until"])
             cycle += 1
+            state.update(cycle=cycle, collect_until=None)
+            save_state()
     finally:
         eval_env.close()
     return last

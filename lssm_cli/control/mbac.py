@@ -215,7 +215,7 @@ def build_agent(meta: dict[str, Any]) -> MBACAgent:
 
 
 def fit_policy(
-    model_path: str | Path,
+    model_path: str | Path | None,
     datasets: Sequence[str | Path],
     out: str | Path,
     steps: int,
@@ -235,7 +235,7 @@ def fit_policy(
         ck = read_checkpoint(out)
         meta = ck.meta
         if meta.get("kind") != "mbac-policy":
-            raise UsageError(f"{out}: not an MBAC policy checkpoint")
+            raise UsageError(f"{out}: holds a {meta.get('kind')} checkpoint, not an MBAC policy to resume")
         params = MBACParams(**meta["params"])
         agent = build_agent(meta)
         agent.load_state_dict(ck.model_state)
@@ -320,7 +320,11 @@ def fit_policy(
         if done % params.checkpoint_every == 0 or done == steps:
             save_checkpoint(out, {**meta, "step": done, "metrics": last}, agent, _Opts())
     if steps <= start_step:
-        save_checkpoint(out, {**meta, "step": start_step, "metrics": meta.get("metrics", {})}, agent, _Opts())
+        if not resume:
+            save_checkpoint(out, {**meta, "step": start_step, "metrics": {}}, agent, _Opts())
+        elif refresh_model:  # new model weights, no policy steps: save the refreshed agent
+            save_checkpoint(out, {**meta, "step": start_step}, agent, _Opts())
+        last = dict(meta.get("metrics") or {})
     return PolicyFitResult(str(out), max(steps, start_step), start_step, time.perf_counter() - t0, last)
 
 

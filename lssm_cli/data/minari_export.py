@@ -70,7 +70,7 @@ def export_minari(
     import gymnasium as gym
 
     source = Path(dataset)
-    out = Path(out_dir)
+    out = Path(out_dir).absolute()  # minari joins a relative temp path twice
     replace_existing = _check_out_dir(out, overwrite, METADATA_FILE_NAME)
 
     with DatasetReader(source) as reader:

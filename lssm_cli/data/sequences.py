@@ -97,15 +97,20 @@ class Sequences:
         return Sequences(self.robot, [self.x[i] for i in idx], [self.u[i] for i in idx], [self.r[i] for i in idx], [self.g[i] for i in idx])
 
     def split(self, val_fraction: float, seed: int) -> tuple["Sequences", "Sequences"]:
-        """Train/validation split by episode; at least one episode each when possible."""
+        """Train/validation split by episode. Episode i is held out when a draw seeded by
+        (seed, i) falls below ``val_fraction``, so an episode keeps its side when a dataset
+        grows (``collect --append`` then ``fit-model --resume``); with none drawn, the
+        episode with the smallest draw is held out (at least one each when n >= 2)."""
         n = len(self)
-        order = np.random.default_rng(seed).permutation(n)
-        n_val = int(round(val_fraction * n))
-        if val_fraction > 0 and n >= 2:
-            n_val = min(max(n_val, 1), n - 1)
-        else:
-            n_val = 0
-        return self.subset(sorted(order[n_val:])), self.subset(sorted(order[:n_val]))
+        if val_fraction <= 0 or n < 2:
+            return self, self.subset([])
+        draws = np.array([np.random.default_rng([seed, i]).random() for i in range(n)])
+        val = draws < val_fraction
+        if not val.any():
+            val[int(np.argmin(draws))] = True
+        if val.all():
+            val[int(np.argmax(draws))] = False
+        return self.subset(np.flatnonzero(~val).tolist()), self.subset(np.flatnonzero(val).tolist())
 
     def window_length(self, length: int) -> int:
         """``length`` clipped to the longest episode (in steps)."""

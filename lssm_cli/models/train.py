@@ -118,7 +118,7 @@ def load_model(path: str | Path) -> tuple[LatentModel, dict[str, Any]]:
     ck = read_checkpoint(path)
     meta = ck.meta
     if meta.get("kind") != "model":
-        raise LssmError(f"{path}: holds a {meta.get('kind')}, not a model")
+        raise UsageError(f"{path}: holds a {meta.get('kind')} checkpoint, not a model")
     config = FitConfig(**meta["fit_config"])
     d = meta["dims"]
     model = build_model(config, d["obs"], d["act"], d["goal"])
@@ -191,6 +191,8 @@ def fit(
     start_step, optimizer_state, rng_state, np_state = 0, None, None, None
     if resume:
         ck = read_checkpoint(out)
+        if ck.meta.get("kind") != "model":
+            raise UsageError(f"{out}: holds a {ck.meta.get('kind')} checkpoint, not a model to resume")
         config = FitConfig(**ck.meta["fit_config"])
         start_step = int(ck.meta["step"])
         seed = int(ck.meta["seed"])
@@ -265,8 +267,11 @@ def fit(
                         writer.add_scalar(k, v, done)
         if done % train.checkpoint_every == 0 or done == steps:
             checkpoint(done, val)
-    if steps == start_step:
+    if steps == start_step and not resume:
         checkpoint(steps, val)
+    if steps == start_step and resume:  # nothing to train: keep the checkpoint as it is
+        val = ck.meta.get("val") or {}
+        last = {}
     if writer is not None:
         writer.close()
     return FitResult(str(out), config.model, steps, start_step, time.perf_counter() - t0, last, val, len(train_data), len(val_data))

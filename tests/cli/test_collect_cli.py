@@ -213,3 +213,12 @@ def test_json_stdout_is_clean_in_a_real_process(tmp_path):
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["episodes"] == 1
     assert "\x1b" not in r.stderr  # no progress bar escape codes when stderr is not a terminal
+
+
+def test_export_minari_to_a_relative_directory(tmp_path, monkeypatch):
+    minari = pytest.importorskip("minari")
+    monkeypatch.chdir(tmp_path)
+    assert invoke("collect", "-n", 1, "--out", "d.h5", "--seed", 5, "-q").exit_code == 0
+    r = invoke("export-minari", "d.h5", "sub_mx")
+    assert r.exit_code == 0, r.output
+    assert minari.MinariDataset(str(tmp_path / "sub_mx")).total_episodes == 1

@@ -94,3 +94,19 @@ def test_sac_baseline_fits_evaluates_and_collects(tmp_path):
     r = invoke("collect", "--env", "point-mass", "--policy", ckpt, "-n", 2, "--out", tmp_path / "c.h5", "-q")
     assert r.exit_code == 0, r.output
     assert read_header(tmp_path / "c.h5").collection_policy == "sac"
+
+
+def test_info_text_on_policy_checkpoints_and_wrong_kinds(pipeline, tmp_path):
+    d, _ = pipeline
+    r = invoke("info", d / "p.ckpt")
+    assert r.exit_code == 0 and "MBAC policy" in r.stdout and "internal error" not in r.output
+    r = invoke("fit-model", d / "d.h5", "--out", d / "p.ckpt", "--resume", "--extra-steps", 1)
+    assert r.exit_code == 2 and "not a model" in r.output
+    r = invoke("fit-policy", d / "p.ckpt", "--data", d / "d.h5", "--out", tmp_path / "q.ckpt", "--steps", 1)
+    assert r.exit_code == 2 and "not a model" in r.output
+    r = invoke("evaluate", d / "p.ckpt", "--data", d / "d.h5")
+    assert r.exit_code == 2 and "--data is for models" in r.output
+    r = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", tmp_path / "no" / "q.ckpt", "--steps", 1)
+    assert r.exit_code == 2 and "existing directory" in r.output
+    r = invoke("train", "--env", "point-mass", "--out", d / "d.h5")
+    assert r.exit_code == 2 and "is a file" in r.output

@@ -27,3 +27,22 @@ def test_train_loop_runs_and_resumes(tmp_path):
     assert json.loads(r.stdout)["env_steps"] == 160
     assert read_header(out / "data.h5").total_steps == 160
     assert json.loads((out / "loop.json").read_text())["params"]["collect_steps"] == 20
+
+
+def test_train_refuses_new_settings_on_resume_and_finishes_a_killed_collection(tmp_path):
+    out = tmp_path / "run"
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "120", "-q", *SETTINGS])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--set", "iterations=5"])
+    assert r.exit_code == 2 and "own settings" in r.output
+    # as if killed in the middle of the next collection: loop.json says where it was going
+    state = json.loads((out / "loop.json").read_text())
+    episodes = read_header(out / "data.h5").total_episodes
+    state["collect_until"] = episodes + 1
+    state["params"]["env_steps"] = 160
+    (out / "loop.json").write_text(json.dumps(state))
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "-q", "--json"])
+    assert r.exit_code == 0, r.output
+    state = json.loads((out / "loop.json").read_text())
+    assert state["collect_until"] is None and state["cycle"] >= 2
+    assert read_header(out / "data.h5").total_steps == 160

@@ -88,3 +88,20 @@ def test_resume_continues_where_an_uninterrupted_run_would_be(tmp_path, tiny_dat
     b, _ = load_model(part)
     for (k, x), y in zip(a.state_dict().items(), b.state_dict().values()):
         torch.testing.assert_close(x, y, msg=k)
+
+
+def test_validation_episodes_keep_their_side_when_the_dataset_grows(panda_config, make_episode):
+    from lssm_cli.data.sequences import Sequences
+
+    rng = np.random.default_rng(0)
+    eps = [make_episode(panda_config, 5, rng) for _ in range(40)]
+    for e, i in zip(eps, range(40)):
+        e.rewards[:] = i  # tag each episode
+    small = Sequences.from_episodes(panda_config, eps[:20])
+    big = Sequences.from_episodes(panda_config, eps)
+    _, val_small = small.split(0.2, seed=3)
+    train_big, val_big = big.split(0.2, seed=3)
+    ids_small = {int(r[0]) for r in val_small.r}
+    ids_big = {int(r[0]) for r in val_big.r}
+    assert ids_small and ids_small <= ids_big
+    assert not ids_big & {int(r[0]) for r in train_big.r}

@@ -1,0 +1,134 @@
+"""``lssm explore``: empowerment-gain exploration of a grid world against novelty, surprise
+and information gain (thesis chapter 4)."""
+
+from __future__ import annotations
+
+import secrets
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from lssm_cli.cli.common import handle_errors, print_json, progress, stderr
+from lssm_cli.explore.grid import load_grid
+from lssm_cli.explore.run import (
+    ExploreConfig,
+    check_out_path,
+    read_config,
+    run_to_file,
+    start_or_resume,
+    summarise,
+)
+
+
+@handle_errors
+def explore(
+    env: Path = typer.Option(..., "--env", help="Grid layout file (format: examples/grids/README.md)."),
+    criterion: str = typer.Option(
+        "eg", "--criterion", help="eg (empowerment gain), ig (information gain), novelty or surprise."
+    ),
+    horizon: int = typer.Option(1, "--horizon", "-T", min=1, help="Empowerment horizon T (eg only)."),
+    steps: int = typer.Option(50_000, "--steps", "-n", min=1, help="Steps of the single rollout (thesis: 50,000; chain 10,000)."),
+    seed: Optional[int] = typer.Option(
+        None, "--seed", min=0, help="Seed of every random draw. Drawn at random and recorded when omitted (resume: the file's)."
+    ),
+    out: Path = typer.Option(..., "--out", "-o", help="Run file to write (HDF5)."),
+    plots: Optional[Path] = typer.Option(None, "--plots", help="Directory for visitation heatmaps and action counts (PNG)."),
+    samples: Optional[int] = typer.Option(
+        None, "--samples", min=1, help="Outcomes sampled per tried action. Default: 10 in stochastic layouts, 1 in deterministic ones."
+    ),
+    sequences: bool = typer.Option(
+        False, "--sequences", help="EG over whole action sequences of length T (appendix A.3.4); costs A^T models per decision."
+    ),
+    warm_start: bool = typer.Option(
+        False, "--warm-start", help="EG: start Blahut-Arimoto from earlier solutions instead of the uniform input (much faster; values differ within the stopping rule's error)."
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing run file."),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue the interrupted (or shorter) run in --out up to --steps; starts afresh when it is missing."
+    ),
+    checkpoint_every: float = typer.Option(
+        300.0, "--checkpoint-every", min=1.0, help="Seconds between checkpoints written to --out during the run."
+    ),
+    json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or messages."),
+) -> None:
+    """Explore a grid world with one intrinsic motivation and record what it visits.
+
+    Lava layouts also run the information-gain explorer with the same seed and steps, for
+    the lava-visit ratio of thesis figure 4.2f.
+    """
+    world = load_grid(env)
+    check_out_path(out, overwrite, resume)
+    stored = read_config(out) if resume and out.exists() else None
+    if seed is None:
+        seed = stored.seed if stored is not None else secrets.randbits(31)
+    config = ExploreConfig(
+        criterion=criterion, horizon=horizon, steps=steps, seed=seed, samples=samples, sequences=sequences, warm_start=warm_start
+    )
+    config.validate()
+    if plots is not None and plots.exists() and not plots.is_dir():
+        from lssm_cli.errors import UsageError
+
+        raise UsageError(f"--plots {plots}: exists and is not a directory")
+    run = start_or_resume(world, config, out, resume, layout_path=str(env))
+
+    with progress(quiet) as bar:
+        task = bar.add_task("explore", total=run.config.steps, completed=run.t, rate="")
+        ref_task = None
+
+        def on_progress(done: int, total: int, rate: float) -> None:
+            bar.update(task, completed=done, rate=f"{rate:,.0f} steps/s")
+
+        def on_reference(done: int, total: int, rate: float) -> None:
+            nonlocal ref_task
+            if ref_task is None:
+                ref_task = bar.add_task("ig reference", total=total, rate="")
+            bar.update(ref_task, completed=done, rate=f"{rate:,.0f} steps/s")
+
+        run_to_file(run, out, on_progress=on_progress, on_reference_progress=on_reference, checkpoint_every=checkpoint_every)
+
+    summary = summarise(run, out)
+    summary["plots"] = []
+    if plots is not None:
+        from lssm_cli.explore.plots import plot_run
+
+        label = _label(run.config)
+        lava = summary["lava"]
+        paths = plot_run(
+            world, run.visit_counts(), run.action_counts(), plots, label, prefix=f"{out.stem}-",
+            reference_ig=run.reference_ig_visits if world.has_lava and run.config.criterion != "ig" else None,
+            ratio_vs_ig=lava["ratio_vs_ig"] if lava else None,
+        )
+        summary["plots"] = [str(p) for p in paths]
+    if json_out:
+        print_json(summary)
+        return
+    typer.echo(_render_visits(world, run.visit_counts()))
+    if not quiet:
+        msg = (
+            f"{_label(run.config)} on {world.name}: {run.t} steps ({summary['steps_per_s']:,.0f} steps/s), "
+            f"seed {run.config.seed}, written to {out}"
+        )
+        if summary["lava"] and summary["lava"]["ratio_vs_ig"] is not None:
+            msg += f"; lava visits relative to IG: {summary['lava']['ratio_vs_ig']:.3f}"
+        stderr.print(msg)
+
+
+def _label(cfg: ExploreConfig) -> str:
+    if cfg.criterion == "eg":
+        return f"EG{' (sequences)' if cfg.sequences else ''}, T = {cfg.horizon}{' (warm start)' if cfg.warm_start else ''}"
+    return {"ig": "IG", "novelty": "Novelty", "surprise": "Surprise"}[cfg.criterion]
+
+
+def _render_visits(world, visits) -> str:
+    """The visit counts drawn on the map (walls as #)."""
+    width = max(len(str(int(v))) for v in visits)
+    lines = []
+    for y in range(world.height):
+        cells = []
+        for x in range(world.width):
+            s = world.index[y, x]
+            cells.append("#".rjust(width) if s < 0 else str(int(visits[s])).rjust(width))
+        lines.append(" ".join(cells))
+    return "\n".join(lines)

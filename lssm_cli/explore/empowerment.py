@@ -1,0 +1,183 @@
+"""Empowerment of a discrete forward model: the channel capacity of the T-step channel
+``p(s_{T+1} | s, a_{1:T})`` (eq. 4.5), computed by Blahut-Arimoto (Arimoto 1972, Blahut 1972).
+
+Everything is batched: ``blahut_arimoto`` solves a stack of channels at once (each problem
+stops at its own iteration, so a batch gives the same numbers as solving one at a time) and
+``t_step_channels`` builds the channels of many candidate models that differ from a base
+predictive in a few rows (the "try an action, update a copy of the model" of Algorithm 2)
+without copying the model. Natural logarithms (nats) throughout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+BA_TOL = 1e-6
+"""Stop when the capacity estimate changes by less than this between iterations (A.3.3)."""
+BA_MAX_ITER = 1000
+"""... or after this many iterations, whichever comes first (A.3.3)."""
+
+_TINY = 1e-300
+
+
+@dataclass
+class BAResult:
+    """Blahut-Arimoto solutions of a batch of channels.
+
+    Attributes:
+        capacity: (...) channel capacity estimates in nats, I(q) at the last iteration.
+        source: (..., N) the capacity-achieving input distributions q (for empowerment:
+            the source distribution omega(a_{1:T} | s) over action sequences).
+        iterations: (...) Blahut-Arimoto updates done for each problem.
+    """
+
+    capacity: np.ndarray
+    source: np.ndarray
+    iterations: np.ndarray
+
+
+def blahut_arimoto(channel, tol: float = BA_TOL, max_iter: int = BA_MAX_ITER, init=None) -> BAResult:
+    """Capacity of discrete memoryless channels ``p(y | x)``, by default from the uniform input.
+
+    Iterates ``D_i = KL(p(. | x_i) || r)``, ``r = q p``, ``q_i <- q_i exp(D_i) / Z``; the
+    estimate after k updates is ``I(q_k) = sum_i q_i D_i``. A problem stops once
+    ``|I(q_k) - I(q_{k-1})| < tol`` or at ``k = max_iter``.
+
+    Args:
+        channel: (..., N, M) rows are the output distributions of the N inputs.
+        tol, max_iter: the stopping rule (defaults: appendix A.3.3).
+        init: optional (..., N) positive input distributions to start from (a warm start;
+            the result then differs from the uniform start by up to the error the stopping
+            rule leaves).
+
+    Returns:
+        BAResult with capacity (...), source (..., N), iterations (...).
+    """
+    c = np.asarray(channel, dtype=np.float64)
+    if c.ndim < 2:
+        raise ValueError(f"channel must have shape (..., N, M), got {c.shape}")
+    batch, (n, m) = c.shape[:-2], c.shape[-2:]
+    c = c.reshape(-1, n, m)
+    b = len(c)
+    positive = bool((c > 0).all())
+    neg_h = (c * np.log(np.where(c > 0, c, 1.0))).sum(-1)  # (B, N), 0 ln 0 = 0
+    capacity = np.empty(b)
+    source = np.empty((b, n))
+    iterations = np.zeros(b, dtype=np.int64)
+    if b == 0:
+        return BAResult(capacity.reshape(batch), source.reshape(*batch, n), iterations.reshape(batch))
+    active = np.arange(b)
+    ca, nha = c, neg_h
+    if init is None:
+        q = np.full((b, n), 1.0 / n)
+    else:
+        q = np.array(np.broadcast_to(init, (*batch, n)), dtype=np.float64).reshape(b, n)
+        q /= q.sum(-1, keepdims=True)
+    prev = None
+    for it in range(max_iter + 1):
+        logr = np.matmul(q[:, None, :], ca)  # (b, 1, M) output marginal r
+        if not positive:  # r_j can only vanish where a column has zeros
+            np.maximum(logr, _TINY, out=logr)
+        np.log(logr, out=logr)
+        d = np.matmul(ca, logr.transpose(0, 2, 1))[:, :, 0]  # (b, N)
+        np.subtract(nha, d, out=d)  # D_i = KL(p(. | x_i) || r) >= 0
+        est = np.matmul(q[:, None, :], d[:, :, None])[:, 0, 0]
+        if prev is not None:
+            done = np.abs(est - prev) < tol
+            if it == max_iter:
+                done[:] = True
+            if done.any():
+                idx = active[done]
+                capacity[idx], source[idx], iterations[idx] = est[done], q[done], it
+                keep = ~done
+                if not keep.any():
+                    break
+                active, ca, nha, q, d, est = active[keep], ca[keep], nha[keep], q[keep], d[keep], est[keep]
+        prev = est
+        # r >= q_i p(. | x_i) gives D_i <= -ln q_i, so q_i exp(D_i) <= 1 never overflows
+        np.exp(d, out=d)
+        q = q * d
+        q /= q.sum(-1, keepdims=True)
+    return BAResult(capacity.reshape(batch), source.reshape(*batch, n), iterations.reshape(batch))
+
+
+def t_step_channels(
+    predictive: np.ndarray,
+    states,
+    horizon: int,
+    rows: np.ndarray | None = None,
+    new_rows: np.ndarray | None = None,
+) -> np.ndarray:
+    """T-step channels ``p(s_{T+1} | s, a_{1:T})`` of K candidate models.
+
+    Candidate k is ``predictive`` with the rows ``(s, a) = rows[k, j]`` replaced by
+    ``new_rows[k, j]``. Action sequences are in lexicographic order (a_1 most significant):
+    sequence index ``sum_t a_t A^(T-t)``.
+
+    Args:
+        predictive: (S, A, S) base model ``p(s' | s, a)``.
+        states: start state of each candidate, (K,) or a scalar (then K is taken from rows,
+            or 1 without rows).
+        horizon: T >= 1.
+        rows: (K, J, 2) int ``(state, action)`` of the replaced rows, unique within a
+            candidate; ``-1`` entries are padding.
+        new_rows: (K, J, S) the replacing rows.
+
+    Returns:
+        (K, A^T, S) channels.
+    """
+    p = np.asarray(predictive, dtype=np.float64)
+    s_n, a_n, _ = p.shape
+    k = len(rows) if rows is not None else np.size(states)
+    states = np.broadcast_to(np.asarray(states, dtype=np.int64), (k,))
+    if rows is None:
+        rows = np.full((k, 0, 2), -1, dtype=np.int64)
+        new_rows = np.zeros((k, 0, s_n))
+    rows = np.asarray(rows, dtype=np.int64)
+    valid = rows[..., 0] >= 0
+    kk = np.arange(k)
+    # first step: the start state's rows, with its replaced rows swapped in exactly
+    chan = p[states].copy()  # (K, A, S)
+    first = valid & (rows[..., 0] == states[:, None])
+    for j in range(rows.shape[1]):
+        sel = first[:, j]
+        if sel.any():
+            chan[kk[sel], rows[sel, j, 1]] = new_rows[sel, j]
+    if horizon == 1:
+        return chan
+    # later steps: chan @ P for all candidates in one product, then each candidate's own
+    # rows added as corrections w_{s_j} (new_row_j - old_row_j) at action slot a_j
+    flat = p.reshape(s_n, a_n * s_n)
+    delta = np.where(valid[..., None], new_rows - p[np.maximum(rows[..., 0], 0), np.maximum(rows[..., 1], 0)], 0.0)
+    for _ in range(1, horizon):
+        r_n = chan.shape[1]
+        nxt = (chan.reshape(k * r_n, s_n) @ flat).reshape(k, r_n, a_n, s_n)
+        for j in range(rows.shape[1]):
+            sel = valid[:, j]
+            if not sel.any():
+                continue
+            ks = kk[sel]
+            w = chan[ks, :, rows[sel, j, 0]]  # (k', R) probability of being in s_j
+            nxt[ks, :, rows[sel, j, 1]] += w[:, :, None] * delta[sel, j][:, None, :]
+        chan = nxt.reshape(k, r_n * a_n, s_n)
+    return chan
+
+
+def empowerment(predictive: np.ndarray, states, horizon: int, tol: float = BA_TOL, max_iter: int = BA_MAX_ITER) -> np.ndarray:
+    """Empowerment E^T(s) (eq. 4.5) of each state in ``states`` under ``predictive``, in nats."""
+    scalar = np.ndim(states) == 0
+    chan = t_step_channels(predictive, np.atleast_1d(states), horizon)
+    cap = blahut_arimoto(chan, tol, max_iter).capacity
+    return cap[0] if scalar else cap
+
+
+def empowerment_map(predictive: np.ndarray, horizon: int, tol: float = BA_TOL, max_iter: int = BA_MAX_ITER) -> np.ndarray:
+    """(S,) empowerment of every state (the "empowerment landscape")."""
+    s_n = np.asarray(predictive).shape[0]
+    out = np.empty(s_n)
+    chunk = max(1, 2_000_000 // (np.asarray(predictive).shape[1] ** horizon * s_n))
+    for i in range(0, s_n, chunk):
+        out[i : i + chunk] = empowerment(predictive, np.arange(i, min(i + chunk, s_n)), horizon, tol, max_iter)
+    return out

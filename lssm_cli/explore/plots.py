@@ -1,0 +1,121 @@
+"""Visitation heatmaps in the style of thesis figures 4.1-4.4 (dark blue: visited most,
+white: least, walls grey, lava outlined in orange), action frequencies, and the lava-visit
+ratio against information gain of figure 4.2f."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from lssm_cli.errors import UsageError
+from lssm_cli.explore.grid import GridWorld
+
+LAVA_COLOR = "#ff8c00"
+WALL_COLOR = "#7f7f7f"
+
+
+def _pyplot():
+    try:
+        import matplotlib
+    except ImportError:
+        raise UsageError("--plots needs matplotlib: pip install 'lssm[plots]'") from None
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_visits(world: GridWorld, visits: np.ndarray, path: str | Path, title: str = "") -> Path:
+    """Heatmap of ``visits`` (S,) over the map; returns the path written."""
+    plt = _pyplot()
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Rectangle
+
+    grid = np.full((world.height, world.width), np.nan)
+    grid[world.cells[:, 1], world.cells[:, 0]] = visits
+    fig_w = max(2.5, 0.45 * world.width + 1.4)
+    fig_h = max(1.4, 0.45 * world.height + 0.8)
+    fig, ax = plt.subplots(figsize=(fig_w, fig_h))
+    ax.set_facecolor(WALL_COLOR)
+    ax.imshow(np.where(np.isnan(grid), 0, 1), cmap=ListedColormap([WALL_COLOR, "white"]), vmin=0, vmax=1, interpolation="nearest")
+    lo, hi = float(np.min(visits)), float(np.max(visits))
+    im = ax.imshow(np.ma.masked_invalid(grid), cmap="Blues", vmin=lo, vmax=hi if hi > lo else lo + 1, interpolation="nearest")
+    for s in np.flatnonzero(world.lava):
+        x, y = world.cells[s]
+        ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, fill=False, edgecolor=LAVA_COLOR, lw=2.5))
+    sx, sy = world.cells[world.start]
+    ax.text(sx, sy, "S", ha="center", va="center", fontsize=7, color="red")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).ax.tick_params(labelsize=7)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_actions(world: GridWorld, action_counts: np.ndarray, path: str | Path, title: str = "") -> Path:
+    """Bar chart of how often each action index was executed."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(max(3.0, 0.5 * world.num_actions + 1.5), 2.4))
+    labels = [f"{i}:{a}" for i, a in enumerate(world.actions)]
+    ax.bar(np.arange(len(labels)), action_counts, color="tab:blue")
+    ax.set_xticks(np.arange(len(labels)), labels, rotation=45 if len(labels) > 5 else 0, fontsize=7)
+    ax.set_ylabel("executed", fontsize=8)
+    ax.tick_params(labelsize=7)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_lava_ratio(label: str, ratio_vs_ig: float, path: str | Path) -> Path:
+    """Figure 4.2f: lava visits relative to other visits, normalised to the IG explorer."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(3.0, 2.4))
+    ax.bar([0, 1], [1.0, ratio_vs_ig], color=["tab:gray", "tab:blue"])
+    ax.set_xticks([0, 1], ["IG", label], fontsize=8)
+    ax.axhline(1.0, color="black", lw=0.6, ls="--")
+    ax.set_ylabel("lava / other visits\n(relative to IG)", fontsize=8)
+    ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_run(
+    world: GridWorld,
+    visits: np.ndarray,
+    action_counts: np.ndarray,
+    out_dir: str | Path,
+    label: str,
+    prefix: str = "",
+    reference_ig: Optional[np.ndarray] = None,
+    ratio_vs_ig: Optional[float] = None,
+) -> list[Path]:
+    """All PNGs of one run into ``out_dir`` (created): ``{prefix}visits.png``,
+    ``{prefix}actions.png`` and, for lava maps, ``{prefix}ig_visits.png`` and
+    ``{prefix}lava_ratio.png``. Returns the paths written."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--plots {out}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [
+        plot_visits(world, visits, out / f"{prefix}visits.png", f"{world.name}: {label}"),
+        plot_actions(world, action_counts, out / f"{prefix}actions.png", f"{world.name}: {label}"),
+    ]
+    if reference_ig is not None:
+        paths.append(plot_visits(world, reference_ig, out / f"{prefix}ig_visits.png", f"{world.name}: IG (reference)"))
+    if ratio_vs_ig is not None and np.isfinite(ratio_vs_ig):
+        paths.append(plot_lava_ratio(label, ratio_vs_ig, out / f"{prefix}lava_ratio.png"))
+    return paths

@@ -1,0 +1,506 @@
+"""The exploration loop (Algorithm 2: one long rollout, no episodes) and its HDF5 record.
+
+Layout of a run file (format ``lssm-explore``, version 1; see docs/explore.md)::
+
+    /  attrs: format, format_version, config (JSON), layout (text), layout_path, env_name,
+              action_names (JSON), completed_steps, complete, seconds, created_at,
+              updated_at, lssm_version, rng_state (JSON), env_state, plus every config
+              field as its own attribute (criterion, horizon, steps, seed, samples, ...)
+    states (N,)  next_states (N,)  actions (N,)  resets (N,)     one row per step
+    visits (S,)                          state before each step, the start counted
+    counts (S, A, S)                     learned transition counts of the forward model
+    scores (D, K)  decision_steps (D,)  choices (D,)  candidates (K, L)
+    cells (S, 2)  lava (S,)  noise (S, A)  successor (S, A)
+    explorer/...                         resumable explorer state (EG: empowerment cache)
+    plan (P,)                            actions still to execute of the last decision
+    reference_ig/visits (S,)             lava maps: the information-gain run of figure 4.2f
+
+The file is only ever replaced by an atomic rename of a complete file: periodically while
+running, at the end, and when the loop is interrupted (KeyboardInterrupt, the CLI's
+SIGTERM exception, or any error), so an interrupted run keeps every finished step and can
+be resumed exactly (the RNG state, environment state and explorer caches are stored as of
+the start of the first unfinished step).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import h5py
+import numpy as np
+
+from lssm_cli.errors import DatasetError, UsageError
+from lssm_cli.explore.empowerment import BA_MAX_ITER, BA_TOL
+from lssm_cli.explore.explorers import CRITERIA, make_explorer
+from lssm_cli.explore.grid import GridEnv, GridWorld, parse_grid
+from lssm_cli.explore.model import DEFAULT_ALPHA, DirichletModel
+
+FORMAT_NAME = "lssm-explore"
+FORMAT_VERSION = 1
+STOCHASTIC_SAMPLES = 10
+"""Outcomes sampled per tried action in stochastic worlds (section 4.3)."""
+
+
+@dataclass(frozen=True)
+class ExploreConfig:
+    """Settings of one exploration run.
+
+    Attributes:
+        criterion: eg, ig, novelty or surprise.
+        horizon: empowerment horizon T (eg only).
+        steps: environment steps of the single rollout.
+        seed: seed of the one RNG behind every random draw (noise, resets).
+        samples: outcomes sampled per tried action; None: 1 in deterministic worlds, 10 else.
+        sequences: eg over action sequences (appendix A.3.4) instead of single actions.
+        alpha: Dirichlet prior concentration of the forward model.
+        ba_tol, ba_max_iter: Blahut-Arimoto stopping rule.
+        warm_start: start Blahut-Arimoto from earlier solutions (eg only; faster, not the
+            thesis's uniform start).
+    """
+
+    criterion: str = "eg"
+    horizon: int = 1
+    steps: int = 50_000
+    seed: int = 0
+    samples: Optional[int] = None
+    sequences: bool = False
+    alpha: float = DEFAULT_ALPHA
+    ba_tol: float = BA_TOL
+    ba_max_iter: int = BA_MAX_ITER
+    warm_start: bool = False
+
+    def validate(self) -> None:
+        if self.criterion not in CRITERIA:
+            raise UsageError(f"unknown criterion {self.criterion!r} (known: {', '.join(CRITERIA)})")
+        if self.horizon < 1:
+            raise UsageError(f"horizon must be at least 1, got {self.horizon}")
+        if self.steps < 1:
+            raise UsageError(f"steps must be at least 1, got {self.steps}")
+        if self.samples is not None and self.samples < 1:
+            raise UsageError(f"samples must be at least 1, got {self.samples}")
+        if self.sequences and self.criterion != "eg":
+            raise UsageError("--sequences applies to --criterion eg only")
+        if self.warm_start and self.criterion != "eg":
+            raise UsageError("--warm-start applies to --criterion eg only")
+        if not self.alpha > 0:
+            raise UsageError(f"alpha must be positive, got {self.alpha}")
+
+    def resolved_samples(self, world: GridWorld) -> int:
+        if self.samples is not None:
+            return int(self.samples)
+        return 1 if world.deterministic else STOCHASTIC_SAMPLES
+
+    def identity(self) -> dict[str, Any]:
+        """The fields a resumed run must share with the file it continues (all but steps)."""
+        d = asdict(self)
+        d.pop("steps")
+        return d
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _lssm_version() -> str:
+    from lssm_cli import __version__
+
+    return __version__
+
+
+@dataclass
+class _Snapshot:
+    """Everything outside the step records, as of the start of the next step to run."""
+
+    rng_state: dict
+    env_state: int
+    explorer: dict[str, np.ndarray]
+    plan: list[int]
+
+
+class ExplorationRun:
+    """The state of one exploration run; ``advance`` runs steps, ``save`` writes the file.
+
+    Args:
+        world: the layout.
+        config: the settings.
+        layout_path: where the layout was read from (recorded only).
+    """
+
+    def __init__(self, world: GridWorld, config: ExploreConfig, layout_path: str = ""):
+        config.validate()
+        self.world, self.config, self.layout_path = world, config, str(layout_path)
+        s_n, a_n = world.num_states, world.num_actions
+        self.samples = config.resolved_samples(world)
+        self.rng = np.random.default_rng(config.seed)
+        self.env = GridEnv(world, self.rng)
+        self.model = DirichletModel(s_n, a_n, config.alpha)
+        self.visits = np.zeros(s_n, dtype=np.int64)
+        self.explorer = make_explorer(
+            config.criterion, world, self.env, self.model, self.visits, self.samples,
+            horizon=config.horizon, sequences=config.sequences, tol=config.ba_tol, max_iter=config.ba_max_iter,
+            warm_start=config.warm_start,
+        )
+        n, k = config.steps, len(self.explorer.candidates)
+        self.states = np.zeros(n, dtype=np.int32)
+        self.next_states = np.zeros(n, dtype=np.int32)
+        self.actions = np.zeros(n, dtype=np.int16)
+        self.resets = np.zeros(n, dtype=bool)
+        self.scores = np.zeros((n, k))
+        self.decision_steps = np.zeros(n, dtype=np.int64)
+        self.choices = np.zeros(n, dtype=np.int64)
+        self.decisions = 0
+        self.t = 0
+        self.plan: list[int] = []
+        self.seconds = 0.0
+        self.created_at = _now()
+        self.reference_ig_visits: Optional[np.ndarray] = None
+        self._snap = self._snapshot()
+
+    @property
+    def complete(self) -> bool:
+        return self.t >= self.config.steps
+
+    def _snapshot(self) -> _Snapshot:
+        return _Snapshot(self.rng.bit_generator.state, self.env.state, self.explorer.state_arrays(), list(self.plan))
+
+    def extend(self, steps: int) -> None:
+        """Raise the step budget to ``steps`` (a resumed run asked to go further)."""
+        if steps < self.t:
+            raise UsageError(f"--steps {steps} is below the {self.t} steps the file already holds")
+        grow = steps - len(self.states)
+        if grow > 0:
+            pad = lambda a: np.concatenate([a, np.zeros((grow,) + a.shape[1:], dtype=a.dtype)])  # noqa: E731
+            for name in ("states", "next_states", "actions", "resets", "scores", "decision_steps", "choices"):
+                setattr(self, name, pad(getattr(self, name)))
+        if steps != self.config.steps:
+            self.reference_ig_visits = None  # the reference must match the step count
+        self.config = ExploreConfig(**{**asdict(self.config), "steps": int(steps)})
+
+    def advance(
+        self,
+        on_progress: Callable[[int, int, float], None] | None = None,
+        checkpoint: Callable[[], None] | None = None,
+        checkpoint_every: float = 300.0,
+        progress_every: float = 0.2,
+    ) -> None:
+        """Run the remaining steps. ``on_progress(done, total, steps_per_s)`` is called every
+        ``progress_every`` seconds and at the end; ``checkpoint()`` every
+        ``checkpoint_every`` seconds (it should call ``save``)."""
+        w, env, model, ex = self.world, self.env, self.model, self.explorer
+        total = self.config.steps
+        start_t, t0 = self.t, time.perf_counter()
+        last_progress = last_ckpt = t0
+        seconds0 = self.seconds
+        try:
+            while self.t < total:
+                t = self.t
+                s = env.state
+                self.visits[s] += 1  # a visit is the state before a step, counted before deciding
+                plan = self.plan
+                if not plan:
+                    dec = ex.decide(s)
+                    d = self.decisions
+                    self.scores[d], self.decision_steps[d], self.choices[d] = dec.scores, t, dec.choice
+                    plan = list(dec.plan)
+                a = plan.pop(0)
+                s2, reset = env.step(a)
+                # commit: everything below only records the step
+                model.update(s, a, s2)
+                ex.observed(s, a, s2)
+                self.states[t], self.actions[t], self.next_states[t], self.resets[t] = s, a, s2, reset
+                if plan is not self.plan:
+                    self.decisions += 1
+                self.plan = [] if reset else plan
+                self.t = t + 1
+                self._snap = self._snapshot()
+                now = time.perf_counter()
+                self.seconds = seconds0 + (now - t0)
+                if on_progress is not None and now - last_progress >= progress_every:
+                    last_progress = now
+                    on_progress(self.t, total, (self.t - start_t) / max(now - t0, 1e-9))
+                if checkpoint is not None and now - last_ckpt >= checkpoint_every:
+                    checkpoint()
+                    last_ckpt = time.perf_counter()
+        except BaseException:
+            self._resync()  # drop the half-done step, so the object stays consistent
+            raise
+        finally:
+            self.seconds = seconds0 + (time.perf_counter() - t0)
+        if on_progress is not None:
+            on_progress(self.t, total, (self.t - start_t) / max(self.seconds - seconds0, 1e-9))
+
+    def _resync(self) -> None:
+        """Rebuild model, visits, RNG, env and explorer state from the finished steps."""
+        counts = self.counts()
+        self.model.counts[:] = counts
+        self.model.total[:] = counts.sum(2)
+        self.model._pred[:] = self.model.rows(self.model.counts, self.model.total)
+        self.visits[:] = self.visit_counts()
+        snap = self._snap
+        self.rng.bit_generator.state = snap.rng_state
+        self.env.state = snap.env_state
+        self.explorer.load_state_arrays(snap.explorer)
+        self.plan = list(snap.plan)
+
+    # -- results ---------------------------------------------------------------------
+    def counts(self) -> np.ndarray:
+        """Learned transition counts of the finished steps, (S, A, S)."""
+        s_n, a_n = self.world.num_states, self.world.num_actions
+        c = np.zeros(s_n * a_n * s_n, dtype=np.int64)
+        t = self.t
+        np.add.at(c, (self.states[:t].astype(np.int64) * a_n + self.actions[:t]) * s_n + self.next_states[:t], 1)
+        return c.reshape(s_n, a_n, s_n)
+
+    def visit_counts(self) -> np.ndarray:
+        return np.bincount(self.states[: self.t], minlength=self.world.num_states).astype(np.int64)
+
+    def action_counts(self) -> np.ndarray:
+        return np.bincount(self.actions[: self.t], minlength=self.world.num_actions).astype(np.int64)
+
+    def steps_per_second(self) -> float:
+        return self.t / self.seconds if self.seconds > 0 else 0.0
+
+    # -- file ------------------------------------------------------------------------
+    def save(self, path: str | Path) -> None:
+        """Write the run atomically (temporary file in the same directory, then rename)."""
+        path = Path(path)
+        tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
+        snap = self._snap
+        d = self.decisions
+        try:
+            with h5py.File(tmp, "w") as f:
+                a = f.attrs
+                a["format"] = FORMAT_NAME
+                a["format_version"] = FORMAT_VERSION
+                a["config"] = json.dumps(asdict(self.config), sort_keys=True)
+                for k, v in asdict(self.config).items():
+                    a[k] = -1 if v is None else v
+                a["samples_used"] = self.samples
+                a["log_base"] = "e"
+                a["layout"] = self.world.source
+                a["layout_path"] = self.layout_path
+                a["env_name"] = self.world.name
+                a["action_names"] = json.dumps(list(self.world.actions))
+                a["completed_steps"] = self.t
+                a["complete"] = self.complete
+                a["seconds"] = self.seconds
+                a["steps_per_s"] = self.steps_per_second()
+                a["created_at"] = self.created_at
+                a["updated_at"] = _now()
+                a["lssm_version"] = _lssm_version()
+                a["rng_state"] = json.dumps(snap.rng_state)
+                a["env_state"] = snap.env_state
+                t = self.t
+                f["states"] = self.states[:t]
+                f["next_states"] = self.next_states[:t]
+                f["actions"] = self.actions[:t]
+                f["resets"] = self.resets[:t]
+                f["visits"] = self.visit_counts()
+                f["counts"] = self.counts()
+                f["scores"] = self.scores[:d]
+                f["decision_steps"] = self.decision_steps[:d]
+                f["choices"] = self.choices[:d]
+                f["candidates"] = self.explorer.candidates.astype(np.int16)
+                f["plan"] = np.asarray(snap.plan, dtype=np.int16)
+                f["cells"] = self.world.cells
+                f["lava"] = self.world.lava
+                f["noise"] = self.world.noise
+                f["successor"] = self.world.successor
+                g = f.create_group("explorer")
+                for k, v in snap.explorer.items():
+                    g[k] = v
+                if self.reference_ig_visits is not None:
+                    r = f.create_group("reference_ig")
+                    r["visits"] = self.reference_ig_visits
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ExplorationRun":
+        """Rebuild a run from its file, ready to ``advance`` where it stopped."""
+        path = Path(path)
+        f = _open(path)
+        with f:
+            a = f.attrs
+            try:
+                cfg = json.loads(a["config"])
+                world = parse_grid(str(a["layout"]), name=str(a["env_name"]), where=f"{path} (stored layout)")
+                run = cls(world, ExploreConfig(**cfg), layout_path=str(a["layout_path"]))
+                t = int(a["completed_steps"])
+                d = len(f["decision_steps"])
+                for name in ("states", "next_states", "actions", "resets"):
+                    getattr(run, name)[:t] = f[name][()]
+                run.scores[:d], run.decision_steps[:d], run.choices[:d] = f["scores"][()], f["decision_steps"][()], f["choices"][()]
+                run.t, run.decisions = t, d
+                run.seconds = float(a["seconds"])
+                run.created_at = str(a["created_at"])
+                run.rng.bit_generator.state = json.loads(a["rng_state"])
+                run.env.state = int(a["env_state"])
+                run.plan = [int(x) for x in f["plan"][()]]
+                run.explorer.load_state_arrays({k: f["explorer"][k][()] for k in f["explorer"]})
+                if "reference_ig" in f:
+                    run.reference_ig_visits = f["reference_ig/visits"][()]
+            except (KeyError, ValueError, TypeError) as e:
+                raise DatasetError(f"{path}: damaged exploration run: {e}") from None
+        run._snap = run._snapshot()
+        run._resync()
+        return run
+
+    def reference_information_gain(
+        self, on_progress: Callable[[int, int, float], None] | None = None
+    ) -> np.ndarray:
+        """Visits of an information-gain run with the same seed and steps (figure 4.2f's
+        reference); kept in ``reference_ig_visits``."""
+        if self.config.criterion == "ig" and not self.config.sequences:
+            self.reference_ig_visits = self.visit_counts()
+        else:
+            cfg = ExploreConfig(
+                **{**asdict(self.config), "criterion": "ig", "horizon": 1, "sequences": False, "warm_start": False}
+            )
+            ref = ExplorationRun(self.world, cfg, self.layout_path)
+            ref.advance(on_progress=on_progress)
+            self.reference_ig_visits = ref.visit_counts()
+        return self.reference_ig_visits
+
+
+def _open(path: Path) -> h5py.File:
+    if not path.exists():
+        raise DatasetError(f"{path}: no such file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise DatasetError(f"{path}: not a readable HDF5 file: {e}") from None
+    if f.attrs.get("format") != FORMAT_NAME:
+        f.close()
+        raise DatasetError(f"{path}: not an lssm exploration run (no '{FORMAT_NAME}' format attribute)")
+    if int(f.attrs.get("format_version", -1)) > FORMAT_VERSION:
+        f.close()
+        raise DatasetError(f"{path}: exploration format version is newer than this lssm reads; upgrade lssm")
+    return f
+
+
+def lava_visit_ratio(world: GridWorld, visits: np.ndarray) -> float:
+    """Visits of lava cells over visits of all other cells (figure 4.2f before normalising)."""
+    lava = int(visits[world.lava].sum())
+    other = int(visits[~world.lava].sum())
+    return lava / other if other else float("nan")
+
+
+def summarise(run: ExplorationRun, path: str | Path | None = None) -> dict[str, Any]:
+    """The ``--json`` summary of a run."""
+    w, cfg = run.world, run.config
+    visits = run.visit_counts()
+    out: dict[str, Any] = {
+        "file": None if path is None else str(path),
+        "env": w.name,
+        "layout": run.layout_path,
+        "criterion": cfg.criterion,
+        "horizon": cfg.horizon,
+        "sequences": cfg.sequences,
+        "seed": cfg.seed,
+        "samples": run.samples,
+        "steps": cfg.steps,
+        "completed_steps": run.t,
+        "complete": run.complete,
+        "seconds": round(run.seconds, 3),
+        "steps_per_s": round(run.steps_per_second(), 1),
+        "visits": visits.tolist(),
+        "cells": w.cells.tolist(),
+        "actions": list(w.actions),
+        "action_counts": run.action_counts().tolist(),
+        "lava": None,
+    }
+    if w.has_lava:
+        ratio = lava_visit_ratio(w, visits)
+        lava: dict[str, Any] = {
+            "cells": int(w.lava.sum()),
+            "visits": int(visits[w.lava].sum()),
+            "visit_ratio": ratio,
+            "ig_visit_ratio": None,
+            "ratio_vs_ig": None,
+        }
+        if run.reference_ig_visits is not None:
+            ig = lava_visit_ratio(w, run.reference_ig_visits)
+            lava["ig_visits"] = run.reference_ig_visits.tolist()
+            lava["ig_visit_ratio"] = ig
+            lava["ratio_vs_ig"] = ratio / ig if ig else None
+        out["lava"] = lava
+    return out
+
+
+def check_out_path(path: Path, overwrite: bool, resume: bool) -> None:
+    """Usage errors for ``--out`` before any work is done; creates nothing."""
+    if overwrite and resume:
+        raise UsageError("--overwrite and --resume exclude each other")
+    if path.is_dir():
+        raise UsageError(f"{path}: is a directory; give a file name for the run")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise UsageError(f"{path}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"{path}: directory {parent} is not writable")
+    if path.exists() and not (overwrite or resume):
+        raise UsageError(f"{path}: already exists; pass --overwrite or --resume")
+
+
+def start_or_resume(
+    world: GridWorld, config: ExploreConfig, out: Path, resume: bool, layout_path: str = ""
+) -> ExplorationRun:
+    """A fresh run, or (``resume`` and ``out`` exists) the run stored in ``out``, checked to
+    have the same layout and settings and extended to ``config.steps``."""
+    config.validate()
+    if not (resume and out.exists()):
+        return ExplorationRun(world, config, layout_path)
+    run = ExplorationRun.load(out)
+    if run.world.source != world.source:
+        raise UsageError(f"{out}: cannot resume: it was run on another layout ({run.layout_path or run.world.name})")
+    mine, theirs = config.identity(), run.config.identity()
+    if config.samples is None:
+        mine["samples"] = theirs["samples"]
+    diff = [k for k in mine if mine[k] != theirs[k]]
+    if diff:
+        what = ", ".join(f"{k}={theirs[k]!r}" for k in diff)
+        raise UsageError(f"{out}: cannot resume: the file was run with {what}")
+    run.extend(config.steps)
+    return run
+
+
+def read_config(path: str | Path) -> ExploreConfig:
+    """The settings stored in a run file."""
+    path = Path(path)
+    with _open(path) as f:
+        try:
+            return ExploreConfig(**json.loads(f.attrs["config"]))
+        except (KeyError, ValueError, TypeError) as e:
+            raise DatasetError(f"{path}: damaged exploration run: {e}") from None
+
+
+def run_to_file(
+    run: ExplorationRun,
+    out: str | Path,
+    on_progress: Callable[[int, int, float], None] | None = None,
+    on_reference_progress: Callable[[int, int, float], None] | None = None,
+    checkpoint_every: float = 300.0,
+) -> None:
+    """Advance ``run`` to its step budget, saving it to ``out`` every ``checkpoint_every``
+    seconds, at the end, and when interrupted (then re-raising); lava maps then get the
+    information-gain reference of figure 4.2f, saved too."""
+    out = Path(out)
+    try:
+        run.advance(on_progress=on_progress, checkpoint=lambda: run.save(out), checkpoint_every=checkpoint_every)
+    except BaseException:
+        run.save(out)
+        raise
+    run.save(out)
+    if run.world.has_lava and run.reference_ig_visits is None:
+        run.reference_information_gain(on_reference_progress)
+        run.save(out)
