@@ -55,6 +55,7 @@ class MBACParams(BaseModel):
     value_lr: float = Field(3e-4, gt=0, description="Adam learning rate of the value function.")
     target_rate: float = Field(5e-3, gt=0, le=1, description="Target network rate alpha in eq. 3.10.")
     critic: Literal["value", "mc"] = Field("value", description="value: eq. 3.13 with V; mc: Monte Carlo sum over the horizon.")
+    prev_actions: int = Field(0, ge=0, description="Previous actions the policy and value also see (eq. 3.14); 0: pi(u | z, goal).")
     init_std: float = Field(0.5, gt=0, description="Initial policy standard deviation (before tanh).")
     min_std: float = Field(0.01, gt=0, description="Smallest policy standard deviation.")
     log_every: int = Field(50, ge=1, description="Steps between metrics lines.")
@@ -87,11 +88,12 @@ def mlp(inp: int, out: int, hidden: int, layers: int) -> nn.Sequential:
 
 
 class Policy(nn.Module):
-    """pi(u | state, goal): tanh-squashed diagonal Gaussian (eq. 3.11), u in [-1, 1]."""
+    """pi(u | state, c): tanh-squashed diagonal Gaussian (eq. 3.11), u in [-1, 1]; the
+    condition c is the goal, followed by the last ``prev_actions`` actions (eq. 3.14)."""
 
-    def __init__(self, state_dim: int, goal_dim: int, act_dim: int, p: MBACParams):
+    def __init__(self, state_dim: int, cond_dim: int, act_dim: int, p: MBACParams):
         super().__init__()
-        self.net = mlp(state_dim + goal_dim, 2 * act_dim, p.hidden, p.layers)
+        self.net = mlp(state_dim + cond_dim, 2 * act_dim, p.hidden, p.layers)
         self.act_dim = act_dim
         self.min_std = p.min_std
         self.std_offset = math.log(math.expm1(p.init_std))  # softplus(offset) = init_std
@@ -109,11 +111,11 @@ class Policy(nn.Module):
 
 
 class Value(nn.Module):
-    """V(state, goal), dense with tanh."""
+    """V(state, c), dense with tanh; c as for the policy."""
 
-    def __init__(self, state_dim: int, goal_dim: int, p: MBACParams):
+    def __init__(self, state_dim: int, cond_dim: int, p: MBACParams):
         super().__init__()
-        self.net = mlp(state_dim + goal_dim, 1, p.hidden, p.layers)
+        self.net = mlp(state_dim + cond_dim, 1, p.hidden, p.layers)
 
     def forward(self, state: Tensor, goal: Tensor) -> Tensor:
         return self.net(torch.cat([state, goal], -1)).squeeze(-1)
@@ -127,9 +129,19 @@ class MBACAgent(nn.Module):
         self.model = model
         for q in model.parameters():
             q.requires_grad_(False)
-        self.policy = Policy(model.state_dim, model.goal_dim, model.act_dim, p)
-        self.value = Value(model.state_dim, model.goal_dim, p)
-        self.target = Value(model.state_dim, model.goal_dim, p)
+        self.prev_actions = p.prev_actions
+        cond = model.goal_dim + p.prev_actions * model.act_dim
+        self.policy = Policy(model.state_dim, cond, model.act_dim, p)
+        self.value = Value(model.state_dim, cond, p)
+        self.target = Value(model.state_dim, cond, p)
+
+    def condition(self, goal: Tensor, prev: Tensor) -> Tensor:
+        """[goal, u_{t-k}, ..., u_{t-1}] (prev: (B, k * act_dim), oldest first)."""
+        return torch.cat([goal, prev], -1)
+
+    def shift(self, prev: Tensor, u: Tensor) -> Tensor:
+        """The previous-action window after taking ``u``."""
+        return torch.cat([prev[:, u.shape[-1] :], u], -1) if self.prev_actions else prev
         self.target.load_state_dict(self.value.state_dict())
         for q in self.target.parameters():
             q.requires_grad_(False)
@@ -161,24 +173,31 @@ def soft_update(target: nn.Module, source: nn.Module, rate: float) -> None:
         t.mul_(1.0 - rate).add_(s, alpha=rate)
 
 
-def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int) -> tuple[Tensor, Tensor, Tensor]:
+def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int, prev: Tensor | None = None):
     """Roll the policy through the model for ``horizon`` steps (eq. 3.7) with reparameterised
-    samples. Returns states (B, H+1, S), actions (B, H, A), rewards (B, H)."""
-    states, actions, rewards = [state], [], []
+    samples. ``prev`` (B, k * act_dim) holds the actions before the start (zeros if None).
+    Returns states (B, H+1, S), actions (B, H, A), rewards (B, H) and the policy conditions
+    (B, H+1, C) of every state."""
+    if prev is None:
+        prev = state.new_zeros(state.shape[0], agent.prev_actions * agent.model.act_dim)
+    states, actions, rewards, conds = [state], [], [], [agent.condition(goal, prev)]
     for _ in range(horizon):
-        u = agent.policy(state, goal)
+        u = agent.policy(state, conds[-1])
         rewards.append(agent.model.reward(state, u, goal))
         actions.append(u)
         state = agent.model.imagine(state, u, sample=True)
+        prev = agent.shift(prev, u)
         states.append(state)
-    return torch.stack(states, 1), torch.stack(actions, 1), torch.stack(rewards, 1)
+        conds.append(agent.condition(goal, prev))
+    return torch.stack(states, 1), torch.stack(actions, 1), torch.stack(rewards, 1), torch.stack(conds, 1)
 
 
 @torch.no_grad()
-def filtered_start_states(model: LatentModel, data: Sequences) -> tuple[Tensor, Tensor]:
-    """Latent states filtered (posterior means) at every step of every episode, and the goal
-    at each: the pool imagined rollouts start from. (N, state_dim), (N, goal_dim)."""
-    states, goals = [], []
+def filtered_start_states(model: LatentModel, data: Sequences, prev_actions: int = 0) -> tuple[Tensor, Tensor, Tensor]:
+    """Latent states filtered (posterior means) at every step of every episode, the goal at
+    each, and the ``prev_actions`` actions before each (zeros before the episode): the pool
+    imagined rollouts start from. (N, state_dim), (N, goal_dim), (N, prev_actions * act_dim)."""
+    states, goals, prevs = [], [], []
     k = getattr(model.params, "init_steps", 1)
     for x, u, g in zip(data.x, data.u, data.g):
         t = len(u)
@@ -188,9 +207,11 @@ def filtered_start_states(model: LatentModel, data: Sequences) -> tuple[Tensor, 
         us = torch.from_numpy(u).unsqueeze(0)
         states.append(model.filter(xs, us, sample=False)[0, k - 1 :])
         goals.append(torch.from_numpy(g[k - 1 : t]))
+        padded = np.concatenate([np.zeros((prev_actions, u.shape[1]), np.float32), u])
+        prevs.append(torch.from_numpy(np.stack([padded[i : i + prev_actions].reshape(-1) for i in range(k - 1, t)])))
     if not states:
         raise UsageError("no episode is long enough to filter a start state")
-    return torch.cat(states), torch.cat(goals)
+    return torch.cat(states), torch.cat(goals), torch.cat(prevs)
 
 
 @dataclass
@@ -269,7 +290,7 @@ def fit_policy(
 
     meta.update(datasets=[str(p) for p in datasets], env_id=read_header(datasets[0]).env_id)
     agent.model.eval()
-    pool_states, pool_goals = filtered_start_states(agent.model, data)
+    pool_states, pool_goals, pool_prev = filtered_start_states(agent.model, data, params.prev_actions)
     torch.manual_seed(seed + start_step)
     rng = np.random.default_rng([seed, start_step])
     opt_pi = torch.optim.Adam(agent.policy.parameters(), lr=params.policy_lr)
@@ -288,8 +309,8 @@ def fit_policy(
     for step in range(start_step, steps):
         idx = torch.from_numpy(rng.integers(0, len(pool_states), params.batch_size))
         z0, goal = pool_states[idx], pool_goals[idx]
-        states, actions, rewards = imagine_rollout(agent, z0, goal, params.horizon)
-        last_v = agent.value(states[:, -1], goal) if params.critic == "value" else None
+        states, actions, rewards, conds = imagine_rollout(agent, z0, goal, params.horizon, pool_prev[idx])
+        last_v = agent.value(states[:, -1], conds[:, -1]) if params.critic == "value" else None
         ret = discounted_return(rewards, last_v, params.gamma)
         policy_loss = -ret.mean()
         if not math.isfinite(policy_loss.item()):
@@ -300,16 +321,15 @@ def fit_policy(
         value_loss = torch.zeros(())
         if params.critic == "value":
             with torch.no_grad():
-                y = n_step_targets(rewards, agent.target(states[:, -1], goal), params.gamma)
-            g = goal.unsqueeze(1).expand(-1, params.horizon, -1)
-            value_loss = ((agent.value(states[:, :-1].detach(), g) - y) ** 2).mean()
+                y = n_step_targets(rewards, agent.target(states[:, -1], conds[:, -1]), params.gamma)
+            value_loss = ((agent.value(states[:, :-1].detach(), conds[:, :-1].detach()) - y) ** 2).mean()
             opt_v.zero_grad(set_to_none=True)
             value_loss.backward()
             opt_v.step()
             soft_update(agent.target, agent.value, params.target_rate)
         done = step + 1
         with torch.no_grad():
-            _, std = agent.policy.dist(z0, goal)
+            _, std = agent.policy.dist(z0, conds[:, 0])
         last = {"imagined_return": ret.mean().item(), "imagined_reward": rewards.mean().item(),
                 "value_loss": value_loss.item(), "policy_std": std.mean().item()}
         if on_step is not None:
@@ -359,6 +379,7 @@ class MBACRuntime:
         self._gen.manual_seed(int(rng.integers(2**62)))
         self.belief = self.agent.model.initial_belief(1)
         self.prev = torch.zeros(1, self.agent.model.act_dim)
+        self.window = torch.zeros(1, self.agent.prev_actions * self.agent.model.act_dim)
 
     @torch.inference_mode()
     def act(self, observation) -> np.ndarray:
@@ -366,6 +387,8 @@ class MBACRuntime:
         has_goal = any(s.goal for s in self.norm.config.streams)
         g = torch.as_tensor(self.norm.flatten(observation, goal=True), dtype=torch.float32).reshape(1, -1) if has_goal else torch.zeros(1, 0)
         self.belief = self.agent.model.filter_step(self.belief, self.prev, x)
-        u = self.agent.policy(self.belief.state, g, sample=not self.deterministic, generator=self._gen)
+        cond = self.agent.condition(g, self.window)
+        u = self.agent.policy(self.belief.state, cond, sample=not self.deterministic, generator=self._gen)
         self.prev = u
+        self.window = self.agent.shift(self.window, u)
         return self.norm.denormalise_action(u[0].numpy())

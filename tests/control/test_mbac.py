@@ -56,7 +56,7 @@ def test_rollout_gradients_reach_the_policy_through_the_model():
     z0 = torch.randn(8, agent.model.state_dim)
     goal = torch.randn(8, 3)
     torch.manual_seed(1)
-    states, actions, rewards = imagine_rollout(agent, z0, goal, horizon=4)
+    states, actions, rewards, _ = imagine_rollout(agent, z0, goal, horizon=4)
     assert states.shape == (8, 5, agent.model.state_dim) and actions.shape == (8, 4, 2) and rewards.shape == (8, 4)
     assert bool((actions.abs() <= 1).all())
     rewards.sum().backward()
@@ -68,7 +68,7 @@ def test_rollout_gradients_reach_the_policy_through_the_model():
     real_imagine = agent.model.imagine
     agent.model.imagine = lambda s, u, sample=True: real_imagine(s, u.detach(), sample)
     torch.manual_seed(1)
-    _, _, rewards2 = imagine_rollout(agent, z0, goal, horizon=4)
+    _, _, rewards2, _ = imagine_rollout(agent, z0, goal, horizon=4)
     torch.testing.assert_close(rewards2, rewards.detach())
     rewards2.sum().backward()
     cut = [p.grad for p in agent.policy.parameters()]
@@ -133,3 +133,30 @@ def test_policy_resume_continues(point_mass_run, tmp_path):
     shutil.copy(point_mass_run / "p.ckpt", p)
     r = fit_policy(point_mass_run / "m.ckpt", [point_mass_run / "pm.h5"], p, steps=410, resume=True)
     assert r.start_step == 400 and r.steps == 410
+
+
+def test_policy_conditioned_on_previous_actions():
+    """Eq. 3.14: the condition carries the last k actions, shifted in as the rollout goes."""
+    agent = _agent(prev_actions=3)
+    z0 = torch.randn(5, agent.model.state_dim)
+    goal = torch.randn(5, 3)
+    prev = torch.randn(5, 3 * 2)
+    _, actions, _, conds = imagine_rollout(agent, z0, goal, horizon=4, prev=prev)
+    assert conds.shape == (5, 5, 3 + 6)
+    torch.testing.assert_close(conds[:, 0, 3:], prev)
+    torch.testing.assert_close(conds[:, 2, 3:], torch.cat([prev[:, 4:], actions[:, 0], actions[:, 1]], -1))
+    torch.testing.assert_close(conds[:, 4, -2:], actions[:, 3])
+
+
+def test_start_states_carry_the_actions_before_them(panda_config, make_episode):
+    from lssm_cli.control.mbac import filtered_start_states
+    from lssm_cli.data.sequences import Sequences
+
+    ep = make_episode(panda_config, 6, np.random.default_rng(0))
+    data = Sequences.from_episodes(panda_config, [ep])
+    model = SLDSDVBF(SLDSParams(**SLDSDVBF.presets["small"]), data.obs_dim, data.act_dim, data.goal_dim)
+    states, goals, prev = filtered_start_states(model, data, prev_actions=2)
+    assert states.shape[0] == goals.shape[0] == prev.shape[0] == 6
+    u = torch.from_numpy(data.u[0])
+    torch.testing.assert_close(prev[0], torch.zeros(14))
+    torch.testing.assert_close(prev[3], torch.cat([u[1], u[2]]))
