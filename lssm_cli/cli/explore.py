@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from lssm_cli.cli.common import handle_errors, print_json, progress, stderr
+from lssm_cli.errors import UsageError
 from lssm_cli.explore.grid import load_grid
 from lssm_cli.explore.run import (
     ExploreConfig,
@@ -68,8 +69,6 @@ def explore(
     )
     config.validate()
     if plots is not None and plots.exists() and not plots.is_dir():
-        from lssm_cli.errors import UsageError
-
         raise UsageError(f"--plots {plots}: exists and is not a directory")
     run = start_or_resume(world, config, out, resume, layout_path=str(env))
 

@@ -73,6 +73,7 @@ def _root(
 
 from lssm_cli.cli import collect as _collect  # noqa: E402
 from lssm_cli.cli import evaluate as _evaluate  # noqa: E402
+from lssm_cli.cli import explore as _explore  # noqa: E402
 from lssm_cli.cli import export as _export  # noqa: E402
 from lssm_cli.cli import fit_model as _fit_model  # noqa: E402
 from lssm_cli.cli import fit_policy as _fit_policy  # noqa: E402
@@ -83,6 +84,7 @@ app.command("collect")(_collect.collect)
 app.command("fit-model")(_fit_model.fit_model)
 app.command("fit-policy")(_fit_policy.fit_policy)
 app.command("evaluate")(_evaluate.evaluate)
+app.command("explore")(_explore.explore)
 app.command("train")(_train.train)
 app.command("info")(_info.info)
 app.command("export-minari")(_export.export_minari)

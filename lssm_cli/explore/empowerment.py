@@ -113,16 +113,18 @@ def t_step_channels(
     """T-step channels ``p(s_{T+1} | s, a_{1:T})`` of K candidate models.
 
     Candidate k is ``predictive`` with the rows ``(s, a) = rows[k, j]`` replaced by
-    ``new_rows[k, j]``. Action sequences are in lexicographic order (a_1 most significant):
-    sequence index ``sum_t a_t A^(T-t)``.
+    ``new_rows[k, j]`` (a copy of the model, updated). Action sequences are in lexicographic
+    order (a_1 most significant): sequence index ``sum_t a_t A^(T-t)``. The channel of each
+    candidate is ``P[s]`` followed by T-1 products with its own (S, A S) transition matrix,
+    the arithmetic of building each model on its own, so results do not depend on batching.
 
     Args:
         predictive: (S, A, S) base model ``p(s' | s, a)``.
         states: start state of each candidate, (K,) or a scalar (then K is taken from rows,
             or 1 without rows).
         horizon: T >= 1.
-        rows: (K, J, 2) int ``(state, action)`` of the replaced rows, unique within a
-            candidate; ``-1`` entries are padding.
+        rows: (K, J, 2) int ``(state, action)`` of the replaced rows; ``-1`` entries are
+            padding. A pair repeated within a candidate must have the same new row.
         new_rows: (K, J, S) the replacing rows.
 
     Returns:
@@ -132,37 +134,24 @@ def t_step_channels(
     s_n, a_n, _ = p.shape
     k = len(rows) if rows is not None else np.size(states)
     states = np.broadcast_to(np.asarray(states, dtype=np.int64), (k,))
-    if rows is None:
+    out = np.empty((k, a_n**horizon, s_n))
+    if rows is None or rows.shape[1] == 0:
         rows = np.full((k, 0, 2), -1, dtype=np.int64)
         new_rows = np.zeros((k, 0, s_n))
     rows = np.asarray(rows, dtype=np.int64)
     valid = rows[..., 0] >= 0
-    kk = np.arange(k)
-    # first step: the start state's rows, with its replaced rows swapped in exactly
-    chan = p[states].copy()  # (K, A, S)
-    first = valid & (rows[..., 0] == states[:, None])
-    for j in range(rows.shape[1]):
-        sel = first[:, j]
-        if sel.any():
-            chan[kk[sel], rows[sel, j, 1]] = new_rows[sel, j]
-    if horizon == 1:
-        return chan
-    # later steps: chan @ P for all candidates in one product, then each candidate's own
-    # rows added as corrections w_{s_j} (new_row_j - old_row_j) at action slot a_j
-    flat = p.reshape(s_n, a_n * s_n)
-    delta = np.where(valid[..., None], new_rows - p[np.maximum(rows[..., 0], 0), np.maximum(rows[..., 1], 0)], 0.0)
-    for _ in range(1, horizon):
-        r_n = chan.shape[1]
-        nxt = (chan.reshape(k * r_n, s_n) @ flat).reshape(k, r_n, a_n, s_n)
-        for j in range(rows.shape[1]):
-            sel = valid[:, j]
-            if not sel.any():
-                continue
-            ks = kk[sel]
-            w = chan[ks, :, rows[sel, j, 0]]  # (k', R) probability of being in s_j
-            nxt[ks, :, rows[sel, j, 1]] += w[:, :, None] * delta[sel, j][:, None, :]
-        chan = nxt.reshape(k, r_n * a_n, s_n)
-    return chan
+    chunk = max(1, 2_000_000 // (s_n * a_n * s_n))
+    for lo in range(0, k, chunk):
+        hi = min(lo + chunk, k)
+        pk = np.repeat(p[None], hi - lo, axis=0)  # (k', S, A, S) explicit candidate models
+        kk, jj = np.nonzero(valid[lo:hi])
+        pk[kk, rows[lo:hi][kk, jj, 0], rows[lo:hi][kk, jj, 1]] = new_rows[lo:hi][kk, jj]
+        chan = pk[np.arange(hi - lo), states[lo:hi]]  # (k', A, S)
+        flat = pk.reshape(hi - lo, s_n, a_n * s_n)
+        for _ in range(1, horizon):
+            chan = np.matmul(chan, flat).reshape(hi - lo, -1, s_n)
+        out[lo:hi] = chan
+    return out
 
 
 def empowerment(predictive: np.ndarray, states, horizon: int, tol: float = BA_TOL, max_iter: int = BA_MAX_ITER) -> np.ndarray:

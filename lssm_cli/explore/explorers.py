@@ -110,6 +110,34 @@ class Surprise(Explorer):
         return -np.log(p).sum(1) / out.shape[1]
 
 
+def equivalent_candidates(counts: np.ndarray, s: int, acts: np.ndarray, nxt: np.ndarray, horizon: int):
+    """Group candidate updates (s, acts[k], nxt[k]) whose empowerment is equal by symmetry.
+
+    Two candidates with the same outcome are equivalent when relabelling their two actions
+    turns one updated model into the other: with T = 1 it suffices that the actions have
+    identical counts in s (the channel is the set of rows of s), with T > 1 they must have
+    identical counts in every state. Their T-step channels are then row permutations of
+    each other, so one Blahut-Arimoto solve serves both and their tie is exact.
+
+    Returns:
+        rep: indices of one candidate per group; inv: (K,) group of each candidate.
+    """
+    if horizon == 1:
+        sig = counts[s, acts]
+    else:
+        sig = counts[:, acts, :].transpose(1, 0, 2).reshape(len(acts), -1)
+    sig = np.ascontiguousarray(np.concatenate([sig, nxt[:, None]], axis=1), dtype=np.int64)
+    groups: dict[bytes, int] = {}
+    rep: list[int] = []
+    inv = np.empty(len(acts), dtype=np.int64)
+    for k in range(len(acts)):
+        g = groups.setdefault(sig[k].tobytes(), len(rep))
+        if g == len(rep):
+            rep.append(k)
+        inv[k] = g
+    return np.asarray(rep, dtype=np.int64), inv
+
+
 class EmpowermentGain(Explorer):
     """Empowerment gain, Algorithm 2: for each action, the mean over its sampled outcomes s'
     of E^T(s) under the model updated with (s, a, s'), minus E^T(s) under the current model.
@@ -159,15 +187,7 @@ class EmpowermentGain(Explorer):
         out = self.env.try_actions(self.samples)  # (A, n)
         keys, weights = np.unique(np.arange(a_n)[:, None] * s_n + out, return_counts=True)
         acts, nxt = keys // s_n, keys % s_n
-        if self.horizon == 1:
-            # With T = 1 the channel is the set of rows of s: candidates whose actions have
-            # identical count rows and the same outcome are row permutations of each other
-            # (equal capacity), so solve one of them; this also makes such ties exact.
-            sig = np.concatenate([self.model.counts[s, acts], nxt[:, None]], axis=1)
-            _, rep, inv = np.unique(sig, axis=0, return_index=True, return_inverse=True)
-            inv = inv.reshape(-1)
-        else:
-            rep, inv = np.arange(len(keys)), np.arange(len(keys))
+        rep, inv = equivalent_candidates(self.model.counts, s, acts, nxt, self.horizon)
         new_rows = self.model.updated_rows(s, acts[rep], nxt[rep])[:, None, :]  # (K', 1, S)
         rows = np.stack([np.full(len(rep), s), acts[rep]], axis=-1)[:, None, :]
         with_old = np.isnan(self._cache[s]) and not self.warm_start

@@ -53,6 +53,12 @@ class DirichletModel:
         self.total[s, a] += n
         self._pred[s, a] = self.rows(self.counts[s, a], self.total[s, a])
 
+    def set_counts(self, counts: np.ndarray) -> None:
+        """Replace all counts (in place, so views of the predictive stay valid)."""
+        self.counts[:] = counts
+        self.total[:] = self.counts.sum(axis=2)
+        self._pred[:] = self.rows(self.counts, self.total)
+
     def updated_rows(self, s: int, a: np.ndarray, s2: np.ndarray) -> np.ndarray:
         """Predictive rows (K, S) of (s, a[k]) after one more observation of s2[k] each."""
         a, s2 = np.asarray(a), np.asarray(s2)
@@ -67,22 +73,20 @@ class DirichletModel:
 # -- special functions (no scipy) -------------------------------------------------------
 
 _lgamma = np.vectorize(math.lgamma, otypes=[np.float64])
+_SHIFTS = np.arange(10, dtype=np.float64)
 
 
 def digamma(x) -> np.ndarray:
-    """The digamma function psi(x) for x > 0: the recurrence psi(x) = psi(x+1) - 1/x up to
-    x >= 6, then the asymptotic series (absolute error below 1e-13)."""
-    x = np.array(x, dtype=np.float64, copy=True)
-    out = np.zeros_like(x)
-    small = x < 6.0
-    while small.any():
-        out[small] -= 1.0 / x[small]
-        x[small] += 1.0
-        small = x < 6.0
-    inv = 1.0 / x
-    inv2 = inv * inv
-    series = inv2 * (1 / 12 - inv2 * (1 / 120 - inv2 * (1 / 252 - inv2 * (1 / 240 - inv2 * (1 / 132)))))
-    return out + np.log(x) - 0.5 * inv - series
+    """The digamma function psi(x) for x > 0: psi(x) = psi(x + 10) - sum_{k<10} 1/(x + k),
+    then the asymptotic series at x + 10 >= 10 (absolute error below 1e-14)."""
+    x = np.asarray(x, dtype=np.float64)
+    shift = (1.0 / (x[..., None] + _SHIFTS)).sum(-1)
+    y = x + 10.0
+    inv2 = 1.0 / (y * y)
+    series = inv2 * (
+        1 / 12 - inv2 * (1 / 120 - inv2 * (1 / 252 - inv2 * (1 / 240 - inv2 * (1 / 132 - inv2 * (691 / 32760 - inv2 / 12)))))
+    )
+    return np.log(y) - 0.5 / y - series - shift
 
 
 def dirichlet_kl(beta, gamma) -> np.ndarray:

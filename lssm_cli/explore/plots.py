@@ -1,6 +1,7 @@
 """Visitation heatmaps in the style of thesis figures 4.1-4.4 (dark blue: visited most,
-white: least, walls grey, lava outlined in orange), action frequencies, and the lava-visit
-ratio against information gain of figure 4.2f."""
+white: never; an absolute scale from 0, so a uniform explorer looks uniform; walls grey,
+lava outlined in orange, counts written in small maps), action frequencies, and the
+lava-visit ratio against information gain of figure 4.2f."""
 
 from __future__ import annotations
 
@@ -40,13 +41,18 @@ def plot_visits(world: GridWorld, visits: np.ndarray, path: str | Path, title: s
     fig, ax = plt.subplots(figsize=(fig_w, fig_h))
     ax.set_facecolor(WALL_COLOR)
     ax.imshow(np.where(np.isnan(grid), 0, 1), cmap=ListedColormap([WALL_COLOR, "white"]), vmin=0, vmax=1, interpolation="nearest")
-    lo, hi = float(np.min(visits)), float(np.max(visits))
-    im = ax.imshow(np.ma.masked_invalid(grid), cmap="Blues", vmin=lo, vmax=hi if hi > lo else lo + 1, interpolation="nearest")
+    hi = max(float(np.max(visits)), 1.0)
+    im = ax.imshow(np.ma.masked_invalid(grid), cmap="Blues", vmin=0.0, vmax=hi, interpolation="nearest")
+    for s, (x, y) in enumerate(world.cells):
+        ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, fill=False, edgecolor="#d0d0d0", lw=0.5))
+        if world.width <= 12 and world.height <= 12:
+            dark = visits[s] > 0.6 * hi
+            ax.text(x, y, f"{int(visits[s])}", ha="center", va="center", fontsize=5.5, color="white" if dark else "black")
     for s in np.flatnonzero(world.lava):
         x, y = world.cells[s]
-        ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, fill=False, edgecolor=LAVA_COLOR, lw=2.5))
+        ax.add_patch(Rectangle((x - 0.46, y - 0.46), 0.92, 0.92, fill=False, edgecolor=LAVA_COLOR, lw=2.0))
     sx, sy = world.cells[world.start]
-    ax.text(sx, sy, "S", ha="center", va="center", fontsize=7, color="red")
+    ax.text(sx - 0.42, sy - 0.42, "S", ha="left", va="top", fontsize=5, color="red")
     ax.set_xticks([])
     ax.set_yticks([])
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).ax.tick_params(labelsize=7)

@@ -29,7 +29,7 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Optional
 
@@ -193,7 +193,7 @@ class ExplorationRun:
         """Run the remaining steps. ``on_progress(done, total, steps_per_s)`` is called every
         ``progress_every`` seconds and at the end; ``checkpoint()`` every
         ``checkpoint_every`` seconds (it should call ``save``)."""
-        w, env, model, ex = self.world, self.env, self.model, self.explorer
+        env, model, ex = self.env, self.model, self.explorer
         total = self.config.steps
         start_t, t0 = self.t, time.perf_counter()
         last_progress = last_ckpt = t0
@@ -203,20 +203,21 @@ class ExplorationRun:
                 t = self.t
                 s = env.state
                 self.visits[s] += 1  # a visit is the state before a step, counted before deciding
-                plan = self.plan
-                if not plan:
+                decided = not self.plan
+                if decided:
                     dec = ex.decide(s)
                     d = self.decisions
                     self.scores[d], self.decision_steps[d], self.choices[d] = dec.scores, t, dec.choice
                     plan = list(dec.plan)
+                else:
+                    plan = list(self.plan)
                 a = plan.pop(0)
                 s2, reset = env.step(a)
-                # commit: everything below only records the step
+                # commit: from here on the step is only recorded
                 model.update(s, a, s2)
                 ex.observed(s, a, s2)
                 self.states[t], self.actions[t], self.next_states[t], self.resets[t] = s, a, s2, reset
-                if plan is not self.plan:
-                    self.decisions += 1
+                self.decisions += decided
                 self.plan = [] if reset else plan
                 self.t = t + 1
                 self._snap = self._snapshot()
@@ -238,10 +239,7 @@ class ExplorationRun:
 
     def _resync(self) -> None:
         """Rebuild model, visits, RNG, env and explorer state from the finished steps."""
-        counts = self.counts()
-        self.model.counts[:] = counts
-        self.model.total[:] = counts.sum(2)
-        self.model._pred[:] = self.model.rows(self.model.counts, self.model.total)
+        self.model.set_counts(self.counts())
         self.visits[:] = self.visit_counts()
         snap = self._snap
         self.rng.bit_generator.state = snap.rng_state
