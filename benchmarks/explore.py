@@ -1,6 +1,6 @@
 """Exploration speed: empowerment-gain steps/s, horizon 3, 7x7 empty room (thesis 4.3.1).
 
-Run: python benchmarks/explore.py [--steps 50000] [--baseline-steps 1000] [--horizon 3]
+Run: python benchmarks/explore.py [--steps 50000] [--baseline-steps N] [--horizon 3]
                                   [--layout examples/grids/empty-room.txt] [--no-warm]
 
 Measured in the same run:
@@ -10,8 +10,12 @@ Measured in the same run:
   * lssm explore's EG (batched Blahut-Arimoto over all candidates, exact reuse of solved
     problems), the thesis's procedure and the default;
   * the same with --warm-start (opt-in; not the uniform start of the thesis).
-The baseline runs only ``--baseline-steps`` steps (it is the slow one); steps/s are
-compared, and the actions the baseline chose are checked against the batched run's.
+Both run ``--steps`` steps unless ``--baseline-steps`` shortens the baseline, and the rates
+are compared over the same (first) steps: later steps are slower, as Blahut-Arimoto needs
+more iterations once the model knows more. The actions the baseline chose are checked
+against the batched run's (they agree step for step: both build each candidate model
+explicitly, and batched Blahut-Arimoto gives the same bits as one problem at a time).
+The full benchmark takes about 40 minutes on one core.
 """
 
 from __future__ import annotations
@@ -82,40 +86,51 @@ def baseline(world, horizon: int, steps: int, seed: int, alpha: float = 0.01) ->
     return steps / (time.perf_counter() - t0), actions
 
 
-def lssm_run(world, horizon: int, steps: int, seed: int, warm: bool) -> tuple[float, np.ndarray, np.ndarray]:
+def lssm_run(world, horizon: int, steps: int, seed: int, warm: bool, prefix: int):
+    """steps/s over all steps and over the first ``prefix`` steps, actions, visits."""
     run = ExplorationRun(world, ExploreConfig(criterion="eg", horizon=horizon, steps=steps, seed=seed, warm_start=warm))
+    at_prefix = []
+
+    def mark(done, total, rate):
+        if done == prefix and not at_prefix:
+            at_prefix.append(time.perf_counter())
+
     t0 = time.perf_counter()
-    run.advance()
-    return steps / (time.perf_counter() - t0), run.actions.astype(np.int64), run.visit_counts()
+    run.advance(on_progress=mark, progress_every=0.0)
+    t1 = time.perf_counter()
+    return steps / (t1 - t0), prefix / (at_prefix[0] - t0), run.actions.astype(np.int64), run.visit_counts()
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=50_000, help="EG steps of lssm explore (thesis: 50,000)")
-    ap.add_argument("--baseline-steps", type=int, default=1_000, help="steps of the slow baseline")
+    ap.add_argument("--baseline-steps", type=int, default=0, help="steps of the slow baseline (default: --steps); both are then compared on these first steps")
     ap.add_argument("--horizon", type=int, default=3)
     ap.add_argument("--layout", default=str(ROOT / "examples/grids/empty-room.txt"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-warm", action="store_true", help="skip the --warm-start measurement")
     args = ap.parse_args()
     world = load_grid(args.layout)
-    nb = min(args.baseline_steps, args.steps)
+    nb = min(args.baseline_steps or args.steps, args.steps)
     base_rate, base_actions = baseline(world, args.horizon, nb, args.seed)
-    rate, actions, visits = lssm_run(world, args.horizon, args.steps, args.seed, warm=False)
+    rate, rate_nb, actions, visits = lssm_run(world, args.horizon, args.steps, args.seed, warm=False, prefix=nb)
     agree = int(np.argmax(np.r_[base_actions != actions[:nb], True]))
     print(f"EG, horizon {args.horizon}, {world.name} ({world.num_states} states), seed {args.seed}")
     print(f"{'case':<42}{'steps':>8}{'steps/s':>10}{'ratio':>8}")
     print(f"{'per-action unbatched baseline':<42}{nb:>8}{base_rate:>10.1f}{1.0:>8.2f}")
-    print(f"{'lssm explore (batched, uniform start)':<42}{args.steps:>8}{rate:>10.1f}{rate / base_rate:>8.2f}")
+    print(f"{'lssm explore (batched, uniform start)':<42}{nb:>8}{rate_nb:>10.1f}{rate_nb / base_rate:>8.2f}")
+    if nb != args.steps:
+        print(f"{'lssm explore (batched, uniform start)':<42}{args.steps:>8}{rate:>10.1f}{'':>8}")
     if not args.no_warm:
-        wrate, wactions, wvisits = lssm_run(world, args.horizon, args.steps, args.seed, warm=True)
-        print(f"{'lssm explore --warm-start':<42}{args.steps:>8}{wrate:>10.1f}{wrate / base_rate:>8.2f}")
-    print(f"batched run chose the baseline's action in the first {agree} of {nb} steps"
-          + (" (all)" if agree == nb else ""))
-    print(f"cells visited: {int((visits > 0).sum())} of {world.num_states}"
+        wrate, wrate_nb, _, wvisits = lssm_run(world, args.horizon, args.steps, args.seed, warm=True, prefix=nb)
+        print(f"{'lssm explore --warm-start':<42}{nb:>8}{wrate_nb:>10.1f}{wrate_nb / base_rate:>8.2f}")
+        if nb != args.steps:
+            print(f"{'lssm explore --warm-start':<42}{args.steps:>8}{wrate:>10.1f}{'':>8}")
+    print(f"the batched run chose the baseline's action in the first {agree} of {nb} steps" + (" (all)" if agree == nb else ""))
+    print(f"cells visited in {args.steps} steps: {int((visits > 0).sum())} of {world.num_states}"
           + (f"; with --warm-start {int((wvisits > 0).sum())}" if not args.no_warm else ""))
-    print(f"speed-up over the baseline: {rate / base_rate:.2f}x"
-          + (f" (--warm-start: {wrate / base_rate:.2f}x)" if not args.no_warm else ""))
+    print(f"speed-up over the baseline on the same {nb} steps: {rate_nb / base_rate:.2f}x"
+          + (f" (--warm-start: {wrate_nb / base_rate:.2f}x)" if not args.no_warm else ""))
 
 
 if __name__ == "__main__":

@@ -200,7 +200,7 @@ class EmpowermentGain(Explorer):
             self._cache[s] = res.capacity[0]
             e_new, src = res.capacity[1:], None
         else:
-            e_old = self.current_empowerment(s)
+            self.current_empowerment(s)  # first: warm-started candidates start from its source
             res = blahut_arimoto(chan, self.tol, self.max_iter, init=self._init(s))
             e_new, src = res.capacity, res.source if self.warm_start else None
         e_old = float(self._cache[s])

@@ -66,10 +66,19 @@ def _uninterrupted(world, cfg):
 
 
 @pytest.mark.parametrize(
-    "criterion, horizon, sequences", [("eg", 1, False), ("eg", 2, False), ("eg", 2, True), ("novelty", 1, False), ("surprise", 1, False)]
+    "criterion, horizon, extra",
+    [
+        ("eg", 1, {}),
+        ("eg", 2, {}),
+        ("eg", 2, {"sequences": True}),
+        ("eg", 2, {"warm_start": True}),
+        ("ig", 1, {}),
+        ("novelty", 1, {}),
+        ("surprise", 1, {}),
+    ],
 )
-def test_interrupt_mid_step_then_resume_is_exact(tmp_path, world, criterion, horizon, sequences):
-    cfg = ExploreConfig(criterion=criterion, horizon=horizon, steps=90, seed=7, sequences=sequences)
+def test_interrupt_mid_step_then_resume_is_exact(tmp_path, world, criterion, horizon, extra):
+    cfg = ExploreConfig(criterion=criterion, horizon=horizon, steps=90, seed=7, **extra)
     ref = _uninterrupted(world, cfg)
     out = tmp_path / "r.h5"
     run = ExplorationRun(world, cfg)
