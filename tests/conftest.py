@@ -39,3 +39,20 @@ def synthetic_episode(robot, steps, rng, terminated=False, seed=None):
 @pytest.fixture
 def make_episode():
     return synthetic_episode
+
+
+@pytest.fixture
+def write_dataset(panda_config):
+    """Write ``episodes`` synthetic panda-sim episodes of ``steps`` steps to ``path``."""
+    import numpy as np
+
+    from lssm_cli.data import DatasetWriter
+
+    def write(path, episodes, steps=20, env_id="lssm/PandaReach-v0"):
+        rng = np.random.default_rng(0)
+        with DatasetWriter(path, robot_config=panda_config, env_id=env_id, policy="random") as w:
+            for _ in range(episodes):
+                w.add(synthetic_episode(panda_config, steps, rng))
+        return path
+
+    return write

@@ -107,6 +107,18 @@ def progress(quiet: bool = False) -> Progress:
     )
 
 
+def parse_values(items: list[str] | None, what: str) -> dict[str, Any]:
+    """``parse_assignments`` with values parsed as JSON where they parse (``3``, ``[32, 32]``,
+    ``true``), kept as strings otherwise."""
+    out: dict[str, Any] = {}
+    for key, raw in parse_assignments(items, what).items():
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
 def parse_assignments(items: list[str] | None, what: str) -> dict[str, str]:
     """``["k=v", ...]`` to a dict; a malformed item is a usage error."""
     out: dict[str, str] = {}

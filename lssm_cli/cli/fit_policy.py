@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import handle_errors, parse_assignments, print_json, progress, stderr
+from lssm_cli.cli.common import handle_errors, parse_values, print_json, progress, stderr
 from lssm_cli.errors import UsageError
 
 
@@ -34,12 +34,10 @@ def fit_policy(
 ) -> None:
     """Fit a policy: MBAC on imagined rollouts in a frozen model (Algorithm 1's inner loop),
     or SAC in the environment with the last 3 observations stacked (Table A.5)."""
-    import json
-
     from lssm_cli.config.loader import read_mapping
 
     overrides = read_mapping(config) if config else {}
-    overrides.update({k: _value(v) for k, v in parse_assignments(set_, "--set").items()})
+    overrides.update(parse_values(set_, "--set"))
     if critic is not None:
         if critic not in ("value", "mc"):
             raise UsageError(f"--critic must be value or mc, got {critic!r}")
@@ -83,15 +81,6 @@ def fit_policy(
         print_json(result.as_dict())
     elif not quiet:
         stderr.print(f"mbac: {result.steps} steps -> {out}; imagined return {result.metrics.get('imagined_return', float('nan')):.3f}")
-
-
-def _value(raw: str):
-    import json
-
-    try:
-        return json.loads(raw)
-    except json.JSONDecodeError:
-        return raw
 
 
 def _fit_sac(env, env_steps, out, seed, overrides, json_out, quiet):

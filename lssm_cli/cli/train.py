@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import handle_errors, parse_assignments, print_json, stderr
+from lssm_cli.cli.common import handle_errors, parse_values, print_json, stderr
 
 
 @handle_errors
@@ -23,22 +23,17 @@ def train(
     """Collect with a random policy, then alternate model fitting, policy fitting and
     collection with the current policy, evaluating on fixed seeds as it goes. Rerunning on
     the same --out resumes (with its saved settings; --env-steps raises the budget)."""
-    import json
+    from pydantic import ValidationError
 
     from lssm_cli.config.loader import format_validation_error
     from lssm_cli.control.loop import LoopParams, run_loop
     from lssm_cli.errors import ConfigError, UsageError
 
-    values = {}
-    for k, v in parse_assignments(set_, "--set").items():
-        try:
-            values[k] = json.loads(v)
-        except json.JSONDecodeError:
-            values[k] = v
+    values = parse_values(set_, "--set")
     try:
         params = LoopParams(**values)
-    except Exception as e:  # pydantic ValidationError
-        raise ConfigError(f"loop settings: {format_validation_error(e) if hasattr(e, 'errors') else e}") from None
+    except ValidationError as e:
+        raise ConfigError(f"loop settings: {format_validation_error(e)}") from None
 
     if (out / "loop.json").exists() and (values or seed is not None):
         raise UsageError(f"{out}: resuming keeps the run's own settings and seed; drop --set/--seed (--env-steps may raise the budget)")

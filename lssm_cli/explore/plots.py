@@ -28,6 +28,17 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, ax, path: str | Path, title: str = "") -> Path:
+    """Title (if any), tight layout, PNG at 120 dpi, figure closed."""
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_visits(world: GridWorld, visits: np.ndarray, path: str | Path, title: str = "") -> Path:
     """Heatmap of ``visits`` (S,) over the map; returns the path written."""
     plt = _pyplot()
@@ -56,13 +67,7 @@ def plot_visits(world: GridWorld, visits: np.ndarray, path: str | Path, title: s
     ax.set_xticks([])
     ax.set_yticks([])
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).ax.tick_params(labelsize=7)
-    if title:
-        ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, ax, path, title)
 
 
 def plot_actions(world: GridWorld, action_counts: np.ndarray, path: str | Path, title: str = "") -> Path:
@@ -74,13 +79,7 @@ def plot_actions(world: GridWorld, action_counts: np.ndarray, path: str | Path, 
     ax.set_xticks(np.arange(len(labels)), labels, rotation=45 if len(labels) > 5 else 0, fontsize=7)
     ax.set_ylabel("executed", fontsize=8)
     ax.tick_params(labelsize=7)
-    if title:
-        ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, ax, path, title)
 
 
 def plot_lava_ratio(label: str, ratio_vs_ig: float, path: str | Path) -> Path:
@@ -92,11 +91,7 @@ def plot_lava_ratio(label: str, ratio_vs_ig: float, path: str | Path) -> Path:
     ax.axhline(1.0, color="black", lw=0.6, ls="--")
     ax.set_ylabel("lava / other visits\n(relative to IG)", fontsize=8)
     ax.tick_params(labelsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, ax, path)
 
 
 def plot_run(

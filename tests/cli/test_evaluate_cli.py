@@ -2,12 +2,10 @@
 
 import json
 
-import numpy as np
 import pytest
 from typer.testing import CliRunner
 
 from lssm_cli.cli.main import app
-from lssm_cli.data import DatasetWriter
 
 runner = CliRunner()
 
@@ -17,12 +15,8 @@ def invoke(*args):
 
 
 @pytest.fixture
-def trained(tmp_path, panda_config, make_episode):
-    rng = np.random.default_rng(0)
-    data = tmp_path / "d.h5"
-    with DatasetWriter(data, robot_config=panda_config, env_id="lssm/PandaReach-v0", policy="random") as w:
-        for _ in range(4):
-            w.add(make_episode(panda_config, 20, rng))
+def trained(tmp_path, write_dataset):
+    data = write_dataset(tmp_path / "d.h5", episodes=4)
     ckpt = tmp_path / "m.ckpt"
     assert invoke("fit-model", data, "--out", ckpt, "--steps", 4, "-q").exit_code == 0
     return data, ckpt

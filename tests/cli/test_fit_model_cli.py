@@ -8,12 +8,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from typer.testing import CliRunner
 
 from lssm_cli.cli.main import app
-from lssm_cli.data import DatasetWriter
 from lssm_cli.models.checkpoint import read_checkpoint
 
 runner = CliRunner()
@@ -24,13 +22,8 @@ def invoke(*args):
 
 
 @pytest.fixture
-def dataset(tmp_path, panda_config, make_episode):
-    rng = np.random.default_rng(0)
-    path = tmp_path / "d.h5"
-    with DatasetWriter(path, robot_config=panda_config, env_id="lssm/PandaReach-v0", policy="random") as w:
-        for _ in range(5):
-            w.add(make_episode(panda_config, 20, rng))
-    return path
+def dataset(tmp_path, write_dataset):
+    return write_dataset(tmp_path / "d.h5", episodes=5)
 
 
 def test_fit_model_json_and_info(tmp_path, dataset):

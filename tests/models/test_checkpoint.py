@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 import torch
 
-from lssm_cli.data import DatasetWriter
 from lssm_cli.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from lssm_cli.models.train import FitConfig, fit, load_model
 
@@ -48,13 +47,8 @@ def test_not_a_checkpoint_and_newer_version(tmp_path):
 
 
 @pytest.fixture
-def tiny_dataset(tmp_path, panda_config, make_episode):
-    rng = np.random.default_rng(0)
-    path = tmp_path / "d.h5"
-    with DatasetWriter(path, robot_config=panda_config, env_id="e", policy="random") as w:
-        for _ in range(6):
-            w.add(make_episode(panda_config, 20, rng))
-    return path
+def tiny_dataset(tmp_path, write_dataset):
+    return write_dataset(tmp_path / "d.h5", episodes=6, env_id="e")
 
 
 @pytest.mark.parametrize("kind", ["slds-dvbf", "rssm", "lstm"])
