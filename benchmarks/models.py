@@ -134,10 +134,12 @@ class SteadyStep(torch.nn.Module):
 
     def forward(self, state, h, c, u_prev, x):
         m = self.m
-        z = state[:, : m.z_dim]
-        z_meas, s_meas, (h, c), u_term = m._measure(x.unsqueeze(1), u_prev.unsqueeze(1), lstm_state=(h, c))
-        z, s, _ = m.fuse_step(state, z, u_prev, (z_meas[0][:, 0], z_meas[1][:, 0]), (s_meas[0][:, 0], s_meas[1][:, 0]),
-                              u_term[:, 0], first=False, weights=m.system_weights())
+        z, s = m.split(state)
+        z_meas, s_meas, (h, c) = m._measure(x.unsqueeze(1), u_prev.unsqueeze(1), lstm_state=(h, c))
+        consts = m.window_constants()
+        g_u = m.action_term(u_prev, consts)
+        z, s, _ = m.fuse_step(z, s, u_prev, (z_meas[0][:, 0], z_meas[1][:, 0]), (s_meas[0][:, 0], s_meas[1][:, 0]),
+                              g_u, consts, first=False)
         return torch.cat([z, s], -1), h, c
 
 

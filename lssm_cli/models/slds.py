@@ -24,7 +24,7 @@ its next switching variable from the first-step network.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 from pydantic import Field
@@ -58,6 +58,18 @@ class SLDSParams(ModelParams):
     temp_anneal_rate: float = Field(0.97, gt=0, le=1, description="Temperature factor per annealing period.")
     kl_samples: int = Field(10, ge=1, description="Monte Carlo samples of the Concrete KL.")
     beta: float = Field(0.1, ge=0, description="Scale of the switching KL (thesis 0.1).")
+
+
+class _Consts(NamedTuple):
+    """Per-window constants of the filter loop (``SLDSDVBF.window_constants``)."""
+
+    wg_z: Tensor  # (z_dim, hidden): z columns of the first layer of g, transposed
+    wg_s: Tensor  # (s_dim, hidden): s columns, transposed
+    wg_u: Tensor  # (hidden, act_dim): u columns
+    bg: Tensor  # (hidden,): its bias
+    w_sys: Tensor  # (z_dim + act_dim, M z_dim): all [A_i | B_i] (``system_weights``)
+    q_gen: Tensor  # (M, z_dim): generative base variances
+    q_inf: Tensor  # (M, z_dim): inference base variances
 
 
 class SLDSDVBF(LatentModel):
@@ -132,15 +144,31 @@ class SLDSDVBF(LatentModel):
         return torch.softmax(logits, -1) if self.params.mixing == "softmax" else torch.sigmoid(logits)
 
     def system_weights(self) -> tuple[Tensor, Tensor]:
-        """Constants of a window: all [A_i | B_i] as one (z_dim + act_dim, M * z_dim) matrix
-        and the base variances [Q_gen,i | Q_inf,i] (M, 2 z_dim)."""
+        """All [A_i | B_i] as one (z_dim + act_dim, M * z_dim) matrix and the base variances
+        [Q_gen,i | Q_inf,i] (M, 2 z_dim)."""
         w = torch.cat([self.A, self.B], 2).permute(2, 0, 1).reshape(self.z_dim + self.act_dim, self.m * self.z_dim)
         return w, torch.cat([self.log_q_gen, self.log_q_inf], 1).exp()
 
-    def transition(self, z: Tensor, u: Tensor, alpha: Tensor, weights=None) -> tuple[Tensor, Tensor, Tensor]:
+    def window_constants(self) -> "_Consts":
+        """What the filter loop needs of the parameters, computed once per window: the z and s
+        columns of the first layer of g(z, s, u) (transposed), all [A_i | B_i] and the base
+        variances."""
+        w, q = self.system_weights()
+        zs = self.z_dim + self.s_dim
+        w_g = self.s_trans.inp.weight
+        return _Consts(w_g[:, : self.z_dim].t(), w_g[:, self.z_dim : zs].t(), w_g[:, zs:], self.s_trans.inp.bias,
+                       w, q[:, : self.z_dim], q[:, self.z_dim :])
+
+    def action_term(self, u_prev: Tensor, c: "_Consts") -> Tensor:
+        """The action's share of the first layer of g(z_{t-1}, s_{t-1}, u_{t-1}), for a whole
+        sequence at once. (Hoisting B_i u_{t-1} as well measured slower: its (B, T, M z_dim)
+        gradient is large.)"""
+        return nn.functional.linear(u_prev, c.wg_u, c.bg)
+
+    def transition(self, z: Tensor, u: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Eq. 2.4: mean A(s) z + B(s) u (all M systems in one matmul, then mixed), and the
         generative and inference variances Q_gen(s), Q_inf(s)."""
-        w, q = weights if weights is not None else self.system_weights()
+        w, q = self.system_weights()
         each = (torch.cat([z, u], -1) @ w).view(-1, self.m, self.z_dim)
         mean = torch.bmm(alpha.unsqueeze(1), each).squeeze(1)
         var = alpha @ q
@@ -154,11 +182,6 @@ class SLDSDVBF(LatentModel):
         if bool(is_first.any()):
             trans = torch.where(is_first, self.s_first(torch.cat([z, u], -1)), trans)
         return trans
-
-    def s_trans_action_term(self, u: Tensor) -> Tensor:
-        """The action's share of the first layer of g(z, s, u), computed once per sequence."""
-        w = self.s_trans.inp.weight[:, self.z_dim + self.s_dim :]
-        return nn.functional.linear(u, w, self.s_trans.inp.bias)
 
     def s_posterior(self, prior_raw: Tensor, meas: tuple[Tensor, Tensor], noise: Tensor | None):
         """Switching posterior s_t: eq. 2.5 (Concrete; ``meas`` = (alpha_meas, gamma)) or
@@ -201,14 +224,14 @@ class SLDSDVBF(LatentModel):
         h = m + v.sqrt() * torch.randn_like(m) if sample else m
         return self.t_init(h), kl_normal(m, v, torch.zeros_like(m), torch.ones_like(v))
 
-    def _measure(self, x: Tensor, u_prev: Tensor, lstm_state=None, reverse: bool = False):
+    def _measure(self, x: Tensor, u_lstm: Tensor, lstm_state=None, reverse: bool = False):
         """Everything the observations give, for a whole sequence at once: q_meas(z_t | x_t)
         in precision form (mean / var, 1 / var), q_meas(s_t) ((alpha_meas, gamma) or
-        precision form), the LSTM state and the action term of the switching transition."""
+        precision form) and the LSTM state."""
         feats = self.q_meas.features(x)
         raw = self.q_meas.out(feats)
         p_z = self._var(raw[..., self.z_dim :]).reciprocal()
-        inp = torch.cat([feats, u_prev], -1)
+        inp = torch.cat([feats, u_lstm], -1)
         if reverse:
             out, lstm_state = self.s_lstm(inp.flip(1))
             out = out.flip(1)
@@ -221,52 +244,55 @@ class SLDSDVBF(LatentModel):
         else:
             p_s = self._var(s_raw[..., self.s_dim :]).reciprocal()
             s_meas = (s_raw[..., : self.s_dim] * p_s, p_s)
-        return (raw[..., : self.z_dim] * p_z, p_z), s_meas, lstm_state, self.s_trans_action_term(u_prev)
+        return (raw[..., : self.z_dim] * p_z, p_z), s_meas, lstm_state
 
-    def fuse_step(self, state, z, u, z_meas, s_meas, u_term, first: bool, weights, s_noise=None, z_noise=None):
-        """One inference step t >= 2: s_t from eq. 2.5 / fusion, then z_t by fusion of
-        q_meas(z_t) and q_trans(z_t | z_{t-1}, s_t, u_{t-1}). ``state`` = [z_{t-1}, s_{t-1}];
-        ``u_term`` the action term of g. Returns (z_t, s_t, KL stats)."""
+    def fuse_step(self, z, s, u, z_meas, s_meas, g_u, c: "_Consts", first: bool, s_noise=None, z_noise=None):
+        """One inference step t >= 2 from (z_{t-1}, s_{t-1}): s_t from eq. 2.5 / fusion, then
+        z_t by fusion of q_meas(z_t) and q_trans(z_t | z_{t-1}, s_t, u_{t-1}). ``g_u`` is the
+        ``action_term`` of u_{t-1} and ``c`` the ``window_constants``. Returns
+        (z_t, s_t, (m_q, v_q, transition mean, alpha, prior parameters of s, s posterior stats))."""
         if first:
             prior_raw = self.s_first(torch.cat([z, u], -1))
         else:
-            prior_raw = self.s_trans.head(torch.addmm(u_term, state, self.s_trans.inp.weight[:, : self.z_dim + self.s_dim].t()))
+            prior_raw = self.s_trans.head(torch.addmm(torch.addmm(g_u, z, c.wg_z), s, c.wg_s))
         s_t, s_stats = self.s_posterior(prior_raw, s_meas, s_noise)
-        mean, v_gen, v_inf = self.transition(z, u, self.alpha(s_t), weights)
-        m_q, v_q = fusion_precision(z_meas[0], z_meas[1], mean, v_inf)
+        alpha = self.alpha(s_t)
+        mean = torch.bmm(alpha.unsqueeze(1), (torch.cat([z, u], -1) @ c.w_sys).view(-1, self.m, self.z_dim)).squeeze(1)
+        m_q, v_q = fusion_precision(z_meas[0], z_meas[1], mean, alpha @ c.q_inf)
         z_t = m_q if z_noise is None else torch.addcmul(m_q, v_q.sqrt(), z_noise)
-        return z_t, s_t, (m_q, v_q, mean, v_gen, prior_raw, s_stats)
+        return z_t, s_t, (m_q, v_q, mean, alpha, prior_raw, s_stats)
 
     def _run(self, x: Tensor, u: Tensor, sample: bool, kl: bool):
         """Batched inference over a window: states (B, T, state_dim), the summed KLs of z and
-        s per sequence (when ``kl``), the KL of the initial state and the LSTM state."""
+        s per sequence (when ``kl``), the KL of the initial state and the LSTM state. The
+        per-step inputs are split along time once (``unbind``: one autograd node each, not
+        one per step) and everything that does not depend on the recursion is hoisted."""
         b, t_len, _ = x.shape
         if t_len < self.params.init_steps:
             raise UsageError(f"windows need at least init_steps={self.params.init_steps} steps, got {t_len}")
         u_prev = torch.cat([torch.zeros_like(u[:, :1]), u[:, :-1]], 1)
         reverse = self.params.s_meas == "backward"
-        z_meas, s_meas, lstm_state, u_term = self._measure(x, u if reverse else u_prev, reverse=reverse)
-        if reverse:
-            u_term = self.s_trans_action_term(u_prev)
+        z_meas, s_meas, lstm_state = self._measure(x, u if reverse else u_prev, reverse=reverse)
+        c = self.window_constants()
+        g_u = self.action_term(u_prev, c)
         z, kl_h = self.initial(x, u, sample)
-        state = torch.cat([z, x.new_zeros(b, self.s_dim)], -1)
-        weights = self.system_weights()
-        s_noise = self._noise((t_len, b, self.s_dim), x) if sample else None
-        z_noise = torch.randn(t_len, b, self.z_dim, dtype=x.dtype) if sample else None
-        states, stats = [state], []
-        for t in range(1, t_len):
-            z, s, st = self.fuse_step(
-                state, z, u[:, t - 1], (z_meas[0][:, t], z_meas[1][:, t]), (s_meas[0][:, t], s_meas[1][:, t]),
-                u_term[:, t], first=t == 1, weights=weights,
-                s_noise=None if s_noise is None else s_noise[t], z_noise=None if z_noise is None else z_noise[t],
-            )
-            state = torch.cat([z, s], -1)
-            states.append(state)
-            stats.append(st)
+        s = x.new_zeros(b, self.s_dim)
+        zs, ss, stats = [z], [s], []
+        if t_len > 1:
+            steps = [t.unbind(1) for t in (*z_meas, *s_meas, g_u, u_prev)]
+            noise = [self._noise((t_len, b, self.s_dim), x).unbind(0), torch.randn(t_len, b, self.z_dim, dtype=x.dtype).unbind(0)] if sample else None
+            for t in range(1, t_len):
+                zm, zp, sm, sp, gu, up = (seq[t] for seq in steps)
+                z, s, st = self.fuse_step(z, s, up, (zm, zp), (sm, sp), gu, c, first=t == 1,
+                                          s_noise=None if noise is None else noise[0][t],
+                                          z_noise=None if noise is None else noise[1][t])
+                zs.append(z)
+                ss.append(s)
+                stats.append(st)
         kl_z = kl_s = x.new_zeros(b)
         if kl and stats:
-            m_q, v_q, mean, v_gen = (torch.stack([st[i] for st in stats]) for i in range(4))
-            kl_z = kl_normal(m_q, v_q, mean, v_gen).sum(0)
+            m_q, v_q, mean, alpha = (torch.stack([st[i] for st in stats]) for i in range(4))
+            kl_z = kl_normal(m_q, v_q, mean, alpha @ c.q_gen).sum(0)
             if self.concrete:
                 q_logits = torch.stack([st[5][0] for st in stats])
                 p_logits = torch.stack([st[4] for st in stats])
@@ -274,7 +300,8 @@ class SLDSDVBF(LatentModel):
             else:
                 sm_q, sv_q, sm_p, sv_p = (torch.stack([st[5][i] for st in stats]) for i in range(4))
                 kl_s = kl_normal(sm_q, sv_q, sm_p, sv_p).sum(0)
-        return torch.stack(states, 1), kl_z, kl_s, kl_h, lstm_state
+        states = torch.cat([torch.stack(zs, 1), torch.stack(ss, 1)], -1)
+        return states, kl_z, kl_s, kl_h, lstm_state
 
     # -- the LatentModel interface -------------------------------------------------------
     def loss(self, batch: Batch, step: int = 0) -> tuple[Tensor, dict[str, float]]:
@@ -319,11 +346,13 @@ class SLDSDVBF(LatentModel):
             states, _, _, _, (h, c) = self._run(xs, u_full, sample=sample, kl=False)
             return Belief(state=states[:, -1], memory=(h, c), t=t + 1)
         z, s = self.split(belief.state)
-        z_meas, s_meas, (h, c), u_term = self._measure(x, u_prev.unsqueeze(1), lstm_state=belief.memory)
+        z_meas, s_meas, (h, c) = self._measure(x, u_prev.unsqueeze(1), lstm_state=belief.memory)
+        consts = self.window_constants()
+        g_u = self.action_term(u_prev, consts)
         noise = (self._noise(s.shape, s), torch.randn_like(z)) if sample else (None, None)
         z, s, _ = self.fuse_step(
-            belief.state, z, u_prev, (z_meas[0][:, 0], z_meas[1][:, 0]), (s_meas[0][:, 0], s_meas[1][:, 0]),
-            u_term[:, 0], first=t == 1, weights=self.system_weights(), s_noise=noise[0], z_noise=noise[1],
+            z, s, u_prev, (z_meas[0][:, 0], z_meas[1][:, 0]), (s_meas[0][:, 0], s_meas[1][:, 0]), g_u, consts,
+            first=t == 1, s_noise=noise[0], z_noise=noise[1],
         )
         return Belief(state=torch.cat([z, s], -1), memory=(h, c), t=t + 1)
 
