@@ -5,7 +5,10 @@
 2. Then, until ``env_steps``: ``iterations`` steps of model fitting and of policy fitting
    (Table A.4: collect every 100 iterations), then ``collect_steps`` env steps (Table A.4:
    200) with the current policy, sampling its actions; every ``eval_every`` env steps an
-   evaluation on fixed seeds.
+   evaluation on fixed seeds. Model and policy fit on the latest ``buffer_capacity`` env
+   steps (Table A.4: 60,000); the dataset keeps every episode.
+
+The dataset is read once and then extended in memory by each collection's new episodes.
 
 Everything lives in the run folder: ``data.h5`` (the growing dataset), ``model.ckpt``,
 ``policy.ckpt``, ``metrics.jsonl`` (one line per cycle with ``env_steps`` and, at
@@ -41,6 +44,7 @@ class LoopParams(BaseModel):
     initial_model_steps: int = Field(1000, ge=0, description="Model updates on the initial dataset before the loop.")
     eval_every: int = Field(5000, ge=1, description="Env steps between evaluations.")
     eval_episodes: int = Field(10, ge=1, description="Episodes per evaluation (fixed seeds).")
+    buffer_capacity: int = Field(60000, ge=1, description="Replay buffer: fits use the latest episodes holding at most this many env steps.")
     model: Literal["slds-dvbf", "rssm", "lstm"] = Field("slds-dvbf", description="Model kind.")
     model_preset: Literal["small", "thesis"] = Field("small", description="Model preset.")
     policy_preset: Literal["small", "thesis"] = Field("small", description="MBAC preset.")
@@ -64,6 +68,7 @@ def run_loop(
     from lssm_cli.control.mbac import MBACRuntime, fit_policy
     from lssm_cli.control.runtime import make_collection_policy
     from lssm_cli.data.collect import CollectSpec, collect
+    from lssm_cli.data.sequences import Sequences
     from lssm_cli.data.store import DatasetWriter, read_header
     from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
     from lssm_cli.evaluate.policy_eval import evaluate_policy
@@ -134,16 +139,19 @@ def run_loop(
     cycle = int(state["cycle"])
     last: dict[str, Any] = {}
     eval_env = make_env(env_id)
+    seqs = Sequences.from_datasets([data])
     try:
         while True:
             steps_now = read_header(data).total_steps
+            buffer = seqs.latest(params.buffer_capacity)
             model_target = params.initial_model_steps + (cycle + 1) * params.iterations
             model_step = int(read_checkpoint(model_ckpt).meta["step"]) if model_ckpt.exists() else 0
             if model_step < model_target:
-                fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists())
+                fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists(), data=buffer)
             policy_target = (cycle + 1) * params.iterations
             fit_policy(model_ckpt, [data], policy_ckpt, policy_target, preset=params.policy_preset,
-                       overrides={"critic": params.critic}, seed=seed, resume=policy_ckpt.exists(), refresh_model=True)
+                       overrides={"critic": params.critic}, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,
+                       data=buffer)
             line: dict[str, Any] = {"cycle": cycle, "env_steps": steps_now, "model_step": model_target, "policy_step": policy_target}
             due = cycle == 0 or steps_now // params.eval_every > (steps_now - params.collect_steps) // params.eval_every
             if due or steps_now >= params.env_steps:
@@ -156,6 +164,7 @@ def run_loop(
             state["collect_until"] = episodes_in_data() + per_collect
             save_state()
             collect_until(str(policy_ckpt), state["collect_until"])
+            seqs.extend_from(data)
             cycle += 1
             state.update(cycle=cycle, collect_until=None)
             save_state()

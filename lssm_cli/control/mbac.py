@@ -40,6 +40,8 @@ from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import read_checkpoint, save_checkpoint
 from lssm_cli.models.train import FitConfig, build_model, load_model
 
+FILTER_BATCH = 256  # episodes per batched filter pass of ``filtered_start_states``
+
 
 class MBACParams(BaseModel):
     """Hyperparameters of the actor-critic (Table A.4, Panda column by default)."""
@@ -199,16 +201,20 @@ def filtered_start_states(model: LatentModel, data: Sequences, prev_actions: int
     imagined rollouts start from. (N, state_dim), (N, goal_dim), (N, prev_actions * act_dim)."""
     states, goals, prevs = [], [], []
     k = getattr(model.params, "init_steps", 1)
-    for x, u, g in zip(data.x, data.u, data.g):
-        t = len(u)
-        if t < k:
-            continue
-        xs = torch.from_numpy(x[:t]).unsqueeze(0)
-        us = torch.from_numpy(u).unsqueeze(0)
-        states.append(model.filter(xs, us, sample=False)[0, k - 1 :])
-        goals.append(torch.from_numpy(g[k - 1 : t]))
-        padded = np.concatenate([np.zeros((prev_actions, u.shape[1]), np.float32), u])
-        prevs.append(torch.from_numpy(np.stack([padded[i : i + prev_actions].reshape(-1) for i in range(k - 1, t)])))
+    by_length: dict[int, list[int]] = {}
+    for i, u in enumerate(data.u):
+        if len(u) >= k:
+            by_length.setdefault(len(u), []).append(i)
+    for t, idx in by_length.items():  # episodes of one length filter as one batch
+        for chunk in (idx[j : j + FILTER_BATCH] for j in range(0, len(idx), FILTER_BATCH)):
+            xs = torch.from_numpy(np.stack([data.x[i][:t] for i in chunk]))
+            us = torch.from_numpy(np.stack([data.u[i] for i in chunk]))
+            states.append(model.filter(xs, us, sample=False)[:, k - 1 :].flatten(0, 1))
+            goals.append(torch.from_numpy(np.stack([data.g[i][k - 1 : t] for i in chunk])).flatten(0, 1))
+            for i in chunk:
+                u = data.u[i]
+                padded = np.concatenate([np.zeros((prev_actions, u.shape[1]), np.float32), u])
+                prevs.append(torch.from_numpy(np.stack([padded[j : j + prev_actions].reshape(-1) for j in range(k - 1, t)])))
     if not states:
         raise UsageError("no episode is long enough to filter a start state")
     return torch.cat(states), torch.cat(goals), torch.cat(prevs)
@@ -246,10 +252,12 @@ def fit_policy(
     resume: bool = False,
     on_step: Callable[[int, dict[str, float]], None] | None = None,
     refresh_model: bool = False,
+    data: Sequences | None = None,
 ) -> PolicyFitResult:
     """Train an MBAC policy offline on a fixed model and dataset (Algorithm 1's inner loop).
     With ``resume`` the policy continues from ``out``; ``refresh_model`` then also swaps in
-    the current weights of the model checkpoint (the learn-to-control loop refits both)."""
+    the current weights of the model checkpoint (the learn-to-control loop refits both).
+    ``data``: the datasets' sequences already in memory, used instead of reading them."""
     out = Path(out)
     start_step, opt_state = 0, None
     if resume:
@@ -283,7 +291,8 @@ def fit_policy(
         }
     if params.threads:
         torch.set_num_threads(params.threads)
-    data = Sequences.from_datasets(datasets)
+    if data is None:
+        data = Sequences.from_datasets(datasets)
     if json.loads(data.robot.to_json()) != meta["robot_config"]:
         raise UsageError(f"{datasets[0]}: recorded with another robot config than the model was trained on")
     from lssm_cli.data.store import read_header

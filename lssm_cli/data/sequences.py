@@ -24,13 +24,18 @@ from lssm_cli.models.base import Batch
 @dataclass
 class Sequences:
     """Normalised episodes: per episode x (T+1, obs_dim), u (T, act_dim), r (T,),
-    g (T+1, goal_dim)."""
+    g (T+1, goal_dim); ``ids`` numbers them in their dataset (0, 1, ... unless a subset)."""
 
     robot: RobotConfig
     x: list[np.ndarray]
     u: list[np.ndarray]
     r: list[np.ndarray]
     g: list[np.ndarray]
+    ids: list[int] | None = None
+
+    def __post_init__(self) -> None:
+        if self.ids is None:
+            self.ids = list(range(len(self.u)))
 
     @property
     def obs_dim(self) -> int:
@@ -94,7 +99,31 @@ class Sequences:
         return cls.from_episodes(robot, episodes)
 
     def subset(self, idx: Sequence[int]) -> "Sequences":
-        return Sequences(self.robot, [self.x[i] for i in idx], [self.u[i] for i in idx], [self.r[i] for i in idx], [self.g[i] for i in idx])
+        return Sequences(self.robot, [self.x[i] for i in idx], [self.u[i] for i in idx], [self.r[i] for i in idx],
+                         [self.g[i] for i in idx], [self.ids[i] for i in idx])
+
+    def extend_from(self, path: str | Path) -> int:
+        """Append the episodes a dataset gained since these sequences were read from it (the
+        learn-to-control loop's growing buffer, without rereading it); returns how many."""
+        with DatasetReader(path) as r:
+            if r.header.robot_config != self.robot:
+                raise UsageError(f"{path}: robot config differs from the sequences read before")
+            first = self.ids[-1] + 1 if self.ids else 0
+            new = Sequences.from_episodes(self.robot, [r.episode(i) for i in range(first, len(r))])
+        for mine, theirs in ((self.x, new.x), (self.u, new.u), (self.r, new.r), (self.g, new.g)):
+            mine.extend(theirs)
+        self.ids.extend(first + i for i in new.ids)
+        return len(new)
+
+    def latest(self, max_steps: int) -> "Sequences":
+        """The most recent episodes that together hold at most ``max_steps`` steps (at least
+        one): a replay buffer of that capacity (Table A.4: 60,000)."""
+        total, keep = 0, 0
+        for u in reversed(self.u):
+            if keep and total + len(u) > max_steps:
+                break
+            total, keep = total + len(u), keep + 1
+        return self.subset(range(len(self) - keep, len(self)))
 
     def split(self, val_fraction: float, seed: int) -> tuple["Sequences", "Sequences"]:
         """Train/validation split by episode. Episode i is held out when a draw seeded by
@@ -104,7 +133,7 @@ class Sequences:
         n = len(self)
         if val_fraction <= 0 or n < 2:
             return self, self.subset([])
-        draws = np.array([np.random.default_rng([seed, i]).random() for i in range(n)])
+        draws = np.array([np.random.default_rng([seed, i]).random() for i in self.ids])
         val = draws < val_fraction
         if not val.any():
             val[int(np.argmin(draws))] = True

@@ -183,11 +183,15 @@ def fit(
     resume: bool = False,
     tensorboard: str | Path | None = None,
     on_step: Callable[[int, dict[str, float]], None] | None = None,
+    data: Sequences | None = None,
 ) -> FitResult:
     """Train ``config.model`` on ``datasets`` up to ``steps`` total steps, checkpointing to
-    ``out``; with ``resume`` continue from the checkpoint at ``out`` (same config)."""
+    ``out``; with ``resume`` continue from the checkpoint at ``out`` (same config). ``data``:
+    the datasets' sequences already in memory (or a buffer of them), used instead of
+    reading ``datasets`` again."""
     out = Path(out)
-    data = Sequences.from_datasets(datasets)
+    if data is None:
+        data = Sequences.from_datasets(datasets)
     start_step, optimizer_state, rng_state, np_state = 0, None, None, None
     if resume:
         ck = read_checkpoint(out)

@@ -46,3 +46,18 @@ def test_train_refuses_new_settings_on_resume_and_finishes_a_killed_collection(t
     state = json.loads((out / "loop.json").read_text())
     assert state["collect_until"] is None and state["cycle"] >= 2
     assert read_header(out / "data.h5").total_steps == 160
+
+
+def test_train_fits_on_a_replay_buffer_of_the_latest_steps(tmp_path):
+    from lssm_cli.data.sequences import Sequences
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    out = tmp_path / "run"
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "140", "-q",
+                            *SETTINGS, "--set", "buffer_capacity=60"])
+    assert r.exit_code == 0, r.output
+    seqs = Sequences.from_datasets([out / "data.h5"])
+    meta = read_checkpoint(out / "model.ckpt").meta  # the last fit ran on the final dataset
+    buffer = seqs.latest(60)
+    assert len(buffer) < len(seqs) and buffer.num_steps <= 60
+    assert meta["train_episodes"] + meta["val_episodes"] == len(buffer)

@@ -160,3 +160,21 @@ def test_start_states_carry_the_actions_before_them(panda_config, make_episode):
     u = torch.from_numpy(data.u[0])
     torch.testing.assert_close(prev[0], torch.zeros(14))
     torch.testing.assert_close(prev[3], torch.cat([u[1], u[2]]))
+
+
+def test_batched_start_states_equal_filtering_each_episode_alone(panda_config, make_episode):
+    from lssm_cli.control.mbac import filtered_start_states
+    from lssm_cli.data.sequences import Sequences
+
+    rng = np.random.default_rng(1)
+    eps = [make_episode(panda_config, n, rng) for n in (6, 9, 6, 4, 9, 6)]  # lengths interleaved
+    data = Sequences.from_episodes(panda_config, eps)
+    torch.manual_seed(0)
+    model = SLDSDVBF(SLDSParams(**SLDSDVBF.presets["small"]), data.obs_dim, data.act_dim, data.goal_dim)
+    states, goals, prev = filtered_start_states(model, data, prev_actions=1)
+    alone = [filtered_start_states(model, data.subset([i]), prev_actions=1) for i in range(len(data))]
+    # batches group episodes by length, in order of first appearance: 6 (0, 2, 5), 9 (1, 4), 4 (3)
+    expect = [torch.cat([alone[i][j] for i in (0, 2, 5, 1, 4, 3)]) for j in range(3)]
+    torch.testing.assert_close(states, expect[0], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(goals, expect[1])
+    torch.testing.assert_close(prev, expect[2])

@@ -99,3 +99,31 @@ def test_validation_episodes_keep_their_side_when_the_dataset_grows(panda_config
     ids_big = {int(r[0]) for r in val_big.r}
     assert ids_small and ids_small <= ids_big
     assert not ids_big & {int(r[0]) for r in train_big.r}
+
+
+def test_a_buffer_extended_in_memory_equals_rereading_and_keeps_split_sides(tmp_path, panda_config, make_episode):
+    from lssm_cli.data import DatasetWriter
+    from lssm_cli.data.sequences import Sequences
+
+    rng = np.random.default_rng(0)
+    path = tmp_path / "d.h5"
+    with DatasetWriter(path, robot_config=panda_config, env_id="lssm/PandaReach-v0", policy="random") as w:
+        for _ in range(6):
+            w.add(make_episode(panda_config, 5, rng))
+    seqs = Sequences.from_datasets([path])
+    with DatasetWriter(path, robot_config=panda_config, env_id="lssm/PandaReach-v0", policy="random", mode="append") as w:
+        for _ in range(30):
+            w.add(make_episode(panda_config, 4, rng))
+    assert seqs.extend_from(path) == 30 and seqs.extend_from(path) == 0
+    again = Sequences.from_datasets([path])
+    assert seqs.ids == list(range(36))
+    for a, b in zip(seqs.x + seqs.u, again.x + again.u):
+        np.testing.assert_array_equal(a, b)
+    # a replay buffer of the latest 41 steps: the last ten 4-step episodes (40 steps)
+    buffer = seqs.latest(41)
+    assert buffer.ids == list(range(26, 36)) and buffer.num_steps == 40
+    assert seqs.latest(1).ids == [35]  # at least one episode
+    # episodes keep their train/validation side inside the buffer
+    _, val_all = seqs.split(0.3, seed=2)
+    _, val_buf = buffer.split(0.3, seed=2)
+    assert set(val_buf.ids) == set(val_all.ids) & set(buffer.ids)
