@@ -20,10 +20,11 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+PANDA_POLICY = {"horizon": 10, "gamma": 0.99}  # Table A.4, Panda column (network widths: the small preset)
 VARIANTS = {
-    "MBAC+SLDS-DVBF": dict(model="slds-dvbf", critic="value"),
-    "MBAC+SLDS-DVBF, Monte Carlo critic": dict(model="slds-dvbf", critic="mc"),
-    "MBAC+LSTM": dict(model="lstm", critic="value"),
+    "MBAC+SLDS-DVBF": dict(model="slds-dvbf", critic="value", policy=PANDA_POLICY),
+    "MBAC+SLDS-DVBF, Monte Carlo critic": dict(model="slds-dvbf", critic="mc", policy=PANDA_POLICY),
+    "MBAC+LSTM": dict(model="lstm", critic="value", policy=PANDA_POLICY),
     "SAC": None,
 }
 EVAL_SEED = 777

@@ -49,6 +49,7 @@ class LoopParams(BaseModel):
     model_preset: Literal["small", "thesis"] = Field("small", description="Model preset.")
     policy_preset: Literal["small", "thesis"] = Field("small", description="MBAC preset.")
     critic: Literal["value", "mc"] = Field("value", description="value or mc.")
+    policy: dict[str, Any] = Field(default_factory=dict, description='MBAC parameter overrides on the preset, e.g. {"horizon": 10, "gamma": 0.99} (Table A.4, Panda).')
 
 
 def _episodes_for(steps: int, episode_steps: int) -> int:
@@ -65,7 +66,7 @@ def run_loop(
 ) -> dict[str, Any]:
     """Run (or resume) Algorithm 1 in ``out_dir``; returns the last metrics line. A resumed
     run keeps its saved settings; ``env_steps`` (when given) sets a new total budget."""
-    from lssm_cli.control.mbac import MBACRuntime, fit_policy
+    from lssm_cli.control.mbac import MBACRuntime, fit_policy, resolve_params
     from lssm_cli.control.runtime import make_collection_policy
     from lssm_cli.data.collect import CollectSpec, collect
     from lssm_cli.data.sequences import Sequences
@@ -80,6 +81,7 @@ def run_loop(
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: is a file; the run folder must be a directory")
     FitConfig(model=params.model, preset=params.model_preset).resolve()  # refuse bad settings early
+    resolve_params(params.policy_preset, {**params.policy, "critic": params.critic})
     out.mkdir(parents=True, exist_ok=True)
     state_file = out / "loop.json"
     state: dict[str, Any] = {"env": env_id, "seed": seed, "params": params.model_dump(), "cycle": 0, "collect_until": None}
@@ -150,7 +152,7 @@ def run_loop(
                 fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists(), data=buffer)
             policy_target = (cycle + 1) * params.iterations
             fit_policy(model_ckpt, [data], policy_ckpt, policy_target, preset=params.policy_preset,
-                       overrides={"critic": params.critic}, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,
+                       overrides={**params.policy, "critic": params.critic}, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,
                        data=buffer)
             line: dict[str, Any] = {"cycle": cycle, "env_steps": steps_now, "model_step": model_target, "policy_step": policy_target}
             due = cycle == 0 or steps_now // params.eval_every > (steps_now - params.collect_steps) // params.eval_every

@@ -175,17 +175,22 @@ def soft_update(target: nn.Module, source: nn.Module, rate: float) -> None:
         t.mul_(1.0 - rate).add_(s, alpha=rate)
 
 
-def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int, prev: Tensor | None = None):
+def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int, prev: Tensor | None = None,
+                    u_last: Tensor | None = None):
     """Roll the policy through the model for ``horizon`` steps (eq. 3.7) with reparameterised
-    samples. ``prev`` (B, k * act_dim) holds the actions before the start (zeros if None).
+    samples. ``prev`` (B, k * act_dim) holds the k actions before the start the policy sees
+    (eq. 3.14), ``u_last`` (B, act_dim) the one action before it the reward sees (zeros if None).
     Returns states (B, H+1, S), actions (B, H, A), rewards (B, H) and the policy conditions
     (B, H+1, C) of every state."""
     if prev is None:
         prev = state.new_zeros(state.shape[0], agent.prev_actions * agent.model.act_dim)
+    if u_last is None:
+        u_last = state.new_zeros(state.shape[0], agent.model.act_dim)
     states, actions, rewards, conds = [state], [], [], [agent.condition(goal, prev)]
     for _ in range(horizon):
         u = agent.policy(state, conds[-1])
-        rewards.append(agent.model.reward(state, u, goal))
+        rewards.append(agent.model.reward(state, u, goal, u_last))
+        u_last = u
         actions.append(u)
         state = agent.model.imagine(state, u, sample=True)
         prev = agent.shift(prev, u)
@@ -195,11 +200,12 @@ def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int,
 
 
 @torch.no_grad()
-def filtered_start_states(model: LatentModel, data: Sequences, prev_actions: int = 0) -> tuple[Tensor, Tensor, Tensor]:
+def filtered_start_states(model: LatentModel, data: Sequences, prev_actions: int = 0) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Latent states filtered (posterior means) at every step of every episode, the goal at
-    each, and the ``prev_actions`` actions before each (zeros before the episode): the pool
-    imagined rollouts start from. (N, state_dim), (N, goal_dim), (N, prev_actions * act_dim)."""
-    states, goals, prevs = [], [], []
+    each, the ``prev_actions`` actions before each and the one action before each (zeros
+    before the episode): the pool imagined rollouts start from. (N, state_dim),
+    (N, goal_dim), (N, prev_actions * act_dim), (N, act_dim)."""
+    states, goals, prevs, lasts = [], [], [], []
     k = getattr(model.params, "init_steps", 1)
     by_length: dict[int, list[int]] = {}
     for i, u in enumerate(data.u):
@@ -215,9 +221,10 @@ def filtered_start_states(model: LatentModel, data: Sequences, prev_actions: int
                 u = data.u[i]
                 padded = np.concatenate([np.zeros((prev_actions, u.shape[1]), np.float32), u])
                 prevs.append(torch.from_numpy(np.stack([padded[j : j + prev_actions].reshape(-1) for j in range(k - 1, t)])))
+                lasts.append(torch.from_numpy(np.concatenate([np.zeros_like(u[:1]), u])[k - 1 : t]))
     if not states:
         raise UsageError("no episode is long enough to filter a start state")
-    return torch.cat(states), torch.cat(goals), torch.cat(prevs)
+    return torch.cat(states), torch.cat(goals), torch.cat(prevs), torch.cat(lasts)
 
 
 @dataclass
@@ -299,7 +306,7 @@ def fit_policy(
 
     meta.update(datasets=[str(p) for p in datasets], env_id=read_header(datasets[0]).env_id)
     agent.model.eval()
-    pool_states, pool_goals, pool_prev = filtered_start_states(agent.model, data, params.prev_actions)
+    pool_states, pool_goals, pool_prev, pool_last = filtered_start_states(agent.model, data, params.prev_actions)
     torch.manual_seed(seed + start_step)
     rng = np.random.default_rng([seed, start_step])
     opt_pi = torch.optim.Adam(agent.policy.parameters(), lr=params.policy_lr)
@@ -318,7 +325,7 @@ def fit_policy(
     for step in range(start_step, steps):
         idx = torch.from_numpy(rng.integers(0, len(pool_states), params.batch_size))
         z0, goal = pool_states[idx], pool_goals[idx]
-        states, actions, rewards, conds = imagine_rollout(agent, z0, goal, params.horizon, pool_prev[idx])
+        states, actions, rewards, conds = imagine_rollout(agent, z0, goal, params.horizon, pool_prev[idx], pool_last[idx])
         last_v = agent.value(states[:, -1], conds[:, -1]) if params.critic == "value" else None
         ret = discounted_return(rewards, last_v, params.gamma)
         policy_loss = -ret.mean()

@@ -170,4 +170,8 @@ class Sequences:
         def cut(arrs):
             return torch.from_numpy(np.stack([arrs[e][s : s + length] for e, s in zip(eps, starts)]))
 
-        return Batch(x=cut(self.x), u=cut(self.u), r=cut(self.r), g=cut(self.g))
+        u_prev = torch.from_numpy(np.stack([
+            self.u[e][s - 1 : s - 1 + length] if s > 0 else np.concatenate([np.zeros_like(self.u[e][:1]), self.u[e][: length - 1]])
+            for e, s in zip(eps, starts)
+        ]))
+        return Batch(x=cut(self.x), u=cut(self.u), r=cut(self.r), g=cut(self.g), u_prev=u_prev)

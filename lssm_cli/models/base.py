@@ -6,6 +6,8 @@ Conventions (all tensors float32, normalised to [-1, 1] by the robot config):
     u: (B, T, act_dim)   actions; u[:, t] is applied after observing x[:, t]
     r: (B, T)            reward of step t (after applying u_t)
     g: (B, T, goal_dim)  goal features (goal_dim may be 0)
+    u_prev: (B, T, act_dim) the action before each step (u[:, t-1]; before a window's first
+                         step the episode's previous action, zeros at an episode start)
 A model's *state* is one flat vector per time step (B, state_dim): what a policy sees and
 what ``imagine`` propagates (SLDS-DVBF: [z, s]; RSSM: [h, z]; LSTM: [h, c]).
 """
@@ -29,9 +31,14 @@ class Batch:
     u: Tensor
     r: Tensor
     g: Tensor
+    u_prev: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.u_prev is None:  # windows that start their episodes
+            self.u_prev = torch.cat([torch.zeros_like(self.u[:, :1]), self.u[:, :-1]], 1)
 
     def to(self, device: torch.device | str) -> "Batch":
-        return Batch(*(t.to(device) for t in (self.x, self.u, self.r, self.g)))
+        return Batch(*(t.to(device) for t in (self.x, self.u, self.r, self.g, self.u_prev)))
 
 
 @dataclass
@@ -101,8 +108,10 @@ class LatentModel(nn.Module, ABC):
         """Mean and standard deviation of p(x_t | state_t), each (..., obs_dim)."""
 
     @abstractmethod
-    def reward(self, state: Tensor, u: Tensor, g: Tensor) -> Tensor:
-        """Predicted reward r(state_t, u_t, g) (...,)."""
+    def reward(self, state: Tensor, u: Tensor, g: Tensor, u_prev: Tensor) -> Tensor:
+        """Predicted reward r(state_t, u_t, u_{t-1}, g) (...,). The previous action enters
+        because rewards may penalise action changes (eq. 3.16's smoothness term) that the
+        state need not carry (panda-sim observes no joint velocities)."""
 
     def predict(self, state: Tensor, u: Tensor, sample: bool = True) -> tuple[Tensor, Tensor]:
         """Open-loop prediction from ``state`` (B, state_dim) under actions u (B, H, act_dim):

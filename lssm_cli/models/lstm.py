@@ -67,7 +67,7 @@ class LSTMModel(LatentModel):
         self.obs_log_std = nn.Parameter(torch.zeros(obs_dim))
         self.predictor = ResMLP(p.h_dim + act_dim, obs_dim, p.hidden, p.blocks)
         self.pred_log_std = nn.Parameter(torch.zeros(obs_dim))
-        self.reward_net = ResMLP(self.state_dim + act_dim + goal_dim, 1, p.hidden, p.blocks)
+        self.reward_net = ResMLP(self.state_dim + 2 * act_dim + goal_dim, 1, p.hidden, p.blocks)
         self.reward_log_std = nn.Parameter(torch.zeros(()))
 
     @property
@@ -114,7 +114,7 @@ class LSTMModel(LatentModel):
                 target = x[:, k : n + k].reshape(-1, self.obs_dim)
                 open_nll = open_nll + gaussian_nll(target, *self.decode(s)).mean()
         # Eq. 3.6: the reward term must not shape the latent space.
-        r_mean = self.reward(states.detach(), u, batch.g)
+        r_mean = self.reward(states.detach(), u, batch.g, batch.u_prev)
         r_std = self._std(self.reward_log_std).expand(1)
         reward_nll = gaussian_nll(batch.r[..., None], r_mean[..., None], r_std).mean()
         total = recon + pred_nll + open_nll + reward_nll
@@ -159,7 +159,7 @@ class LSTMModel(LatentModel):
         mean = self.decoder(self._split(state)[0])
         return mean, self._std(self.obs_log_std).expand_as(mean)
 
-    def reward(self, state: Tensor, u: Tensor, g: Tensor) -> Tensor:
+    def reward(self, state: Tensor, u: Tensor, g: Tensor, u_prev: Tensor) -> Tensor:
         """Mean predicted reward; differentiable in ``state`` (for policy learning), the
         stop-gradient of eq. 3.6 is applied in ``loss`` only."""
-        return self.reward_net(torch.cat([state, u, g], -1)).squeeze(-1)
+        return self.reward_net(torch.cat([state, u, u_prev, g], -1)).squeeze(-1)

@@ -64,7 +64,7 @@ class RSSM(LatentModel):
         self.post_net = ResMLP(p.h_dim + p.hidden, 2 * p.z_dim, p.hidden, p.blocks)
         self.decoder = ResMLP(p.h_dim + p.z_dim, obs_dim, p.hidden, p.blocks)
         self.obs_log_std = nn.Parameter(torch.zeros(obs_dim))
-        self.reward_net = ResMLP(self.state_dim + act_dim + goal_dim, 1, p.hidden, p.blocks)
+        self.reward_net = ResMLP(self.state_dim + 2 * act_dim + goal_dim, 1, p.hidden, p.blocks)
         self.reward_log_std = nn.Parameter(torch.zeros(()))
 
     @property
@@ -126,7 +126,7 @@ class RSSM(LatentModel):
         kl = kl_normal(mq, sq**2, mp, sp**2).mean()
         kl_loss = kl.clamp(min=self.params.free_nats) if self.params.free_nats > 0 else kl
         # Eq. 3.6: the reward term must not shape the latent space.
-        r_mean = self.reward(states.detach(), batch.u, batch.g)
+        r_mean = self.reward(states.detach(), batch.u, batch.g, batch.u_prev)
         r_std = self._std(self.reward_log_std).expand(1)
         reward_nll = gaussian_nll(batch.r[..., None], r_mean[..., None], r_std).mean()
         total = recon + kl_loss + reward_nll
@@ -163,7 +163,7 @@ class RSSM(LatentModel):
         mean = self.decoder(state)
         return mean, self._std(self.obs_log_std).expand_as(mean)
 
-    def reward(self, state: Tensor, u: Tensor, g: Tensor) -> Tensor:
+    def reward(self, state: Tensor, u: Tensor, g: Tensor, u_prev: Tensor) -> Tensor:
         """Mean predicted reward; differentiable in ``state`` (for policy learning), the
         stop-gradient of eq. 3.6 is applied in ``loss`` only."""
-        return self.reward_net(torch.cat([state, u, g], -1)).squeeze(-1)
+        return self.reward_net(torch.cat([state, u, u_prev, g], -1)).squeeze(-1)

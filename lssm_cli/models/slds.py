@@ -13,7 +13,7 @@ as for z, mixing coefficients softmax(W s + b) (eq. 2.6) or sigmoid (appendix A.
 q_meas(s) is an LSTM over the features of q_meas(z): forward in filter mode (needed for
 control), optionally backward (smoothing). The first state comes from an auxiliary
 h ~ q(h | x_{1:k}, u_{1:k-1}) with a standard normal prior, z_1 = t(h); the first switching
-variable has its own prior network. Reward head p(r_t | z_t, u_t, g) with the gradient
+variable has its own prior network. Reward head p(r_t | z_t, u_t, u_{t-1}, g) with the gradient
 stopped into z (eq. 3.6). Objective: the time-factorised ELBO (eq. 2.7), switching KL
 scaled by beta.
 
@@ -112,7 +112,7 @@ class SLDSDVBF(LatentModel):
         # likelihood and reward heads
         self.decoder = ResMLP(p.z_dim, obs_dim, p.hidden, p.blocks)
         self.log_std_x = nn.Parameter(torch.full((obs_dim,), math.log(0.1)))
-        self.reward_head = ResMLP(p.z_dim + act_dim + goal_dim, 1, p.hidden, 1)
+        self.reward_head = ResMLP(p.z_dim + 2 * act_dim + goal_dim, 1, p.hidden, 1)
         self.log_std_r = nn.Parameter(torch.zeros(()))
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
 
@@ -313,7 +313,7 @@ class SLDSDVBF(LatentModel):
         mean, std = self.decode(states)
         recon = gaussian_nll(batch.x, mean, std).sum(1)
         elbo = -(recon + kz + kh) - self.params.beta * ks
-        r_mean = self.reward_head(torch.cat([z.detach(), batch.u, batch.g], -1)).squeeze(-1)
+        r_mean = self.reward(states.detach(), batch.u, batch.g, batch.u_prev)
         r_nll = gaussian_nll(batch.r.unsqueeze(-1), r_mean.unsqueeze(-1), self.log_std_r.exp().expand(1)).sum(1)
         n = b * t_len
         loss = (r_nll.sum() - elbo.sum()) / n
@@ -375,5 +375,5 @@ class SLDSDVBF(LatentModel):
         std = self.log_std_x.clamp(math.log(1e-3), math.log(10.0)).exp().expand_as(mean)
         return mean, std
 
-    def reward(self, state: Tensor, u: Tensor, g: Tensor) -> Tensor:
-        return self.reward_head(torch.cat([state[..., : self.z_dim], u, g], -1)).squeeze(-1)
+    def reward(self, state: Tensor, u: Tensor, g: Tensor, u_prev: Tensor) -> Tensor:
+        return self.reward_head(torch.cat([state[..., : self.z_dim], u, u_prev, g], -1)).squeeze(-1)

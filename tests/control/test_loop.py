@@ -61,3 +61,18 @@ def test_train_fits_on_a_replay_buffer_of_the_latest_steps(tmp_path):
     buffer = seqs.latest(60)
     assert len(buffer) < len(seqs) and buffer.num_steps <= 60
     assert meta["train_episodes"] + meta["val_episodes"] == len(buffer)
+
+
+def test_train_passes_policy_settings_and_refuses_bad_ones(tmp_path):
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    out = tmp_path / "run"
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "100", "-q",
+                            *SETTINGS, "--set", 'policy={"horizon": 3, "gamma": 0.9}'])
+    assert r.exit_code == 0, r.output
+    params = read_checkpoint(out / "policy.ckpt").meta["params"]
+    assert params["horizon"] == 3 and params["gamma"] == 0.9
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(tmp_path / "bad"), "--env-steps", "100",
+                            *SETTINGS, "--set", 'policy={"horizon": 0}'])
+    assert r.exit_code == 2 and "horizon" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "bad" / "data.h5").exists()

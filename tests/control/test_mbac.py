@@ -155,11 +155,13 @@ def test_start_states_carry_the_actions_before_them(panda_config, make_episode):
     ep = make_episode(panda_config, 6, np.random.default_rng(0))
     data = Sequences.from_episodes(panda_config, [ep])
     model = SLDSDVBF(SLDSParams(**SLDSDVBF.presets["small"]), data.obs_dim, data.act_dim, data.goal_dim)
-    states, goals, prev = filtered_start_states(model, data, prev_actions=2)
-    assert states.shape[0] == goals.shape[0] == prev.shape[0] == 6
+    states, goals, prev, last = filtered_start_states(model, data, prev_actions=2)
+    assert states.shape[0] == goals.shape[0] == prev.shape[0] == last.shape[0] == 6
     u = torch.from_numpy(data.u[0])
     torch.testing.assert_close(prev[0], torch.zeros(14))
     torch.testing.assert_close(prev[3], torch.cat([u[1], u[2]]))
+    torch.testing.assert_close(last[0], torch.zeros(7))
+    torch.testing.assert_close(last[3], u[2])
 
 
 def test_batched_start_states_equal_filtering_each_episode_alone(panda_config, make_episode):
@@ -171,10 +173,11 @@ def test_batched_start_states_equal_filtering_each_episode_alone(panda_config, m
     data = Sequences.from_episodes(panda_config, eps)
     torch.manual_seed(0)
     model = SLDSDVBF(SLDSParams(**SLDSDVBF.presets["small"]), data.obs_dim, data.act_dim, data.goal_dim)
-    states, goals, prev = filtered_start_states(model, data, prev_actions=1)
+    states, goals, prev, last = filtered_start_states(model, data, prev_actions=1)
     alone = [filtered_start_states(model, data.subset([i]), prev_actions=1) for i in range(len(data))]
     # batches group episodes by length, in order of first appearance: 6 (0, 2, 5), 9 (1, 4), 4 (3)
-    expect = [torch.cat([alone[i][j] for i in (0, 2, 5, 1, 4, 3)]) for j in range(3)]
+    expect = [torch.cat([alone[i][j] for i in (0, 2, 5, 1, 4, 3)]) for j in range(4)]
     torch.testing.assert_close(states, expect[0], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(goals, expect[1])
     torch.testing.assert_close(prev, expect[2])
+    torch.testing.assert_close(last, expect[3])

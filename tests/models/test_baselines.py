@@ -69,7 +69,7 @@ def test_shapes(cls, goal_dim):
         assert model.imagine(states[:, -1], batch.u[:, -1], sample=sample).shape == (B, S)
     mean, std = model.decode(states)
     assert mean.shape == std.shape == (B, T, OBS) and (std > 0).all()
-    assert model.reward(states, batch.u, batch.g).shape == (B, T)
+    assert model.reward(states, batch.u, batch.g, batch.u_prev).shape == (B, T)
     mean, std = model.predict(states[:, -1], batch.u[:, :3])
     assert mean.shape == std.shape == (B, 3, OBS)
 
@@ -117,7 +117,7 @@ def test_reward_loss_does_not_shape_state(cls):
         assert same != name.startswith("reward"), name
     # reward() itself stays differentiable in the state (needed by policy learning).
     state = model.filter(batch.x, batch.u)[:, -1].detach().requires_grad_()
-    model.reward(state, batch.u[:, -1], batch.g[:, -1]).sum().backward()
+    model.reward(state, batch.u[:, -1], batch.g[:, -1], batch.u[:, -2]).sum().backward()
     assert state.grad.abs().sum() > 0
 
 
@@ -162,3 +162,30 @@ def test_learns_partially_observed_linear_system(cls, steps):
     static = ((test.x[:, seen - 1 : seen] - target) ** 2).mean().item()
     print(f"{cls.name}: {horizon}-step open-loop MSE {mse:.4g}, static {static:.4g}")
     assert mse < 0.5 * static
+
+
+@pytest.mark.parametrize("cls", ["slds-dvbf", "rssm", "lstm"])
+def test_reward_head_learns_a_penalty_on_action_changes(cls):
+    """Eq. 3.16's smoothness term -(u_t - u_{t-1})^2 needs the previous action, which the
+    observations (positions only) do not carry: the reward head sees it."""
+    from lssm_cli.models import model_class
+
+    data = linear_system(256, 12, seed=0)
+    u_prev = torch.cat([torch.zeros_like(data.u[:, :1]), data.u[:, :-1]], 1)
+    r = -((data.u - u_prev) ** 2).sum(-1)
+    model = make(model_class(cls), obs_dim=2, act_dim=2, goal_dim=0)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    for _ in range(200):
+        idx = torch.randint(0, len(data.x), (64,), generator=gen)
+        loss, _ = model.loss(Batch(data.x[idx], data.u[idx], r[idx], data.g[idx]))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        states = model.filter(data.x, data.u)
+        pred = model.reward(states, data.u, data.g, u_prev)
+    r2 = 1 - ((pred - r) ** 2).mean() / r.var()
+    print(f"{cls}: reward R^2 {r2:.3f}")
+    assert r2 > 0.8

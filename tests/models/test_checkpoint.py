@@ -127,3 +127,18 @@ def test_a_buffer_extended_in_memory_equals_rereading_and_keeps_split_sides(tmp_
     _, val_all = seqs.split(0.3, seed=2)
     _, val_buf = buffer.split(0.3, seed=2)
     assert set(val_buf.ids) == set(val_all.ids) & set(buffer.ids)
+
+
+def test_windows_carry_the_action_before_them(panda_config, make_episode):
+    from lssm_cli.data.sequences import Sequences
+
+    rng = np.random.default_rng(0)
+    data = Sequences.from_episodes(panda_config, [make_episode(panda_config, 9, rng) for _ in range(3)])
+    batch = data.sample(np.random.default_rng(1), 32, 4)
+    for b in range(32):  # find each window in its episode
+        e = next(i for i, u in enumerate(data.u) for s in range(len(u) - 3)
+                 if np.array_equal(u[s : s + 4], batch.u[b].numpy()))
+        s = next(s for s in range(len(data.u[e]) - 3) if np.array_equal(data.u[e][s : s + 4], batch.u[b].numpy()))
+        before = data.u[e][s - 1] if s > 0 else np.zeros(7, np.float32)
+        np.testing.assert_array_equal(batch.u_prev[b, 0].numpy(), before)
+        np.testing.assert_array_equal(batch.u_prev[b, 1:].numpy(), batch.u[b, :-1].numpy())

@@ -63,7 +63,7 @@ def test_reward_loss_does_not_shape_the_latent_space():
     m = _model()
     b = _batch()
     states = m.filter(b.x, b.u, sample=True)
-    r = m.reward(states.detach(), b.u, b.g)  # as in loss(): gradient stopped into z
+    r = m.reward(states.detach(), b.u, b.g, b.u_prev)  # as in loss(): gradient stopped into z
     ((r - b.r) ** 2).sum().backward()
     assert m.q_meas.inp.weight.grad is None and m.A.grad is None
     assert float(m.reward_head.inp.weight.grad.abs().sum()) > 0
