@@ -62,11 +62,9 @@ def evaluate(
 
     hs = _horizons(horizons)
     model, meta = load_model(checkpoint)
-    seqs = Sequences.from_datasets(data)
     from lssm_cli.config.robot import RobotConfig
 
-    if RobotConfig.model_validate(meta["robot_config"]) != seqs.robot:
-        raise UsageError(f"{data[0]}: recorded with another robot config than {checkpoint} was trained on")
+    seqs = Sequences.from_datasets(data, robot=RobotConfig.model_validate(meta["robot_config"]))
     metrics = evaluate_model(model, seqs, filter_steps=filter_steps, horizons=hs, samples=samples, seed=seed, max_windows=max_windows)
     metrics.update(checkpoint=str(checkpoint), model_kind=meta["model"], step=meta["step"], data=[str(p) for p in data])
     if plots is not None:

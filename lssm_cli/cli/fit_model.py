@@ -22,6 +22,7 @@ def fit_model(
     set_: Optional[list[str]] = typer.Option(None, "--set", help="Override KEY=VALUE, repeatable: z_dim=32, switching=concrete, train.batch_size=64."),
     steps: Optional[int] = typer.Option(None, "--steps", "-n", min=0, help="Total training steps [default: 1000] (with --resume: the total to reach)."),
     extra_steps: Optional[int] = typer.Option(None, "--extra-steps", min=1, help="With --resume: train this many steps beyond the checkpoint."),
+    robot: Optional[Path] = typer.Option(None, "--robot", "-r", help="Robot config file to read the datasets through (e.g. a subset of their streams: examples/robots/drone-mocap.yaml); default: the datasets' own."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of initialisation, windows and noise."),
     resume: bool = typer.Option(False, "--resume", help="Continue the checkpoint at --out with its own config."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing checkpoint at --out."),
@@ -37,8 +38,8 @@ def fit_model(
     if resume and overwrite:
         raise UsageError("--resume and --overwrite exclude each other")
     if resume:
-        if model or preset or config or set_:
-            raise UsageError("--resume continues with the checkpoint's own config; drop --model/--preset/--config/--set")
+        if model or preset or config or set_ or robot:
+            raise UsageError("--resume continues with the checkpoint's own config; drop --model/--preset/--config/--set/--robot")
         ck_meta = read_checkpoint(out).meta
         if ck_meta.get("kind") != "model":
             raise UsageError(f"{out}: holds a {ck_meta.get('kind')} checkpoint, not a model to resume")
@@ -63,6 +64,11 @@ def fit_model(
     for p in data:
         if not p.exists():
             raise UsageError(f"{p}: no such dataset")
+    robot_config = None
+    if robot is not None:
+        from lssm_cli.config import load_robot_config
+
+        robot_config = load_robot_config(robot)
 
     with progress(quiet) as bar:
         task = bar.add_task("fit-model", total=steps, rate="")
@@ -76,7 +82,8 @@ def fit_model(
 
         if resume:
             bar.update(task, completed=int(read_checkpoint(out).meta["step"]))
-        result = fit(data, out, fit_config or FitConfig(), steps, seed=seed, resume=resume, tensorboard=tensorboard, on_step=on_step)
+        result = fit(data, out, fit_config or FitConfig(), steps, seed=seed, resume=resume, tensorboard=tensorboard,
+                     on_step=on_step, robot=robot_config)
     if json_out:
         print_json(result.as_dict())
     elif not quiet:

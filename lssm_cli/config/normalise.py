@@ -55,15 +55,23 @@ class Normaliser:
         return {n: self.normalise(n, obs[n]) for n in self.stream_names}
 
     def flatten(self, obs: Mapping[str, np.ndarray], goal: bool | None = None) -> np.ndarray:
-        """Normalised streams concatenated in config order (..., sum of feature dims).
+        """Normalised streams concatenated in config order (..., sum of step feature dims).
 
-        ``goal=False`` keeps only state streams, ``goal=True`` only goal streams.
+        A stream faster than the control period arrives stacked, (..., per_step, dim), and
+        is flattened oldest measurement first. ``goal=False`` keeps only state streams,
+        ``goal=True`` only goal streams.
         """
-        parts = [
-            self.normalise(s.name, obs[s.name])
-            for s in self.config.streams
-            if goal is None or s.goal == goal
-        ]
+        parts = []
+        for s in self.config.streams:
+            if goal is not None and s.goal != goal:
+                continue
+            f = self.normalise(s.name, obs[s.name])
+            n = self.config.per_step(s)
+            if n > 1:
+                if f.shape[-2] != n:
+                    raise ValueError(f"stream '{s.name}': {f.shape[-2]} stacked measurements, expected {n}")
+                f = f.reshape(*f.shape[:-2], n * s.feature_dim)
+            parts.append(f)
         return np.concatenate(parts, axis=-1)
 
     def normalise_action(self, u: np.ndarray) -> np.ndarray:

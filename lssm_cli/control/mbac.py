@@ -298,8 +298,8 @@ def fit_policy(
         }
     if params.threads:
         torch.set_num_threads(params.threads)
-    if data is None:
-        data = Sequences.from_datasets(datasets)
+    if data is None:  # read through the model's robot config (it may use a subset of the streams)
+        data = Sequences.from_datasets(datasets, robot=RobotConfig.model_validate(meta["robot_config"]))
     if json.loads(data.robot.to_json()) != meta["robot_config"]:
         raise UsageError(f"{datasets[0]}: recorded with another robot config than the model was trained on")
     from lssm_cli.data.store import read_header

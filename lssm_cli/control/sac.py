@@ -131,7 +131,7 @@ class StackedFeatures(gymnasium.Wrapper):
         self.robot_config = robot
         self.normaliser = Normaliser(robot)
         self.stack = FrameStack(frame_stack)
-        self.feature_dim = sum(s.feature_dim for s in robot.streams)
+        self.feature_dim = sum(robot.step_feature_dim(s) for s in robot.streams)
         self.action_low = np.asarray(robot.action_low, dtype=np.float64)
         self.action_high = np.asarray(robot.action_high, dtype=np.float64)
         self.observation_space = _obs_space(self.feature_dim * self.stack.k)

@@ -47,10 +47,18 @@ def run_episode(env, policy, env_seed: int, rng: np.random.Generator) -> Episode
     policy.reset(rng, obs)
     observations = {k: [np.asarray(v)] for k, v in obs.items()}
     infos = {k: [v] for k, v in _scalar_infos(info).items()}
+    measurements: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+
+    def record(info) -> None:  # native-rate measurements, when the env reports them
+        for k, (times, values) in info.get("measurements", {}).items():
+            measurements.setdefault(k, []).append((np.asarray(times), np.asarray(values)))
+
+    record(info)
     actions, rewards, terms, truncs = [], [], [], []
     while True:
         a = np.asarray(policy.act(obs), dtype=np.float32)
         obs, r, terminated, truncated, info = env.step(a)
+        record(info)
         for k, v in obs.items():
             observations[k].append(np.asarray(v))
         step_infos = _scalar_infos(info)
@@ -72,6 +80,9 @@ def run_episode(env, policy, env_seed: int, rng: np.random.Generator) -> Episode
         terminations=np.asarray(terms),
         truncations=np.asarray(truncs),
         infos={k: np.asarray(v) for k, v in infos.items()},
+        measurements={k: (np.concatenate([t for t, _ in parts]), np.concatenate([v for _, v in parts]))
+                      for k, parts in measurements.items()},
+        step_times=np.asarray(infos["time"], dtype=np.float64) if "time" in infos else None,
         seed=env_seed,
     )
 

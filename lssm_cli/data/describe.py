@@ -34,20 +34,20 @@ def describe_dataset(path: str | Path) -> dict[str, Any]:
         feat_lo: dict[str, Any] = dict(obs_lo)
         feat_hi: dict[str, Any] = dict(obs_lo)
         outside = {s.name: np.zeros(s.feature_dim) for s in robot.streams}
-        count = 0
+        count = dict.fromkeys(outside, 0)  # measurements per stream (stacked ones count each)
         norm = Normaliser(robot)
         act_lo = act_hi = None
         lengths, returns = [], []
         terminated = truncated = 0
         for ep in r.episodes():
             for s in robot.streams:
-                raw = ep.observations[s.name]
+                raw = np.reshape(ep.observations[s.name], (-1, s.dim))
                 obs_lo[s.name], obs_hi[s.name] = _minmax(obs_lo[s.name], obs_hi[s.name], raw)
                 f = norm.features(s.name, raw)
                 feat_lo[s.name], feat_hi[s.name] = _minmax(feat_lo[s.name], feat_hi[s.name], f)
                 lo, hi = np.array(s.ranges).T
                 outside[s.name] += ((f < lo) | (f > hi)).sum(axis=0)
-            count += len(ep.actions) + 1
+                count[s.name] += len(raw)
             act_lo, act_hi = _minmax(act_lo, act_hi, ep.actions)
             lengths.append(ep.num_steps)
             returns.append(float(np.sum(ep.rewards)))
@@ -66,7 +66,7 @@ def describe_dataset(path: str | Path) -> dict[str, Any]:
         streams.append(
             {
                 "name": s.name,
-                "shape": [s.dim],
+                "shape": list(robot.obs_shape(s)),
                 "feature_dim": s.feature_dim,
                 "period_s": s.period,
                 "unit": s.unit,
@@ -81,7 +81,7 @@ def describe_dataset(path: str | Path) -> dict[str, Any]:
                         "range": list(s.ranges[j]),
                         "observed_min": None if feat_lo[s.name] is None else float(feat_lo[s.name][j]),
                         "observed_max": None if feat_hi[s.name] is None else float(feat_hi[s.name][j]),
-                        "outside_range": float(outside[s.name][j] / count) if count else 0.0,
+                        "outside_range": float(outside[s.name][j] / count[s.name]) if count[s.name] else 0.0,
                     }
                     for j in range(s.feature_dim)
                 ],

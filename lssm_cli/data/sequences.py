@@ -16,9 +16,29 @@ import torch
 
 from lssm_cli.config.normalise import Normaliser
 from lssm_cli.config.robot import RobotConfig
+from lssm_cli.data.multirate import assemble
 from lssm_cli.data.store import DatasetReader, Episode
 from lssm_cli.errors import DatasetError, UsageError
 from lssm_cli.models.base import Batch
+
+
+def step_observations(robot: RobotConfig, ep: Episode) -> dict[str, np.ndarray]:
+    """The episode's per-step observations of ``robot``'s streams, (T+1, *obs_shape) each:
+    as recorded, or stacked from its native-rate measurements when the per-step ones are
+    missing (a log of raw sensor data, or a config that reads a stream differently)."""
+    out, missing = {}, []
+    for s in robot.streams:
+        v = ep.observations.get(s.name)
+        if v is not None and np.shape(v)[1:] == robot.obs_shape(s):
+            out[s.name] = v
+        else:
+            missing.append(s.name)
+    if missing:
+        if ep.step_times is None or any(m not in ep.measurements for m in missing):
+            raise DatasetError(f"episode {ep.id}: no observations of stream(s) {', '.join(missing)} shaped "
+                               f"as the robot config says, and no measurements to stack them from")
+        out.update(assemble(robot, ep.measurements, ep.step_times, streams=missing))
+    return out
 
 
 @dataclass
@@ -39,7 +59,7 @@ class Sequences:
 
     @property
     def obs_dim(self) -> int:
-        return sum(s.feature_dim for s in self.robot.streams if not s.goal)
+        return sum(self.robot.step_feature_dim(s) for s in self.robot.streams if not s.goal)
 
     @property
     def act_dim(self) -> int:
@@ -47,7 +67,7 @@ class Sequences:
 
     @property
     def goal_dim(self) -> int:
-        return sum(s.feature_dim for s in self.robot.streams if s.goal)
+        return sum(self.robot.step_feature_dim(s) for s in self.robot.streams if s.goal)
 
     @property
     def stream_slices(self) -> dict[str, slice]:
@@ -55,8 +75,8 @@ class Sequences:
         out, i = {}, 0
         for s in self.robot.streams:
             if not s.goal:
-                out[s.name] = slice(i, i + s.feature_dim)
-                i += s.feature_dim
+                out[s.name] = slice(i, i + self.robot.step_feature_dim(s))
+                i += self.robot.step_feature_dim(s)
         return out
 
     def __len__(self) -> int:
@@ -68,30 +88,33 @@ class Sequences:
 
     @classmethod
     def from_episodes(cls, robot: RobotConfig, episodes: Sequence[Episode]) -> "Sequences":
+        """Normalise episodes by ``robot``'s streams: per-step observations where recorded,
+        else stacked from native-rate measurements (``multirate.assemble``)."""
         norm = Normaliser(robot)
         has_goal = any(s.goal for s in robot.streams)
         xs, us, rs, gs = [], [], [], []
         for ep in episodes:
-            xs.append(norm.flatten(ep.observations, goal=False).astype(np.float32))
+            obs = step_observations(robot, ep)
+            xs.append(norm.flatten(obs, goal=False).astype(np.float32))
             n = len(ep.actions) + 1
-            gs.append(
-                norm.flatten(ep.observations, goal=True).astype(np.float32) if has_goal else np.zeros((n, 0), np.float32)
-            )
+            gs.append(norm.flatten(obs, goal=True).astype(np.float32) if has_goal else np.zeros((n, 0), np.float32))
             us.append(norm.normalise_action(ep.actions).astype(np.float32))
             rs.append(np.asarray(ep.rewards, dtype=np.float32))
         return cls(robot, xs, us, rs, gs)
 
     @classmethod
-    def from_datasets(cls, paths: Sequence[str | Path]) -> "Sequences":
-        """Read and normalise the episodes of one or more datasets of the same robot."""
+    def from_datasets(cls, paths: Sequence[str | Path], robot: RobotConfig | None = None) -> "Sequences":
+        """Read and normalise the episodes of one or more datasets of the same robot; with
+        ``robot``, read them through that config instead (e.g. a subset of their streams,
+        as the thesis learns the Mocap and LiDARVel drones from MocapVel's data)."""
         if not paths:
             raise UsageError("no dataset given")
-        robot, episodes = None, []
+        through, episodes = robot, []
         for p in paths:
             with DatasetReader(p) as r:
                 if robot is None:
                     robot = r.header.robot_config
-                elif r.header.robot_config != robot:
+                elif through is None and r.header.robot_config != robot:
                     raise UsageError(f"{p}: robot config differs from {paths[0]}; fit one robot at a time")
                 episodes.extend(r.episodes())
         if not episodes:

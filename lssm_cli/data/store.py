@@ -58,6 +58,10 @@ class Episode:
         terminations: (T,) True where the episode ended in a terminal state.
         truncations: (T,) True where the episode was cut off (time limit).
         infos: optional key -> (T+1,) scalars from reset and every step.
+        measurements: optional stream name -> ((N,) arrival times, (N, dim) values): the
+            stream at its native rate (``lssm_cli.data.multirate``), beside ``observations``
+            (its per-step stacks, as the policy saw them).
+        step_times: optional (T+1,) time of each observation, on the measurements' clock.
         seed: the seed the episode was reset with.
         id: the episode's index in its dataset (set when read back).
     """
@@ -68,6 +72,8 @@ class Episode:
     terminations: np.ndarray
     truncations: np.ndarray
     infos: dict[str, np.ndarray] = field(default_factory=dict)
+    measurements: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    step_times: Optional[np.ndarray] = None
     seed: Optional[int] = None
     id: Optional[int] = None
     collection: Optional[int] = None
@@ -168,6 +174,8 @@ def _header(path: Path, f: h5py.File) -> DatasetHeader:
 
 def _read_episode(g: h5py.Group) -> Episode:
     infos = {k: g["infos"][k][()] for k in g["infos"]} if "infos" in g else {}
+    meas = g.get("measurements")
+    measurements = {k: (meas[k]["time"][()], meas[k]["value"][()]) for k in meas} if meas is not None else {}
     seed = g.attrs.get("seed", -1)
     return Episode(
         observations={k: g["observations"][k][()] for k in g["observations"]},
@@ -176,6 +184,8 @@ def _read_episode(g: h5py.Group) -> Episode:
         terminations=g["terminations"][()],
         truncations=g["truncations"][()],
         infos=infos,
+        measurements=measurements,
+        step_times=g["step_times"][()] if "step_times" in g else None,
         seed=int(seed) if int(seed) >= 0 else None,
         id=int(g.attrs["id"]),
         collection=int(g.attrs.get("collection", 0)),
@@ -233,8 +243,14 @@ def _validate_episode(ep: Episode, robot: RobotConfig) -> None:
         if s.name not in ep.observations:
             raise DatasetError(f"episode lacks stream '{s.name}'")
         shape = np.shape(ep.observations[s.name])
-        if shape != (t + 1, s.dim):
-            raise DatasetError(f"stream '{s.name}' has shape {shape}, expected {(t + 1, s.dim)}")
+        if shape != (t + 1, *robot.obs_shape(s)):
+            raise DatasetError(f"stream '{s.name}' has shape {shape}, expected {(t + 1, *robot.obs_shape(s))}")
+        if s.name in ep.measurements:
+            times, values = ep.measurements[s.name]
+            if np.ndim(times) != 1 or np.shape(values) != (len(times), s.dim):
+                raise DatasetError(f"measurements of '{s.name}': {np.shape(times)} times for values {np.shape(values)}")
+            if np.any(np.diff(times) < 0):
+                raise DatasetError(f"measurements of '{s.name}' are not in arrival order")
     if np.shape(ep.actions) != (t, robot.action_dim):
         raise DatasetError(f"actions have shape {np.shape(ep.actions)}, expected {(t, robot.action_dim)}")
     for name in ("rewards", "terminations", "truncations"):
@@ -243,6 +259,8 @@ def _validate_episode(ep: Episode, robot: RobotConfig) -> None:
     for k, v in ep.infos.items():
         if np.shape(v)[:1] != (t + 1,):
             raise DatasetError(f"info '{k}' has {np.shape(v)[:1]} rows, expected {t + 1}")
+    if ep.step_times is not None and np.shape(ep.step_times) != (t + 1,):
+        raise DatasetError(f"step_times have shape {np.shape(ep.step_times)}, expected {(t + 1,)}")
 
 
 def _write_episode(f: h5py.File, i: int, ep: Episode, collection: int) -> None:
@@ -265,6 +283,14 @@ def _write_episode(f: h5py.File, i: int, ep: Episode, collection: int) -> None:
         infos = g.create_group("infos")
         for k, v in ep.infos.items():
             infos.create_dataset(k, data=np.asarray(v))
+    if ep.measurements:
+        meas = g.create_group("measurements")
+        for k, (times, values) in ep.measurements.items():
+            m = meas.create_group(k)
+            m.create_dataset("time", data=np.asarray(times, dtype=np.float64))
+            m.create_dataset("value", data=np.asarray(values, dtype=np.float64))
+    if ep.step_times is not None:
+        g.create_dataset("step_times", data=np.asarray(ep.step_times, dtype=np.float64))
 
 
 def _fsync_dir(path: Path) -> None:

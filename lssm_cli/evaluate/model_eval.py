@@ -50,7 +50,12 @@ def evaluation_windows(data: Sequences, length: int, max_windows: int = 256, str
 
 def dimension_labels(robot: RobotConfig) -> list[str]:
     """Name of every column of x: ``stream[label]`` for the state streams."""
-    return [f"{s.name}[{s.label(i)}]" for s in robot.streams if not s.goal for i in range(s.feature_dim)]
+    out = []
+    for s in (s for s in robot.streams if not s.goal):
+        n = robot.per_step(s)
+        out += [f"{s.name}[{s.label(i)}]" if n == 1 else f"{s.name}[{s.label(i)}, t-{n - 1 - j}]"
+                for j in range(n) for i in range(s.feature_dim)]
+    return out
 
 
 def _cut(data: Sequences, spans: Sequence[tuple[int, int]], length: int) -> tuple[np.ndarray, np.ndarray]:

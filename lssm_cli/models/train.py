@@ -184,14 +184,14 @@ def fit(
     tensorboard: str | Path | None = None,
     on_step: Callable[[int, dict[str, float]], None] | None = None,
     data: Sequences | None = None,
+    robot: RobotConfig | None = None,
 ) -> FitResult:
     """Train ``config.model`` on ``datasets`` up to ``steps`` total steps, checkpointing to
     ``out``; with ``resume`` continue from the checkpoint at ``out`` (same config). ``data``:
     the datasets' sequences already in memory (or a buffer of them), used instead of
-    reading ``datasets`` again."""
+    reading ``datasets`` again. ``robot``: read the datasets through this robot config (a
+    resumed fit reads them through its checkpoint's)."""
     out = Path(out)
-    if data is None:
-        data = Sequences.from_datasets(datasets)
     start_step, optimizer_state, rng_state, np_state = 0, None, None, None
     if resume:
         ck = read_checkpoint(out)
@@ -202,8 +202,13 @@ def fit(
         seed = int(ck.meta["seed"])
         optimizer_state, rng_state = ck.optimizer_state, ck.rng_state
         np_state = ck.meta.get("numpy_rng")
-        if json.loads(data.robot.to_json()) != ck.meta["robot_config"]:
+        ck_robot = RobotConfig.model_validate(ck.meta["robot_config"])
+        if data is None:
+            data = Sequences.from_datasets(datasets, robot=ck_robot)
+        if data.robot != ck_robot:
             raise UsageError(f"{out}: cannot resume: datasets come from another robot config")
+    if data is None:
+        data = Sequences.from_datasets(datasets, robot=robot)
     params, train = config.resolve()
     train_data, val_data = data.split(train.val_fraction, seed)
     if min(len(u) for u in train_data.u) < getattr(params, "init_steps", 1):

@@ -1,0 +1,98 @@
+"""Multi-rate sensor streams: one model step from measurements at their own rates.
+
+The model works at a fixed step (the robot config's ``control_period``, 72 ms for the
+drone) while streams arrive every ``period`` seconds (thesis Table 3.2, figure 3.3). A
+step observed at time t gives the model ``n = per_step(control_period, period)``
+measurements of each stream, oldest first, so a 9 ms stream of dimension 3 becomes 8 x 3 =
+24 inputs (Table 3.2's effective dimension) and a stream slower than the step gives one.
+
+Which measurement fills which slot (the reading chosen, for real logs with jitter,
+dropouts and latency): slot j = 0..n-1 stands for the nominal time
+tau_j = t - (n - 1 - j) * period and holds the latest measurement that had *arrived* by
+min(tau_j + period / 2, t). Timestamps are arrival times, so a step never uses a
+measurement from after t (the online filter could not have had it). Consequences:
+- a missing measurement repeats the one before it (sample and hold);
+- a late one (arriving more than half a period after its nominal time) fills the next
+  slot unless a newer measurement arrived by then;
+- before a stream's first arrival its first measurement is used (back-fill), the one
+  place where a step sees a value from after t; it only affects the first steps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lssm_cli.errors import DatasetError
+
+
+def per_step(control_period: float, period: float) -> int:
+    """Measurements of a stream with ``period`` per model step: round(step / period), >= 1."""
+    return max(1, int(round(control_period / period)))
+
+
+def slot_times(step_times: np.ndarray, n: int, period: float) -> np.ndarray:
+    """Latest admissible arrival time of each slot (T, n): min(tau_j + period / 2, t)."""
+    t = np.asarray(step_times, dtype=np.float64)[:, None]
+    offsets = (np.arange(n) - (n - 1)) * period
+    return np.minimum(t + offsets + 0.5 * period, t)
+
+
+def stack(times: np.ndarray, values: np.ndarray, step_times: np.ndarray, n: int, period: float, name: str = "stream") -> np.ndarray:
+    """The ``n`` measurements of each step (see the module doc): (N,) arrival times and
+    (N, dim) values to (T, n, dim) for the T steps observed at ``step_times``."""
+    times = np.asarray(times, dtype=np.float64)
+    values = np.asarray(values)
+    if times.ndim != 1 or len(times) != len(values):
+        raise DatasetError(f"{name}: {len(times)} timestamps for {len(values)} measurements")
+    if len(times) == 0:
+        raise DatasetError(f"{name}: no measurements")
+    if np.any(np.diff(times) < 0):
+        raise DatasetError(f"{name}: timestamps are not in arrival order")
+    idx = np.searchsorted(times, slot_times(step_times, n, period), side="right") - 1
+    return values[np.maximum(idx, 0)]
+
+
+class StreamBuffer:
+    """The measurements of one stream as they arrive (online use: an env or a robot driver)."""
+
+    def __init__(self, dim: int):
+        self.dim = dim
+        self.times: list[float] = []
+        self.values: list[np.ndarray] = []
+
+    def add(self, time: float, value) -> None:
+        value = np.asarray(value, dtype=np.float64).reshape(self.dim)
+        if self.times and time < self.times[-1]:
+            raise ValueError(f"measurement at {time} arrived before the previous one at {self.times[-1]}")
+        self.times.append(float(time))
+        self.values.append(value)
+
+    def at(self, t: float, n: int, period: float) -> np.ndarray:
+        """The (n, dim) stack of the step observed at time ``t``."""
+        return stack(np.asarray(self.times), np.stack(self.values), np.array([t]), n, period)[0]
+
+    def since(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(times, values) of the measurements that arrived after ``t``."""
+        i = int(np.searchsorted(np.asarray(self.times), t, side="right"))
+        vals = np.stack(self.values[i:]) if i < len(self.values) else np.zeros((0, self.dim))
+        return np.asarray(self.times[i:]), vals
+
+
+def assemble(robot, measurements, step_times, streams=None) -> dict[str, np.ndarray]:
+    """Per-step observations of ``robot``'s streams (or the named ``streams``) from
+    native-rate ``measurements`` (name -> (times, values)) for the steps observed at
+    ``step_times`` (T,): (T, per_step, dim) for streams faster than the control period, else
+    (T, dim) — the layout ``Episode.observations`` and the normaliser use."""
+    out = {}
+    for s in robot.streams:
+        if streams is not None and s.name not in streams:
+            continue
+        if s.name not in measurements:
+            raise DatasetError(f"no measurements of stream '{s.name}'")
+        times, values = measurements[s.name]
+        if np.ndim(values) != 2 or np.shape(values)[1] != s.dim:
+            raise DatasetError(f"measurements of '{s.name}' have shape {np.shape(values)}, expected (N, {s.dim})")
+        n = robot.per_step(s)
+        stacked = stack(times, values, step_times, n, s.period, s.name)
+        out[s.name] = stacked if n > 1 else stacked[:, 0]
+    return out
