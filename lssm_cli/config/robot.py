@@ -49,11 +49,13 @@ class SensorStream(_Strict):
     dim: int = Field(ge=1, description="Dimension of one raw measurement as recorded.")
     period: float = Field(gt=0, description="Measurement period in seconds.")
     unit: str = Field(default="", description="Physical unit of the raw measurement.")
-    transform: Optional[Literal["quat_xyzw_to_rot6d", "quat_wxyz_to_rot6d"]] = Field(
+    transform: Optional[Literal["quat_xyzw_to_rot6d", "quat_wxyz_to_rot6d", "pose_xyzw_to_pos_rot6d", "pose_xyzw_to_body_pos_rot6d"]] = Field(
         default=None,
         description=(
-            "Transform applied before normalisation: a quaternion (x, y, z, w or w, x, y, z "
-            "order) to the 6D rotation representation of Zhou et al. (thesis 3.5.1, 3.6.2)."
+            "Transform applied to each measurement before normalisation: a quaternion (x, y, "
+            "z, w or w, x, y, z order) to the 6D rotation representation of Zhou et al. "
+            "(thesis 3.5.1, 3.6.2); a pose (x, y, z, qx, qy, qz, qw) to position and 6D "
+            "rotation, the position optionally in the body's frame (R^T p, thesis 3.5.1)."
         ),
     )
     ranges: list[Range] = Field(

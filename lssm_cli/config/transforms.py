@@ -3,13 +3,19 @@
 The 6D rotation representation of Zhou et al. (2019), used for orientations in thesis
 sections 3.5.1 and 3.6.2, is the first two columns of the rotation matrix: it is continuous,
 unlike Euler angles or quaternions (where q and -q are the same rotation).
+
+Poses (x, y, z, qx, qy, qz, qw), as a motion-capture system reports them, become the
+position followed by the 6D rotation; ``pose_xyzw_to_body_pos_rot6d`` expresses the position
+in the body's own frame, R^T p, as the thesis does for the drone's motion-capture position
+(section 3.5.1: "mapped the drone's position from the tracking frame to the drone's frame",
+so actions and positions share a frame of reference).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-TRANSFORMS = ("quat_xyzw_to_rot6d", "quat_wxyz_to_rot6d")
+TRANSFORMS = ("quat_xyzw_to_rot6d", "quat_wxyz_to_rot6d", "pose_xyzw_to_pos_rot6d", "pose_xyzw_to_body_pos_rot6d")
 """Names accepted by ``SensorStream.transform``."""
 
 
@@ -56,14 +62,27 @@ def quat_to_rot6d(q: np.ndarray, order: str = "xyzw") -> np.ndarray:
     return matrix_to_rot6d(quat_to_matrix(q))
 
 
+def pose_to_pos_rot6d(pose: np.ndarray, body_frame: bool = False) -> np.ndarray:
+    """(..., 7) poses (position, quaternion xyzw) to (..., 9): position (R^T p with
+    ``body_frame``) then the 6D rotation."""
+    pose = np.asarray(pose, dtype=np.float64)
+    m = quat_to_matrix(pose[..., 3:])
+    p = pose[..., :3]
+    if body_frame:
+        p = np.einsum("...ji,...j->...i", m, p)
+    return np.concatenate([p, matrix_to_rot6d(m)], axis=-1)
+
+
 def output_dim(transform: str | None, dim: int) -> int:
     """Dimension of a stream of raw dimension ``dim`` after ``transform``."""
-    return dim if transform is None else 6
+    if transform is None:
+        return dim
+    return 9 if transform.startswith("pose_") else 6
 
 
 def input_dim(transform: str) -> int:
     """Raw dimension a transform expects."""
-    return 4
+    return 7 if transform.startswith("pose_") else 4
 
 
 def apply(transform: str | None, values: np.ndarray) -> np.ndarray:
@@ -74,4 +93,8 @@ def apply(transform: str | None, values: np.ndarray) -> np.ndarray:
         return quat_to_rot6d(values, "xyzw")
     if transform == "quat_wxyz_to_rot6d":
         return quat_to_rot6d(values, "wxyz")
+    if transform == "pose_xyzw_to_pos_rot6d":
+        return pose_to_pos_rot6d(values)
+    if transform == "pose_xyzw_to_body_pos_rot6d":
+        return pose_to_pos_rot6d(values, body_frame=True)
     raise ValueError(f"unknown transform {transform!r}; known: {', '.join(TRANSFORMS)}")

@@ -130,3 +130,22 @@ def test_every_field_has_a_description():
 
 def test_json_round_trip(panda_config):
     assert RobotConfig.from_json(panda_config.to_json()) == panda_config
+
+
+def test_pose_transforms_give_position_and_6d_rotation_in_world_or_body_frame():
+    import numpy as np
+
+    from lssm_cli.config import transforms
+
+    yaw = np.pi / 2  # body x axis along world y
+    pose = np.array([1.0, 2.0, 0.5, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
+    world = transforms.apply("pose_xyzw_to_pos_rot6d", pose)
+    body = transforms.apply("pose_xyzw_to_body_pos_rot6d", pose)
+    assert world.shape == body.shape == (9,)
+    np.testing.assert_allclose(world[:3], [1.0, 2.0, 0.5])
+    np.testing.assert_allclose(body[:3], [2.0, -1.0, 0.5], atol=1e-12)  # R^T p
+    np.testing.assert_allclose(world[3:], [0, 1, 0, -1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(world[3:], body[3:])
+    # stacked measurements (steps, 8, 7) transform measurement by measurement
+    stacked = np.broadcast_to(pose, (5, 8, 7))
+    np.testing.assert_allclose(transforms.apply("pose_xyzw_to_body_pos_rot6d", stacked)[2, 3], body)
