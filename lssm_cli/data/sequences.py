@@ -171,12 +171,16 @@ class Sequences:
     def sample(self, rng: np.random.Generator, batch_size: int, length: int) -> Batch:
         """``batch_size`` random windows of ``length`` steps (x, u, r, g each ``length`` rows),
         episodes drawn in proportion to the windows they hold."""
+        eps, starts, length = self.sample_spans(rng, batch_size, length)
+        return self._stack(eps, starts, length)
+
+    def sample_spans(self, rng: np.random.Generator, batch_size: int, length: int) -> tuple[np.ndarray, list[int], int]:
+        """Where ``sample``'s windows lie: (episode positions, start steps, length)."""
         length = self.window_length(length)
         counts = np.array([max(len(u) - length + 1, 0) for u in self.u], dtype=float)
         probs = counts / counts.sum()
         eps = rng.choice(len(self.u), size=batch_size, p=probs)
-        starts = [int(rng.integers(0, counts[e])) for e in eps]
-        return self._stack(eps, starts, length)
+        return eps, [int(rng.integers(0, counts[e])) for e in eps], length
 
     def windows(self, length: int, stride: int | None = None) -> Iterator[tuple[int, int]]:
         """(episode, start) of every window of ``length`` steps, in order."""

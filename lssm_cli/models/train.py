@@ -46,6 +46,7 @@ class TrainParams(BaseModel):
     checkpoint_every: int = Field(200, ge=1, description="Steps between checkpoints.")
     grad_clip: float = Field(100.0, gt=0, description="Gradient norm clip.")
     threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default). Small models run fastest on 1.")
+    relabel_goals: float = Field(0.0, ge=0, le=1, description="Share of training windows whose goal is replaced by one recorded elsewhere in the data, rewards recomputed by the env's compute_reward (thesis 3.5.1).")
 
 
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
@@ -192,6 +193,7 @@ def fit(
     reading ``datasets`` again. ``robot``: read the datasets through this robot config (a
     resumed fit reads them through its checkpoint's)."""
     out = Path(out)
+    from_memory = data is not None
     start_step, optimizer_state, rng_state, np_state = 0, None, None, None
     if resume:
         ck = read_checkpoint(out)
@@ -239,6 +241,7 @@ def fit(
     def checkpoint(step: int, val: dict[str, float]) -> None:
         save_checkpoint(out, {**meta, "step": step, "val": val, "numpy_rng": rng.bit_generator.state}, model, opt)
 
+    relabeller = _relabeller(datasets, data, train.relabel_goals, from_memory) if train.relabel_goals > 0 else None
     model.train()
     t0 = time.perf_counter()
     last: dict[str, float] = {}
@@ -248,7 +251,10 @@ def fit(
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
         length = int(rng.integers(train.min_window, train.max_window + 1))
-        batch = train_data.sample(rng, train.batch_size, length)
+        eps, starts, length = train_data.sample_spans(rng, train.batch_size, length)
+        batch = train_data.batch(list(zip(eps, starts)), length)
+        if relabeller is not None:
+            batch = relabeller(batch, [train_data.ids[e] for e in eps], starts, rng)
         loss, metrics = model.loss(batch, step)
         if not math.isfinite(loss.item()):
             raise LssmError(f"loss became {loss.item()} at step {step}; the last good checkpoint stays at {out}")
@@ -284,6 +290,25 @@ def fit(
     if writer is not None:
         writer.close()
     return FitResult(str(out), config.model, steps, start_step, time.perf_counter() - t0, last, val, len(train_data), len(val_data))
+
+
+def _relabeller(datasets, data: Sequences, share: float, from_memory: bool):
+    """Goal relabelling (``lssm_cli.data.relabel``) with the reward of the datasets' env."""
+    from lssm_cli.data.relabel import GoalRelabeller
+    from lssm_cli.data.store import load_episodes, read_header
+    from lssm_cli.envs import make_env
+
+    if from_memory:
+        raise UsageError("train.relabel_goals needs the datasets read by fit itself")
+    env_id = read_header(datasets[0]).env_id
+    try:
+        env = make_env(env_id, robot_config=data.robot)
+    except UsageError:
+        raise UsageError(f"train.relabel_goals: the datasets' env {env_id!r} is not known here") from None
+    reward = getattr(env.unwrapped, "compute_reward", None)
+    if reward is None:
+        raise UsageError(f"train.relabel_goals: env {env_id} exposes no compute_reward")
+    return GoalRelabeller(data.robot, [ep for p in datasets for ep in load_episodes(p)], reward, share)
 
 
 def _tensorboard(logdir):

@@ -1,0 +1,99 @@
+"""The fly-to-marker protocol of thesis section 3.5.2 (Tables 3.3 and 3.4, figure 3.6).
+
+From a standstill on the floor the drone has to lift off, fly to the goal marker and hover
+over it. A flight succeeds when the drone stays within ``radius_m`` (30 cm) of the goal, and
+with yaw enabled within ``max_deg`` (15 degrees) of its orientation, for ``hold_s`` (3 s);
+the time to success is when that window begins, and the final errors are averaged over the
+second after it. The same start and goal pairs (``PAIRS``, nine as in the thesis) serve
+every policy and configuration.
+
+Readings chosen where the thesis is silent: a flight lasts at most ``max_s`` (30 s); a
+window that begins after ``max_s - hold_s - 1`` cannot count; a step is inside when its
+end-of-step errors are (the env's ``info``: ``position_error`` in m, ``yaw_error`` in
+degrees).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+# (start x, y, yaw) on the floor, (goal x, y, z, yaw); yaw starts axis-aligned (thesis 3.5.2)
+PAIRS: list[tuple[tuple[float, float, float], tuple[float, float, float, float]]] = [
+    ((-1.0, -1.0, 0.0), (1.0, 1.0, 0.8, 0.0)),
+    ((-1.0, 1.0, np.pi / 2), (0.8, -0.8, 0.6, np.pi / 2)),
+    ((1.0, -1.0, np.pi), (-0.8, 0.8, 1.0, -np.pi / 2)),
+    ((1.0, 1.0, -np.pi / 2), (-1.0, -1.0, 0.7, np.pi)),
+    ((0.0, 0.0, 0.0), (0.0, 1.0, 0.9, np.pi / 4)),
+    ((0.0, -1.2, np.pi / 2), (0.0, 0.0, 0.8, 0.0)),
+    ((-1.2, 0.0, 0.0), (1.0, 0.0, 0.5, -np.pi / 4)),
+    ((1.2, 0.5, np.pi), (-0.5, -0.5, 1.0, np.pi / 2)),
+    ((0.5, 1.2, -np.pi / 2), (0.5, -1.0, 0.6, 0.0)),
+]
+
+
+def success_window(pos_err: np.ndarray, yaw_err: np.ndarray | None, dt: float, radius_m: float = 0.3,
+                   max_deg: float = 15.0, hold_s: float = 3.0) -> int | None:
+    """First step index from which ``hold_s`` seconds of steps are all inside the goal
+    region (and then one more second exists to average the final error over), or None."""
+    inside = np.asarray(pos_err) <= radius_m
+    if yaw_err is not None:
+        inside &= np.abs(np.asarray(yaw_err)) <= max_deg
+    hold, tail = int(round(hold_s / dt)), int(round(1.0 / dt))
+    for i in range(len(inside) - hold - tail + 1):
+        if inside[i : i + hold].all():
+            return i
+    return None
+
+
+def fly(policy, env, start, goal, max_s: float, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """One flight from ``start`` to ``goal``: per-step time (s), position error (m), yaw
+    error (degrees) and position."""
+    obs, info = env.reset(seed=int(rng.integers(2**31)), options={"start": list(start), "goal": list(goal)})
+    policy.reset(rng, obs)
+    dt = float(env.unwrapped.step_time)
+    steps = int(round(max_s / dt))
+    t, pos, yaw, xyz = [], [], [], []
+    for k in range(steps):
+        obs, _, terminated, truncated, info = env.step(np.asarray(policy.act(obs), dtype=np.float32))
+        t.append((k + 1) * dt)
+        pos.append(float(info["position_error"]))
+        yaw.append(float(info.get("yaw_error", 0.0)))
+        xyz.append(np.asarray(info.get("position", np.full(3, np.nan)), dtype=float))
+        if terminated or truncated:
+            break
+    return {"time": np.array(t), "position_error": np.array(pos), "yaw_error": np.array(yaw), "position": np.stack(xyz)}
+
+
+def evaluate_fly_to_marker(policy, env, pairs=PAIRS, max_s: float = 30.0, radius_m: float = 0.3, max_deg: float = 15.0,
+                           hold_s: float = 3.0, seed: int = 0) -> tuple[dict[str, Any], list[dict[str, np.ndarray]]]:
+    """Tables 3.3 / 3.4 for ``policy`` (``CollectionPolicy`` protocol) over the fixed
+    ``pairs``: success rate, time to success, final position (cm) and yaw (degrees) errors
+    (mean and std over successful flights). Yaw counts when the env actuates it."""
+    yaw_on = bool(getattr(env.unwrapped, "yaw", False))
+    dt = float(env.unwrapped.step_time)
+    rng = np.random.default_rng(seed)
+    flights, rows = [], []
+    for start, goal in pairs:
+        f = fly(policy, env, start, goal, max_s, rng)
+        i = success_window(f["position_error"], f["yaw_error"] if yaw_on else None, dt, radius_m, max_deg, hold_s)
+        row: dict[str, Any] = {"start": list(start), "goal": list(goal), "success": i is not None}
+        if i is not None:
+            after = slice(i + int(round(hold_s / dt)), i + int(round((hold_s + 1.0) / dt)))
+            row.update(time_s=float(f["time"][i]), final_position_cm=100 * float(f["position_error"][after].mean()),
+                       final_yaw_deg=float(np.abs(f["yaw_error"][after]).mean()) if yaw_on else None)
+        f["success_index"] = -1 if i is None else i
+        rows.append(row)
+        flights.append(f)
+    ok = [r for r in rows if r["success"]]
+
+    def stat(key):
+        v = [r[key] for r in ok if r.get(key) is not None]
+        return {"mean": float(np.mean(v)), "std": float(np.std(v))} if v else None
+
+    summary = {"protocol": "fly-to-marker", "yaw": yaw_on, "flights": len(rows), "success_rate": len(ok) / len(rows),
+               "time_to_success_s": stat("time_s"), "final_position_error_cm": stat("final_position_cm"),
+               "final_yaw_error_deg": stat("final_yaw_deg"), "radius_cm": 100 * radius_m,
+               "max_yaw_deg": max_deg if yaw_on else None, "hold_s": hold_s, "max_s": max_s, "per_flight": rows}
+    return summary, flights
