@@ -25,7 +25,7 @@ def collect(
         "panda-sim", "--env", help=f"Environment: {', '.join(ENV_ALIASES)} or a registered lssm/ id."
     ),
     episodes: int = typer.Option(10, "--episodes", "-n", min=1, help="Number of episodes to collect."),
-    policy: str = typer.Option("random", "--policy", help="Collection policy: random (uniform in the limits), ou (Ornstein-Uhlenbeck) or a policy checkpoint (MBAC or SAC)."),
+    policy: str = typer.Option("random", "--policy", help="Collection policy: random (uniform in the limits), ou (Ornstein-Uhlenbeck), pid or pid-goal (drone-sim) or a policy checkpoint (MBAC or SAC)."),
     policy_param: Optional[list[str]] = typer.Option(
         None, "--policy-param", "-p", help="Policy parameter KEY=VALUE, repeatable (ou: damping=0.05, std=0.2; checkpoints: deterministic=1)."
     ),

@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from lssm_cli.cli.common import handle_errors, print_json, stderr
+from lssm_cli.envs import DRONE_SIM_ID as DRONE_ID
 from lssm_cli.errors import UsageError
 
 
@@ -37,20 +38,22 @@ def evaluate(
     max_windows: int = typer.Option(256, "--max-windows", min=0, help="Evaluation windows at most (0: all)."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the sampled rollouts."),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write prediction plots (PNG) into this directory."),
+    protocol: str = typer.Option("auto", "--protocol", help="Policy: episodes (fixed seeds), fly-to-marker (thesis 3.5.2, the drone's nine start/goal pairs), or auto (fly-to-marker on drone-sim)."),
     json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Evaluate a model (filter K steps, predict open loop under the recorded actions: MSE/RMSE
     per horizon against the static baseline, calibration) or a policy (average return over
     fixed evaluation seeds, final errors, success rate)."""
+    from lssm_cli.control.runtime import DRONE_POLICIES
     from lssm_cli.control.scripted import POLICIES
     from lssm_cli.models.checkpoint import read_checkpoint
 
-    scripted = str(checkpoint) in POLICIES and not checkpoint.exists()
+    scripted = str(checkpoint) in (*POLICIES, *DRONE_POLICIES) and not checkpoint.exists()
     kind = "policy" if scripted else read_checkpoint(checkpoint).meta.get("kind")
     if kind != "model":
         if data:
             raise UsageError("--data is for models; a policy is evaluated in --env")
-        _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out)
+        _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol)
         return
     if not data:
         raise UsageError("evaluating a model needs --data")
@@ -91,7 +94,7 @@ def evaluate(
         stderr.print(f"wrote {len(metrics['plots'])} plots to {plots}")
 
 
-def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out) -> None:
+def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol="auto") -> None:
     from lssm_cli.control.runtime import load_policy, make_collection_policy
     from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
     from lssm_cli.evaluate.policy_eval import evaluate_policy
@@ -107,6 +110,13 @@ def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, succ
         env_id = resolve_env_id(env or meta.get("env_id") or meta.get("env") or "")
         policy = load_policy(checkpoint, deterministic=True)
     robot = getattr(policy, "robot_config", None)
+    if protocol not in ("auto", "episodes", "fly-to-marker"):
+        raise UsageError(f"--protocol must be auto, episodes or fly-to-marker, got {protocol!r}")
+    if protocol == "fly-to-marker" or (protocol == "auto" and env_id == DRONE_ID):
+        if env_id != DRONE_ID:
+            raise UsageError("--protocol fly-to-marker needs --env drone-sim")
+        _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out)
+        return
     e = make_env(env_id, robot_config=robot)
     try:
         summary, eps = evaluate_policy(policy, e, episodes=episodes, seed=seed, success_cm=success_cm, success_deg=success_deg)
@@ -133,3 +143,32 @@ def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, succ
     if "success" in summary:
         line += f"; success {100 * summary['success']['rate']:.0f}%"
     Console().print(line)
+
+
+def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out) -> None:
+    from lssm_cli.envs import make_env
+    from lssm_cli.evaluate.fly_to_marker import evaluate_fly_to_marker
+
+    e = make_env(env_id, robot_config=robot)
+    try:
+        summary, flights = evaluate_fly_to_marker(policy, e, seed=seed)
+    finally:
+        e.close()
+    summary.update(policy=str(checkpoint), env=env_id)
+    if plots is not None:
+        from lssm_cli.evaluate.policy_plots import plot_flights
+
+        summary["plots"] = [str(p) for p in plot_flights(flights, plots)]
+    if json_out:
+        print_json(summary)
+        return
+
+    def fmt(stat, scale=1.0):
+        return "-" if stat is None else f"{stat['mean'] * scale:.1f} ± {stat['std'] * scale:.1f}"
+
+    t = Table(title=f"fly to marker, yaw {'enabled' if summary['yaw'] else 'disabled'} ({summary['flights']} flights)", title_justify="left")
+    for col in ("policy", "success rate", "time [s]", "final pos. [cm]", "final yaw [deg]"):
+        t.add_column(col)
+    t.add_row(str(checkpoint), f"{100 * summary['success_rate']:.0f}%", fmt(summary["time_to_success_s"]),
+              fmt(summary["final_position_error_cm"]), fmt(summary["final_yaw_error_deg"]))
+    Console().print(t)

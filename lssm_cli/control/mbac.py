@@ -176,10 +176,12 @@ def soft_update(target: nn.Module, source: nn.Module, rate: float) -> None:
 
 
 def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int, prev: Tensor | None = None,
-                    u_last: Tensor | None = None):
+                    u_last: Tensor | None = None, reward_range: tuple[float, float] | None = None):
     """Roll the policy through the model for ``horizon`` steps (eq. 3.7) with reparameterised
     samples. ``prev`` (B, k * act_dim) holds the k actions before the start the policy sees
     (eq. 3.14), ``u_last`` (B, act_dim) the one action before it the reward sees (zeros if None).
+    ``reward_range`` clips the predicted rewards to the range seen in the data, so the policy
+    gains nothing from driving the model where its reward head extrapolates.
     Returns states (B, H+1, S), actions (B, H, A), rewards (B, H) and the policy conditions
     (B, H+1, C) of every state."""
     if prev is None:
@@ -189,7 +191,8 @@ def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int,
     states, actions, rewards, conds = [state], [], [], [agent.condition(goal, prev)]
     for _ in range(horizon):
         u = agent.policy(state, conds[-1])
-        rewards.append(agent.model.reward(state, u, goal, u_last))
+        r = agent.model.reward(state, u, goal, u_last)
+        rewards.append(r if reward_range is None else r.clamp(*reward_range))
         u_last = u
         actions.append(u)
         state = agent.model.imagine(state, u, sample=True)
@@ -282,7 +285,11 @@ def fit_policy(
         start_step, seed = int(meta["step"]), int(meta["seed"])
         opt_state = ck.optimizer_state
     else:
-        params = resolve_params(preset, overrides or {})
+        from lssm_cli.data.store import read_header
+        from lssm_cli.envs import policy_defaults
+
+        defaults = policy_defaults(read_header(datasets[0]).env_id) if datasets else {}
+        params = resolve_params(preset, {**defaults, **(overrides or {})})
         model, model_meta = load_model(model_path)
         agent = MBACAgent(model, params)
         meta = {
@@ -307,6 +314,8 @@ def fit_policy(
     meta.update(datasets=[str(p) for p in datasets], env_id=read_header(datasets[0]).env_id)
     agent.model.eval()
     pool_states, pool_goals, pool_prev, pool_last = filtered_start_states(agent.model, data, params.prev_actions)
+    rewards_seen = np.concatenate(data.r)
+    reward_range = (float(rewards_seen.min()), float(rewards_seen.max()))
     torch.manual_seed(seed + start_step)
     rng = np.random.default_rng([seed, start_step])
     opt_pi = torch.optim.Adam(agent.policy.parameters(), lr=params.policy_lr)
@@ -325,7 +334,7 @@ def fit_policy(
     for step in range(start_step, steps):
         idx = torch.from_numpy(rng.integers(0, len(pool_states), params.batch_size))
         z0, goal = pool_states[idx], pool_goals[idx]
-        states, actions, rewards, conds = imagine_rollout(agent, z0, goal, params.horizon, pool_prev[idx], pool_last[idx])
+        states, actions, rewards, conds = imagine_rollout(agent, z0, goal, params.horizon, pool_prev[idx], pool_last[idx], reward_range)
         last_v = agent.value(states[:, -1], conds[:, -1]) if params.critic == "value" else None
         ret = discounted_return(rewards, last_v, params.gamma)
         policy_loss = -ret.mean()

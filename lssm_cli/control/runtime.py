@@ -15,6 +15,9 @@ from pathlib import Path
 
 from lssm_cli.errors import LssmError, UsageError
 
+DRONE_POLICIES = ("pid", "pid-goal")
+"""Scripted policies of the drone (``lssm_cli.control.pid``)."""
+
 POLICY_KINDS = {
     "mbac-policy": "lssm_cli.control.mbac:MBACRuntime",
     "sac-policy": "lssm_cli.control.sac:SACRuntime",
@@ -51,17 +54,33 @@ def make_collection_policy(name: str, robot, params: dict | None = None):
     from lssm_cli.control.scripted import POLICIES, make_policy
 
     params = dict(params or {})
+    if name in DRONE_POLICIES:
+        from lssm_cli.control.pid import make_pid_explorer
+
+        return make_pid_explorer(robot, params, goal=name == "pid-goal")
     if name in POLICIES:
         return make_policy(name, robot.action_low, robot.action_high, params)
     path = Path(name)
     if not path.is_file():
-        raise UsageError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}, or a policy checkpoint file")
+        raise UsageError(f"unknown policy {name!r}; known: {', '.join([*POLICIES, *DRONE_POLICIES])}, or a policy checkpoint file")
     unknown = sorted(set(params) - {"deterministic"})
     if unknown:
         raise UsageError(f"learned policies take only the parameter 'deterministic', not {unknown[0]!r}")
     deterministic = str(params.get("deterministic", "0")).lower() in ("1", "true", "yes")
     policy = load_policy(path, deterministic=deterministic)
     expected = getattr(policy, "robot_config", None)
-    if expected is not None and expected != robot:
+    if expected is not None and not reads_from(expected, robot):
         raise UsageError(f"{path}: the policy was trained for another robot config")
     return policy
+
+
+def reads_from(policy_robot, robot) -> bool:
+    """Whether a policy trained with ``policy_robot`` can act on ``robot``'s observations:
+    the same actions and control period, and each of its streams recorded alike (a config
+    may read a subset of the streams, as the drone's Mocap configs do)."""
+    if policy_robot == robot:
+        return True
+    if policy_robot.actions != robot.actions or policy_robot.control_period != robot.control_period:
+        return False
+    have = {s.name: (s.dim, s.period) for s in robot.streams}
+    return all(have.get(s.name) == (s.dim, s.period) for s in policy_robot.streams)

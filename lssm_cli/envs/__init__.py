@@ -1,6 +1,7 @@
 """Simulated environments, registered with gymnasium on import.
 
 ``lssm/PandaReach-v0`` is the Panda reaching task of thesis section 3.6 (``panda-sim``).
+``lssm/DroneSim-v0`` is the quadrotor flying to a goal marker of thesis 3.4-3.5 (``drone-sim``).
 pybullet is imported only when an env is built, so importing ``lssm_cli`` stays fast.
 """
 
@@ -12,14 +13,17 @@ PANDA_REACH_ID = "lssm/PandaReach-v0"
 
 POINT_MASS_ID = "lssm/PointMass-v0"
 
-ENV_ALIASES = {"panda-sim": PANDA_REACH_ID, "point-mass": POINT_MASS_ID}
+DRONE_SIM_ID = "lssm/DroneSim-v0"
+
+ENV_ALIASES = {"panda-sim": PANDA_REACH_ID, "point-mass": POINT_MASS_ID, "drone-sim": DRONE_SIM_ID}
 """Short names accepted by ``make_env`` (the builtin robot config of the same name)."""
 
 _ENTRY_POINTS = {
     PANDA_REACH_ID: "lssm_cli.envs.panda:PandaReachEnv",
     POINT_MASS_ID: "lssm_cli.envs.point_mass:PointMassEnv",
+    DRONE_SIM_ID: "lssm_cli.envs.drone:DroneSimEnv",
 }
-_ROBOT_CONFIGS = {PANDA_REACH_ID: "panda-sim", POINT_MASS_ID: "point-mass"}
+_ROBOT_CONFIGS = {PANDA_REACH_ID: "panda-sim", POINT_MASS_ID: "point-mass", DRONE_SIM_ID: "drone-sim"}
 
 for _id, _entry in _ENTRY_POINTS.items():
     if _id not in gymnasium.registry:
@@ -47,6 +51,19 @@ def make_env(name: str, robot_config=None, **kwargs) -> gymnasium.Env:
     if robot_config is not None:
         kwargs["robot_config"] = robot_config
     return gymnasium.make(env_id, **kwargs)
+
+
+def policy_defaults(name: str) -> dict:
+    """MBAC settings an env asks for (its class attribute ``POLICY_DEFAULTS``, e.g. the
+    drone's previous actions, eq. 3.14); {} for unknown envs (real-robot logs)."""
+    import importlib
+
+    try:
+        env_id = resolve_env_id(name)
+    except Exception:
+        return {}
+    module, cls = _ENTRY_POINTS[env_id].split(":")
+    return dict(getattr(getattr(importlib.import_module(module), cls), "POLICY_DEFAULTS", {}))
 
 
 def default_robot_config(name: str):

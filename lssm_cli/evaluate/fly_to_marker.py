@@ -47,12 +47,13 @@ def success_window(pos_err: np.ndarray, yaw_err: np.ndarray | None, dt: float, r
     return None
 
 
-def fly(policy, env, start, goal, max_s: float, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def fly(policy, env, start, goal, max_s: float, rng: np.random.Generator, done=None) -> dict[str, np.ndarray]:
     """One flight from ``start`` to ``goal``: per-step time (s), position error (m), yaw
-    error (degrees) and position."""
+    error (degrees) and position; it ends after ``max_s`` or when ``done(pos_err, yaw_err)``
+    (per step so far) says the outcome is known."""
     obs, info = env.reset(seed=int(rng.integers(2**31)), options={"start": list(start), "goal": list(goal)})
     policy.reset(rng, obs)
-    dt = float(env.unwrapped.step_time)
+    dt = float(env.unwrapped.robot_config.control_period)
     steps = int(round(max_s / dt))
     t, pos, yaw, xyz = [], [], [], []
     for k in range(steps):
@@ -61,7 +62,7 @@ def fly(policy, env, start, goal, max_s: float, rng: np.random.Generator) -> dic
         pos.append(float(info["position_error"]))
         yaw.append(float(info.get("yaw_error", 0.0)))
         xyz.append(np.asarray(info.get("position", np.full(3, np.nan)), dtype=float))
-        if terminated or truncated:
+        if terminated or truncated or (done is not None and done(pos, yaw)):
             break
     return {"time": np.array(t), "position_error": np.array(pos), "yaw_error": np.array(yaw), "position": np.stack(xyz)}
 
@@ -71,12 +72,19 @@ def evaluate_fly_to_marker(policy, env, pairs=PAIRS, max_s: float = 30.0, radius
     """Tables 3.3 / 3.4 for ``policy`` (``CollectionPolicy`` protocol) over the fixed
     ``pairs``: success rate, time to success, final position (cm) and yaw (degrees) errors
     (mean and std over successful flights). Yaw counts when the env actuates it."""
-    yaw_on = bool(getattr(env.unwrapped, "yaw", False))
-    dt = float(env.unwrapped.step_time)
+    yaw_on = bool(getattr(env.unwrapped, "yaw_enabled", False))
+    dt = float(env.unwrapped.robot_config.control_period)
     rng = np.random.default_rng(seed)
     flights, rows = [], []
+    hold, tail = int(round(hold_s / dt)), int(round(1.0 / dt))
+
+    def done(pos, yaw) -> bool:  # success seen, with its following second: stop the flight
+        n = len(pos)
+        return n >= hold + tail and success_window(pos[-(hold + tail):], yaw[-(hold + tail):] if yaw_on else None,
+                                                   dt, radius_m, max_deg, hold_s) == 0
+
     for start, goal in pairs:
-        f = fly(policy, env, start, goal, max_s, rng)
+        f = fly(policy, env, start, goal, max_s, rng, done)
         i = success_window(f["position_error"], f["yaw_error"] if yaw_on else None, dt, radius_m, max_deg, hold_s)
         row: dict[str, Any] = {"start": list(start), "goal": list(goal), "success": i is not None}
         if i is not None:

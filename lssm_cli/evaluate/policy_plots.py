@@ -60,3 +60,50 @@ def plot_returns(metrics_jsonl: str | Path, out: str | Path, key: str = "eval_re
     fig.savefig(out, dpi=80)
     plt.close(fig)
     return Path(out)
+
+
+def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float = 0.3) -> list[Path]:
+    """Fly-to-marker figures: position error over time of every flight with the mean and
+    one standard deviation of the successful ones (thesis figures 3.6 and 3.7), and the
+    flights seen from above against their goals."""
+    import numpy as np
+
+    from lssm_cli.evaluate.fly_to_marker import PAIRS
+
+    plt = _pyplot()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ok = [f for f in flights if f["success_index"] >= 0]
+    for f in flights:
+        ax.plot(f["time"], 100 * f["position_error"], color="grey", alpha=0.4, lw=0.8)
+    if ok:
+        n = min(len(f["time"]) for f in ok)
+        errs = np.stack([100 * f["position_error"][:n] for f in ok])
+        t = ok[0]["time"][:n]
+        ax.plot(t, errs.mean(0), color="black", label=f"mean of {len(ok)} successful")
+        ax.fill_between(t, errs.mean(0) - errs.std(0), errs.mean(0) + errs.std(0), color="black", alpha=0.15)
+        ax.legend()
+    ax.axhline(100 * radius_m, color="red", ls="--", lw=0.8)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("position error [cm]")
+    fig.tight_layout()
+    error_path = out_dir / "position_error.png"
+    fig.savefig(error_path, dpi=80)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    for i, f in enumerate(flights):
+        xy = f["position"][:, :2]
+        line = ax.plot(xy[:, 0], xy[:, 1], lw=0.9)[0]
+        if i < len(PAIRS):
+            gx, gy = PAIRS[i][1][:2]
+            ax.plot(gx, gy, marker="*", ms=10, color=line.get_color())
+    ax.set_xlim(-1.5, 1.5)
+    ax.set_ylim(-1.5, 1.5)
+    ax.set_aspect("equal")
+    ax.set_title("flights from above (stars: goals)")
+    fig.tight_layout()
+    top_path = out_dir / "flights_top.png"
+    fig.savefig(top_path, dpi=80)
+    plt.close(fig)
+    return [error_path, top_path]

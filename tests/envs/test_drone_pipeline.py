@@ -1,0 +1,96 @@
+"""drone-sim end to end: PID data with native-rate streams, a model read through the
+MocapVel config, an MBAC policy with previous actions (eq. 3.14), relabelled rewards, and
+the fly-to-marker protocol."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from lssm_cli.cli.main import app
+from lssm_cli.config import load_robot_config
+from lssm_cli.data import DatasetWriter, load_episodes
+from lssm_cli.data.collect import episode_seeds, run_episode
+from lssm_cli.data.multirate import assemble
+from lssm_cli.envs import make_env
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def drone_data(tmp_path_factory):
+    """Three 6 s PID flights recorded as `lssm collect --env drone-sim --policy pid` does."""
+    from lssm_cli.control.runtime import make_collection_policy
+    from lssm_cli.envs import default_robot_config
+
+    torch.set_num_threads(1)
+    path = tmp_path_factory.mktemp("drone") / "drone.h5"
+    robot = default_robot_config("drone-sim")
+    env = make_env("drone-sim", episode_seconds=6.0)
+    pid = make_collection_policy("pid", robot)
+    with DatasetWriter(path, robot_config=robot, env_id="lssm/DroneSim-v0", policy="pid") as w:
+        for i in range(3):
+            env_seed, rng = episode_seeds(0, i)
+            w.add(run_episode(env, pid, env_seed, rng))
+    env.close()
+    return path
+
+
+MOCAPVEL = __import__("pathlib").Path(__file__).resolve().parents[2] / "examples" / "robots" / "drone-mocapvel.yaml"
+
+
+def test_recorded_stacks_equal_the_stacks_rebuilt_from_native_rate_measurements(drone_data):
+    (ep, *_) = load_episodes(drone_data)
+    robot = load_robot_config(MOCAPVEL)
+    assert ep.step_times.shape == (ep.num_steps + 1,) and len(ep.measurements["mocap_pose"][0]) >= 8 * ep.num_steps
+    rebuilt = assemble(robot, ep.measurements, ep.step_times)
+    for name, v in rebuilt.items():
+        np.testing.assert_allclose(v, ep.observations[name], err_msg=name)
+
+
+def test_relabelled_drone_rewards_follow_eq_3_15_from_the_measurements(drone_data):
+    (ep, *_) = load_episodes(drone_data)
+    env = make_env("drone-sim")
+    r = env.unwrapped.compute_reward({k: v[1:] for k, v in ep.observations.items()}, ep.actions)
+    # the env's reward uses the true state, relabelling the (slightly noisy) measurements
+    assert np.abs(r - ep.rewards).max() < 0.05 * np.abs(ep.rewards).max() + 0.02
+    env.close()
+
+
+def test_model_policy_and_fly_to_marker_through_the_cli(drone_data, tmp_path):
+    model, policy = tmp_path / "m.ckpt", tmp_path / "p.ckpt"
+    r = runner.invoke(app, ["fit-model", str(drone_data), "--robot", str(MOCAPVEL), "--out", str(model), "--steps", "6",
+                            "-q", "--set", "train.relabel_goals=0.5", "--set", "train.log_every=3"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["info", str(model), "--json"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["fit-policy", str(model), "--data", str(drone_data), "--out", str(policy), "--steps", "4", "-q"])
+    assert r.exit_code == 0, r.output
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    meta = read_checkpoint(policy).meta
+    assert meta["params"]["prev_actions"] == 2  # eq. 3.14 by the env's default
+    assert meta["robot_config"]["name"] == "drone-mocapvel"
+    from lssm_cli.control.runtime import load_policy
+    from lssm_cli.evaluate.fly_to_marker import PAIRS, evaluate_fly_to_marker
+
+    env = make_env("drone-sim", robot_config=load_robot_config(MOCAPVEL))
+    summary, flights = evaluate_fly_to_marker(load_policy(policy), env, pairs=PAIRS[:2], max_s=1.0)
+    env.close()
+    assert summary["flights"] == 2 and summary["success_rate"] == 0.0  # 1 s cannot hold for 3 s
+    assert flights[0]["position_error"].shape == (round(1.0 / 0.072),)
+    # collecting with the learned policy records the env's full stream set
+    out = tmp_path / "more.h5"
+    r = runner.invoke(app, ["collect", "--env", "drone-sim", "--policy", str(policy), "--episodes", "1",
+                            "--out", str(out), "-q", "--json"])
+    assert r.exit_code == 0, r.output
+
+
+def test_the_goal_seeking_pid_reference_completes_fly_to_marker():
+    r = runner.invoke(app, ["evaluate", "pid-goal", "--env", "drone-sim", "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert out["protocol"] == "fly-to-marker" and out["flights"] == 9
+    assert out["success_rate"] == 1.0 and out["final_position_error_cm"]["mean"] < 10
