@@ -1,0 +1,101 @@
+"""Thesis Table 3.3 on drone-sim: learn fly-to-marker controllers for the MocapVel and Mocap
+configurations (yaw disabled) from PID exploration flights, against the goal-seeking PID.
+
+Run: python benchmarks/drone.py [--flights 30] [--out bench-drone] [--workers 2]
+     python benchmarks/drone.py --quick        # a few minutes, tiny budget
+
+1. ``lssm collect --env drone-sim --policy pid``: ``--flights`` flights of 60 s (30 flights
+   = 30 minutes, about 25,000 model steps as the thesis's data set).
+2. Per configuration (``examples/robots/drone-{mocapvel,mocap}.yaml``, read from the same
+   data as the thesis does): an SLDS-DVBF (``MODEL_SETTINGS``, with goal relabelling of half
+   the windows, thesis 3.5.1), then an MBAC policy (previous actions, eq. 3.14).
+3. The fly-to-marker protocol (nine fixed start and goal pairs): success rate, time to
+   success, final position error; and wall time per configuration.
+Finished stages are reused when the run folder is given again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = {"MocapVel": ROOT / "examples/robots/drone-mocapvel.yaml", "Mocap": ROOT / "examples/robots/drone-mocap.yaml"}
+MODEL_SETTINGS = {"z_dim": 32, "s_dim": 16, "num_systems": 16, "hidden": 128, "lstm_hidden": 64}
+"""The small preset widened (Table A.4's drone column has z 32, s 32, 32 systems): with z 8
+the reward head explained 56% of the reward variance of the flights, with these 94%."""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--flights", type=int, default=30, help="PID flights of 60 s")
+    ap.add_argument("--model-steps", type=int, default=2000)
+    ap.add_argument("--policy-steps", type=int, default=1500)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--out", default="bench-drone")
+    ap.add_argument("--quick", action="store_true", help="4 flights, 200 model and 100 policy steps")
+    args = ap.parse_args()
+    if args.quick:
+        args.flights, args.model_steps, args.policy_steps = 4, 200, 100
+    torch.set_num_threads(1)
+
+    from lssm_cli.config import load_robot_config
+    from lssm_cli.control.mbac import fit_policy
+    from lssm_cli.control.runtime import load_policy, make_collection_policy
+    from lssm_cli.data.collect import CollectSpec, collect
+    from lssm_cli.data.store import DatasetWriter, read_header
+    from lssm_cli.envs import default_robot_config, make_env
+    from lssm_cli.evaluate.fly_to_marker import evaluate_fly_to_marker
+    from lssm_cli.models.train import FitConfig, fit
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = out / "drone.h5"
+    robot = default_robot_config("drone-sim")
+    t0 = time.perf_counter()
+    have = read_header(data).total_episodes if data.exists() else 0
+    if have < args.flights:
+        with DatasetWriter(data, robot_config=robot, env_id="lssm/DroneSim-v0", policy="pid", seed=0,
+                           mode="append" if data.exists() else "create") as w:
+            collect(w, CollectSpec(env="drone-sim", robot_config=robot, policy="pid", policy_params={}, seed=0),
+                    args.flights - have, workers=args.workers)
+    collect_s = time.perf_counter() - t0
+    header = read_header(data)
+
+    def fly_to_marker(policy, config) -> dict:
+        env = make_env("drone-sim", robot_config=config)
+        try:
+            return evaluate_fly_to_marker(policy, env)[0]
+        finally:
+            env.close()
+
+    rows = [dict(config="PID to the marker (reference)", **fly_to_marker(make_collection_policy("pid-goal", robot), robot), wall_s=0.0)]
+    for name, path in CONFIGS.items():
+        config = load_robot_config(path)
+        model, policy = out / f"{name}.model.ckpt", out / f"{name}.policy.ckpt"
+        t0 = time.perf_counter()
+        fit_config = FitConfig(params=MODEL_SETTINGS, train={"relabel_goals": 0.5})
+        if not model.exists():
+            fit([data], model, fit_config, args.model_steps, robot=config)
+        if not policy.exists():
+            fit_policy(model, [data], policy, args.policy_steps)
+        rows.append(dict(config=name, **fly_to_marker(load_policy(policy), config), wall_s=time.perf_counter() - t0))
+
+    def fmt(stat):
+        return "-" if stat is None else f"{stat['mean']:.1f} ± {stat['std']:.1f}"
+
+    print(f"drone-sim fly to marker, yaw disabled, 9 flights each; data: {header.total_episodes} PID flights, "
+          f"{header.total_steps} model steps ({header.total_steps * 0.072 / 60:.0f} min), collected in {collect_s:.0f} s")
+    print(f"{'configuration':<32}{'success':>9}{'time [s]':>13}{'final pos. [cm]':>17}{'wall s':>8}")
+    for r in rows:
+        print(f"{r['config']:<32}{100 * r['success_rate']:>8.0f}%{fmt(r['time_to_success_s']):>13}"
+              f"{fmt(r['final_position_error_cm']):>17}{r['wall_s']:>8.0f}")
+    (out / "table33.json").write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
