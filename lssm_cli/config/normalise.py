@@ -35,7 +35,9 @@ class Normaliser:
         raw = np.asarray(raw, dtype=np.float64)
         if raw.shape[-1] != s.dim:
             raise ValueError(f"stream '{name}': last axis {raw.shape[-1]} != dim {s.dim}")
-        return transforms.apply(s.transform, raw)
+        if s.transform in transforms.WINDOW_TRANSFORMS and (raw.ndim < 2 or raw.shape[-2] != self.config.per_step(s)):
+            raise ValueError(f"stream '{name}': transform {s.transform} needs a window of {self.config.per_step(s)} measurements")
+        return transforms.apply(s.transform, raw, s.period)
 
     def normalise(self, name: str, raw: np.ndarray) -> np.ndarray:
         """Raw stream values (..., dim) to normalised features (..., feature_dim)."""
@@ -67,7 +69,7 @@ class Normaliser:
                 continue
             f = self.normalise(s.name, obs[s.name])
             n = self.config.per_step(s)
-            if n > 1:
+            if n > 1 and s.transform not in transforms.WINDOW_TRANSFORMS:
                 if f.shape[-2] != n:
                     raise ValueError(f"stream '{s.name}': {f.shape[-2]} stacked measurements, expected {n}")
                 f = f.reshape(*f.shape[:-2], n * s.feature_dim)

@@ -49,13 +49,23 @@ class SensorStream(_Strict):
     dim: int = Field(ge=1, description="Dimension of one raw measurement as recorded.")
     period: float = Field(gt=0, description="Measurement period in seconds.")
     unit: str = Field(default="", description="Physical unit of the raw measurement.")
-    transform: Optional[Literal["quat_xyzw_to_rot6d", "quat_wxyz_to_rot6d", "pose_xyzw_to_pos_rot6d", "pose_xyzw_to_body_pos_rot6d"]] = Field(
+    window: Optional[int] = Field(
+        default=None, ge=1,
+        description=(
+            "Measurements per step given to the model, newest last; default "
+            "round(control_period / period). A window transform reduces them to one feature "
+            "vector (e.g. the last 5 rangefinder readings, thesis 3.5.1)."
+        ),
+    )
+    transform: Optional[Literal["quat_xyzw_to_rot6d", "quat_wxyz_to_rot6d", "pose_xyzw_to_pos_rot6d", "pose_xyzw_to_body_pos_rot6d", "lidar24_wma_velocity"]] = Field(
         default=None,
         description=(
             "Transform applied to each measurement before normalisation: a quaternion (x, y, "
             "z, w or w, x, y, z order) to the 6D rotation representation of Zhou et al. "
             "(thesis 3.5.1, 3.6.2); a pose (x, y, z, qx, qy, qz, qw) to position and 6D "
-            "rotation, the position optionally in the body's frame (R^T p, thesis 3.5.1)."
+            "rotation, the position optionally in the body's frame (R^T p, thesis 3.5.1); "
+            "lidar24_wma_velocity: a window of drone-sim's 24 ranges to their weighted moving "
+            "average and a body-frame velocity estimate (LiDARVel, thesis 3.5.1)."
         ),
     )
     ranges: list[Range] = Field(
@@ -165,7 +175,7 @@ class RobotConfig(_Strict):
         from lssm_cli.data.multirate import per_step
 
         s = self.stream(stream) if isinstance(stream, str) else stream
-        return per_step(self.control_period, s.period)
+        return s.window or per_step(self.control_period, s.period)
 
     def obs_shape(self, stream: SensorStream | str) -> tuple[int, ...]:
         """Shape of one step's raw observation of a stream: (dim,), or (per_step, dim),
@@ -175,9 +185,10 @@ class RobotConfig(_Strict):
         return (s.dim,) if n == 1 else (n, s.dim)
 
     def step_feature_dim(self, stream: SensorStream | str) -> int:
-        """Model inputs a stream gives per step: per_step * feature_dim."""
+        """Model inputs a stream gives per step: per_step * feature_dim (feature_dim for a
+        window transform, which reduces the window)."""
         s = self.stream(stream) if isinstance(stream, str) else stream
-        return self.per_step(s) * s.feature_dim
+        return s.feature_dim if s.transform in transforms.WINDOW_TRANSFORMS else self.per_step(s) * s.feature_dim
 
     def to_json(self) -> str:
         """Canonical JSON (sorted keys), as stored in datasets and checkpoints."""

@@ -34,6 +34,7 @@ from torch import Tensor, nn
 from lssm_cli.config.loader import format_validation_error
 from lssm_cli.config.normalise import Normaliser
 from lssm_cli.config.robot import RobotConfig
+from lssm_cli.data.multirate import StepWindows
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.errors import ConfigError, LssmError, UsageError
 from lssm_cli.models.base import LatentModel
@@ -385,6 +386,7 @@ class MBACRuntime:
         self.norm = Normaliser(robot)
         self.deterministic = deterministic
         self.source = source
+        self.windows = StepWindows(robot)
         self._gen = torch.Generator().manual_seed(0)
         self.reset(np.random.default_rng(0), None)
 
@@ -402,12 +404,14 @@ class MBACRuntime:
 
     def reset(self, rng: np.random.Generator, observation) -> None:
         self._gen.manual_seed(int(rng.integers(2**62)))
+        self.windows.reset()
         self.belief = self.agent.model.initial_belief(1)
         self.prev = torch.zeros(1, self.agent.model.act_dim)
         self.window = torch.zeros(1, self.agent.prev_actions * self.agent.model.act_dim)
 
     @torch.inference_mode()
     def act(self, observation) -> np.ndarray:
+        observation = self.windows(observation)
         x = torch.as_tensor(self.norm.flatten(observation, goal=False), dtype=torch.float32).reshape(1, -1)
         has_goal = any(s.goal for s in self.norm.config.streams)
         g = torch.as_tensor(self.norm.flatten(observation, goal=True), dtype=torch.float32).reshape(1, -1) if has_goal else torch.zeros(1, 0)

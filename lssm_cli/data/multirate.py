@@ -10,7 +10,11 @@ Which measurement fills which slot (the reading chosen, for real logs with jitte
 dropouts and latency): slot j = 0..n-1 stands for the nominal time
 tau_j = t - (n - 1 - j) * period and holds the latest measurement that had *arrived* by
 min(tau_j + period / 2, t). Timestamps are arrival times, so a step never uses a
-measurement from after t (the online filter could not have had it). Consequences:
+measurement from after t (the online filter could not have had it). A stream no faster
+than the steps read in a longer window (``SensorStream.window``, e.g. the last 5
+rangefinder scans) has its slots at step times and no tolerance: slot j is what had
+arrived by step t - (n - 1 - j), the per-step observations an online runtime stacks
+(``StepWindows``). Consequences:
 - a missing measurement repeats the one before it (sample and hold);
 - a late one (arriving more than half a period after its nominal time) fills the next
   slot unless a newer measurement arrived by then;
@@ -30,14 +34,16 @@ def per_step(control_period: float, period: float) -> int:
     return max(1, int(round(control_period / period)))
 
 
-def slot_times(step_times: np.ndarray, n: int, period: float) -> np.ndarray:
-    """Latest admissible arrival time of each slot (T, n): min(tau_j + period / 2, t)."""
+def slot_times(step_times: np.ndarray, n: int, period: float, tolerance: float | None = None) -> np.ndarray:
+    """Latest admissible arrival time of each slot (T, n): min(tau_j + tolerance, t),
+    ``tolerance`` period / 2 unless given."""
     t = np.asarray(step_times, dtype=np.float64)[:, None]
     offsets = (np.arange(n) - (n - 1)) * period
-    return np.minimum(t + offsets + 0.5 * period, t)
+    return np.minimum(t + offsets + (0.5 * period if tolerance is None else tolerance), t)
 
 
-def stack(times: np.ndarray, values: np.ndarray, step_times: np.ndarray, n: int, period: float, name: str = "stream") -> np.ndarray:
+def stack(times: np.ndarray, values: np.ndarray, step_times: np.ndarray, n: int, period: float, name: str = "stream",
+          tolerance: float | None = None) -> np.ndarray:
     """The ``n`` measurements of each step (see the module doc): (N,) arrival times and
     (N, dim) values to (T, n, dim) for the T steps observed at ``step_times``."""
     times = np.asarray(times, dtype=np.float64)
@@ -48,7 +54,7 @@ def stack(times: np.ndarray, values: np.ndarray, step_times: np.ndarray, n: int,
         raise DatasetError(f"{name}: no measurements")
     if np.any(np.diff(times) < 0):
         raise DatasetError(f"{name}: timestamps are not in arrival order")
-    idx = np.searchsorted(times, slot_times(step_times, n, period), side="right") - 1
+    idx = np.searchsorted(times, slot_times(step_times, n, period, tolerance), side="right") - 1
     return values[np.maximum(idx, 0)]
 
 
@@ -93,6 +99,37 @@ def assemble(robot, measurements, step_times, streams=None) -> dict[str, np.ndar
         if np.ndim(values) != 2 or np.shape(values)[1] != s.dim:
             raise DatasetError(f"measurements of '{s.name}' have shape {np.shape(values)}, expected (N, {s.dim})")
         n = robot.per_step(s)
-        stacked = stack(times, values, step_times, n, s.period, s.name)
+        at_steps = s.period >= robot.control_period - 1e-12  # slots at step times (a window)
+        stacked = stack(times, values, step_times, n, robot.control_period if at_steps else s.period, s.name,
+                        tolerance=1e-9 if at_steps else None)
         out[s.name] = stacked if n > 1 else stacked[:, 0]
     return out
+
+
+class StepWindows:
+    """Online stacks for streams a robot config reads in longer windows than the env or
+    robot delivers per step (a ``window`` over a stream at the step rate, e.g. the last 5
+    rangefinder scans): the last n per-step values, oldest first, the first one repeated
+    until n have arrived. Other streams pass through."""
+
+    def __init__(self, robot):
+        self.robot = robot
+        self.history: dict[str, list[np.ndarray]] = {}
+
+    def reset(self) -> None:
+        self.history = {}
+
+    def __call__(self, obs) -> dict[str, np.ndarray]:
+        out = dict(obs)
+        for s in self.robot.streams:
+            if s.name not in obs:
+                continue
+            shape = self.robot.obs_shape(s)
+            v = np.asarray(obs[s.name])
+            if v.shape == shape or v.shape != (s.dim,):
+                continue
+            h = self.history.setdefault(s.name, [])
+            h.append(v)
+            del h[: max(0, len(h) - shape[0])]
+            out[s.name] = np.stack([h[0]] * (shape[0] - len(h)) + h)
+        return out

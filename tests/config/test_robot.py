@@ -149,3 +149,23 @@ def test_pose_transforms_give_position_and_6d_rotation_in_world_or_body_frame():
     # stacked measurements (steps, 8, 7) transform measurement by measurement
     stacked = np.broadcast_to(pose, (5, 8, 7))
     np.testing.assert_allclose(transforms.apply("pose_xyzw_to_body_pos_rot6d", stacked)[2, 3], body)
+
+
+def test_lidar_window_transform_recovers_average_and_velocity():
+    import numpy as np
+
+    from lssm_cli.config.transforms import LIDAR24_DIRECTIONS, apply
+
+    v = np.array([0.4, -0.3, 0.2])  # body-frame velocity
+    r0 = np.linspace(0.5, 3.0, 24)
+    t = (np.arange(5) - 4) * 0.072
+    window = r0 - t[:, None] * (LIDAR24_DIRECTIONS @ v)  # each range shrinks along its ray
+    out = apply("lidar24_wma_velocity", window, 0.072)
+    assert out.shape == (27,)
+    np.testing.assert_allclose(out[24:], v, atol=1e-9)
+    w = np.arange(1, 6)
+    np.testing.assert_allclose(out[:24], (w[:, None] * window).sum(0) / w.sum())
+    # steady ranges: no velocity; stacked over steps
+    still = apply("lidar24_wma_velocity", np.broadcast_to(r0, (3, 5, 24)), 0.072)
+    np.testing.assert_allclose(still[..., 24:], 0.0, atol=1e-12)
+    np.testing.assert_allclose(still[..., :24], np.broadcast_to(r0, (3, 24)))

@@ -94,3 +94,33 @@ def test_the_goal_seeking_pid_reference_completes_fly_to_marker():
     out = json.loads(r.stdout)
     assert out["protocol"] == "fly-to-marker" and out["flights"] == 9
     assert out["success_rate"] == 1.0 and out["final_position_error_cm"]["mean"] < 10
+
+
+def test_lidarvel_reads_the_rangefinders_as_average_and_a_velocity_that_tracks_the_true_one(drone_data):
+    from lssm_cli.config.normalise import Normaliser
+    from lssm_cli.config.transforms import quat_to_matrix
+    from lssm_cli.data.multirate import StepWindows
+    from lssm_cli.data.sequences import Sequences, step_observations
+
+    robot = load_robot_config(MOCAPVEL.with_name("drone-lidarvel.yaml"))
+    seqs = Sequences.from_datasets([drone_data], robot=robot)
+    assert seqs.obs_dim == 27 + 24 + 24 + 8 + 1 and seqs.goal_dim == 9
+    eps = load_episodes(drone_data)
+    est, true = [], []
+    for ep in eps:
+        obs = step_observations(robot, ep)
+        feats = Normaliser(robot).features("lidar", obs["lidar"])
+        rot = quat_to_matrix(ep.observations["mocap_pose"][:, -1, 3:])
+        v_body = np.einsum("tji,tj->ti", rot, ep.observations["mocap_velocity"][:, -1])
+        est.append(feats[20:, 24:26])  # after lift-off, horizontal components
+        true.append(v_body[20:, :2])
+    est, true = np.concatenate(est), np.concatenate(true)
+    corr = [np.corrcoef(est[:, k], true[:, k])[0, 1] for k in range(2)]
+    print("LiDARVel velocity estimate vs true body velocity, correlation x, y:", np.round(corr, 3))
+    assert min(corr) > 0.5
+    # online: the runtime stacks the last 5 per-step scans as the offline assembly does
+    windows = StepWindows(robot)
+    ep = eps[0]
+    online = [windows({"lidar": ep.observations["lidar"][t]})["lidar"] for t in range(12)]
+    np.testing.assert_allclose(online[11], step_observations(robot, ep)["lidar"][11])
+    np.testing.assert_allclose(online[1], np.stack([ep.observations["lidar"][0]] * 4 + [ep.observations["lidar"][1]]))
