@@ -1,12 +1,13 @@
-"""Thesis Table 3.3 on drone-sim: learn fly-to-marker controllers for the MocapVel and Mocap
-configurations (yaw disabled) from PID exploration flights, against the goal-seeking PID.
+"""Thesis Table 3.3 on drone-sim: learn fly-to-marker controllers for the MocapVel, Mocap
+and LiDARVel configurations (yaw disabled) from PID exploration flights, against the
+goal-seeking PID.
 
 Run: python benchmarks/drone.py [--flights 30] [--out bench-drone] [--workers 2]
      python benchmarks/drone.py --quick        # a few minutes, tiny budget
 
 1. ``lssm collect --env drone-sim --policy pid``: ``--flights`` flights of 60 s (30 flights
    = 30 minutes, about 25,000 model steps as the thesis's data set).
-2. Per configuration (``examples/robots/drone-{mocapvel,mocap}.yaml``, read from the same
+2. Per configuration (``examples/robots/drone-{mocapvel,mocap,lidarvel}.yaml``, read from the same
    data as the thesis does): an SLDS-DVBF (``MODEL_SETTINGS``, with goal relabelling of half
    the windows, thesis 3.5.1), then an MBAC policy (previous actions, eq. 3.14).
 3. The fly-to-marker protocol (nine fixed start and goal pairs): success rate, time to
@@ -24,7 +25,7 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIGS = {"MocapVel": ROOT / "examples/robots/drone-mocapvel.yaml", "Mocap": ROOT / "examples/robots/drone-mocap.yaml"}
+CONFIGS = {name: ROOT / f"examples/robots/drone-{name.lower()}.yaml" for name in ("MocapVel", "Mocap", "LiDARVel")}
 MODEL_SETTINGS = {"z_dim": 32, "s_dim": 16, "num_systems": 16, "hidden": 128, "lstm_hidden": 64}
 """The small preset widened (Table A.4's drone column has z 32, s 32, 32 systems): with z 8
 the reward head explained 56% of the reward variance of the flights, with these 94%."""
