@@ -26,9 +26,12 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = {name: ROOT / f"examples/robots/drone-{name.lower()}.yaml" for name in ("MocapVel", "Mocap", "LiDARVel")}
-MODEL_SETTINGS = {"z_dim": 32, "s_dim": 16, "num_systems": 16, "hidden": 128, "lstm_hidden": 64}
+MODEL_SETTINGS = {"z_dim": 32, "s_dim": 16, "num_systems": 16, "hidden": 128, "lstm_hidden": 64, "reward_actions": False}
 """The small preset widened (Table A.4's drone column has z 32, s 32, 32 systems): with z 8
-the reward head explained 56% of the reward variance of the flights, with these 94%."""
+the reward head explained 56% of the reward variance of the flights, with these 94%. The
+reward head does not see the actions (eq. 3.15's action term is 0.001 u^2): with them, the
+policy found actions for which the head predicted rewards near 0 wherever the drone was,
+and flew away from the goal."""
 
 
 def main() -> None:
