@@ -317,6 +317,8 @@ def fit_policy(
     pool_states, pool_goals, pool_prev, pool_last = filtered_start_states(agent.model, data, params.prev_actions)
     rewards_seen = np.concatenate(data.r)
     reward_range = (float(rewards_seen.min()), float(rewards_seen.max()))
+    # discounted sums of such rewards: the values a policy can bootstrap from (and not beyond)
+    value_range = tuple(r / (1.0 - params.gamma) if params.gamma < 1 else r * 1e6 for r in reward_range)
     torch.manual_seed(seed + start_step)
     rng = np.random.default_rng([seed, start_step])
     opt_pi = torch.optim.Adam(agent.policy.parameters(), lr=params.policy_lr)
@@ -336,7 +338,7 @@ def fit_policy(
         idx = torch.from_numpy(rng.integers(0, len(pool_states), params.batch_size))
         z0, goal = pool_states[idx], pool_goals[idx]
         states, actions, rewards, conds = imagine_rollout(agent, z0, goal, params.horizon, pool_prev[idx], pool_last[idx], reward_range)
-        last_v = agent.value(states[:, -1], conds[:, -1]) if params.critic == "value" else None
+        last_v = agent.value(states[:, -1], conds[:, -1]).clamp(*value_range) if params.critic == "value" else None
         ret = discounted_return(rewards, last_v, params.gamma)
         policy_loss = -ret.mean()
         if not math.isfinite(policy_loss.item()):
@@ -347,7 +349,7 @@ def fit_policy(
         value_loss = torch.zeros(())
         if params.critic == "value":
             with torch.no_grad():
-                y = n_step_targets(rewards, agent.target(states[:, -1], conds[:, -1]), params.gamma)
+                y = n_step_targets(rewards, agent.target(states[:, -1], conds[:, -1]).clamp(*value_range), params.gamma)
             value_loss = ((agent.value(states[:, :-1].detach(), conds[:, :-1].detach()) - y) ** 2).mean()
             opt_v.zero_grad(set_to_none=True)
             value_loss.backward()
