@@ -36,6 +36,7 @@ from lssm_cli.config.normalise import Normaliser
 from lssm_cli.config.robot import RobotConfig
 from lssm_cli.data.multirate import StepWindows
 from lssm_cli.data.sequences import Sequences
+from lssm_cli.data.store import read_header
 from lssm_cli.errors import ConfigError, LssmError, UsageError
 from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import read_checkpoint, save_checkpoint
@@ -286,7 +287,6 @@ def fit_policy(
         start_step, seed = int(meta["step"]), int(meta["seed"])
         opt_state = ck.optimizer_state
     else:
-        from lssm_cli.data.store import read_header
         from lssm_cli.envs import policy_defaults
 
         defaults = policy_defaults(read_header(datasets[0]).env_id) if datasets else {}
@@ -310,15 +310,13 @@ def fit_policy(
         data = Sequences.from_datasets(datasets, robot=RobotConfig.model_validate(meta["robot_config"]))
     if json.loads(data.robot.to_json()) != meta["robot_config"]:
         raise UsageError(f"{datasets[0]}: recorded with another robot config than the model was trained on")
-    from lssm_cli.data.store import read_header
-
     meta.update(datasets=[str(p) for p in datasets], env_id=read_header(datasets[0]).env_id)
     agent.model.eval()
     pool_states, pool_goals, pool_prev, pool_last = filtered_start_states(agent.model, data, params.prev_actions)
     rewards_seen = np.concatenate(data.r)
     reward_range = (float(rewards_seen.min()), float(rewards_seen.max()))
     # discounted sums of such rewards: the values a policy can bootstrap from (and not beyond)
-    value_range = tuple(r / (1.0 - params.gamma) if params.gamma < 1 else r * 1e6 for r in reward_range)
+    value_range = tuple(r / (1.0 - params.gamma) for r in reward_range) if params.gamma < 1 else (-math.inf, math.inf)
     torch.manual_seed(seed + start_step)
     rng = np.random.default_rng([seed, start_step])
     opt_pi = torch.optim.Adam(agent.policy.parameters(), lr=params.policy_lr)

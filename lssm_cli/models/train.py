@@ -241,7 +241,7 @@ def fit(
     def checkpoint(step: int, val: dict[str, float]) -> None:
         save_checkpoint(out, {**meta, "step": step, "val": val, "numpy_rng": rng.bit_generator.state}, model, opt)
 
-    relabeller = _relabeller(datasets, data, train.relabel_goals, from_memory) if train.relabel_goals > 0 else None
+    relabeller, reward_env = _relabeller(datasets, data, train.relabel_goals, from_memory) if train.relabel_goals > 0 else (None, None)
     model.train()
     t0 = time.perf_counter()
     last: dict[str, float] = {}
@@ -289,11 +289,14 @@ def fit(
         last = {}
     if writer is not None:
         writer.close()
+    if reward_env is not None:
+        reward_env.close()
     return FitResult(str(out), config.model, steps, start_step, time.perf_counter() - t0, last, val, len(train_data), len(val_data))
 
 
 def _relabeller(datasets, data: Sequences, share: float, from_memory: bool):
-    """Goal relabelling (``lssm_cli.data.relabel``) with the reward of the datasets' env."""
+    """Goal relabelling (``lssm_cli.data.relabel``) with the reward of the datasets' env;
+    returns it and the env (to close after training)."""
     from lssm_cli.data.relabel import GoalRelabeller
     from lssm_cli.data.store import load_episodes, read_header
     from lssm_cli.envs import make_env
@@ -307,8 +310,9 @@ def _relabeller(datasets, data: Sequences, share: float, from_memory: bool):
         raise UsageError(f"train.relabel_goals: the datasets' env {env_id!r} is not known here") from None
     reward = getattr(env.unwrapped, "compute_reward", None)
     if reward is None:
+        env.close()
         raise UsageError(f"train.relabel_goals: env {env_id} exposes no compute_reward")
-    return GoalRelabeller(data.robot, [ep for p in datasets for ep in load_episodes(p)], reward, share)
+    return GoalRelabeller(data.robot, [ep for p in datasets for ep in load_episodes(p)], reward, share), env
 
 
 def _tensorboard(logdir):
