@@ -12,7 +12,8 @@ Run: python benchmarks/drone.py [--flights 30] [--out bench-drone] [--workers 2]
    the windows, thesis 3.5.1), then an MBAC policy (previous actions, eq. 3.14).
 3. The fly-to-marker protocol (nine fixed start and goal pairs): success rate, time to
    success, final position error; and wall time per configuration.
-Finished stages are reused when the run folder is given again.
+The data set and finished configurations (checkpoints with their training time) are reused
+when the run folder is given again.
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ def main() -> None:
                            mode="append" if data.exists() else "create") as w:
             collect(w, CollectSpec(env="drone-sim", robot_config=robot, policy="pid", policy_params={}, seed=0),
                     args.flights - have, workers=args.workers)
-    collect_s = time.perf_counter() - t0
+    collected = f"collected in {time.perf_counter() - t0:.0f} s" if have < args.flights else "reused"
     header = read_header(data)
 
     def fly_to_marker(policy, config) -> dict:
@@ -81,23 +82,27 @@ def main() -> None:
     for name, path in CONFIGS.items():
         config = load_robot_config(path)
         model, policy = out / f"{name}.model.ckpt", out / f"{name}.policy.ckpt"
-        t0 = time.perf_counter()
-        fit_config = FitConfig(params=MODEL_SETTINGS, train={"relabel_goals": 0.5})
-        if not model.exists():
+        wall_file = out / f"{name}.wall.json"  # training wall time, kept for reruns that reuse the checkpoints
+        if not (model.exists() and policy.exists() and wall_file.exists()):
+            t0 = time.perf_counter()
+            fit_config = FitConfig(params=MODEL_SETTINGS, train={"relabel_goals": 0.5})
             fit([data], model, fit_config, args.model_steps, robot=config)
-        if not policy.exists():
             fit_policy(model, [data], policy, args.policy_steps)
-        rows.append(dict(config=name, **fly_to_marker(load_policy(policy), config), wall_s=time.perf_counter() - t0))
+            wall_file.write_text(json.dumps({"train_s": time.perf_counter() - t0}))
+        t0 = time.perf_counter()
+        result = fly_to_marker(load_policy(policy), config)
+        wall = json.loads(wall_file.read_text())["train_s"] + time.perf_counter() - t0
+        rows.append(dict(config=name, **result, wall_s=wall))
 
     def fmt(stat):
         return "-" if stat is None else f"{stat['mean']:.1f} ± {stat['std']:.1f}"
 
     print(f"drone-sim fly to marker, yaw disabled, 9 flights each; data: {header.total_episodes} PID flights, "
-          f"{header.total_steps} model steps ({header.total_steps * 0.072 / 60:.0f} min), collected in {collect_s:.0f} s")
-    print(f"{'configuration':<32}{'success':>9}{'time [s]':>13}{'final pos. [cm]':>17}{'wall s':>8}")
+          f"{header.total_steps} model steps ({header.total_steps * 0.072 / 60:.0f} min), {collected}")
+    print(f"{'configuration':<32}{'success':>9}{'time [s]':>13}{'final pos. [cm]':>17}{'closest [cm]':>15}{'wall s':>8}")
     for r in rows:
         print(f"{r['config']:<32}{100 * r['success_rate']:>8.0f}%{fmt(r['time_to_success_s']):>13}"
-              f"{fmt(r['final_position_error_cm']):>17}{r['wall_s']:>8.0f}")
+              f"{fmt(r['final_position_error_cm']):>17}{fmt(r['closest_approach_cm']):>15}{r['wall_s']:>8.0f}")
     (out / "table33.json").write_text(json.dumps(rows, indent=2))
 
 

@@ -167,8 +167,8 @@ def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out) -> 
         return "-" if stat is None else f"{stat['mean'] * scale:.1f} ± {stat['std'] * scale:.1f}"
 
     t = Table(title=f"fly to marker, yaw {'enabled' if summary['yaw'] else 'disabled'} ({summary['flights']} flights)", title_justify="left")
-    for col in ("policy", "success rate", "time [s]", "final pos. [cm]", "final yaw [deg]"):
+    for col in ("policy", "success rate", "time [s]", "final pos. [cm]", "final yaw [deg]", "closest [cm]"):
         t.add_column(col)
     t.add_row(str(checkpoint), f"{100 * summary['success_rate']:.0f}%", fmt(summary["time_to_success_s"]),
-              fmt(summary["final_position_error_cm"]), fmt(summary["final_yaw_error_deg"]))
+              fmt(summary["final_position_error_cm"]), fmt(summary["final_yaw_error_deg"]), fmt(summary["closest_approach_cm"]))
     Console().print(t)

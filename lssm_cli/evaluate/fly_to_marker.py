@@ -71,7 +71,8 @@ def evaluate_fly_to_marker(policy, env, pairs=PAIRS, max_s: float = 30.0, radius
                            hold_s: float = 3.0, seed: int = 0) -> tuple[dict[str, Any], list[dict[str, np.ndarray]]]:
     """Tables 3.3 / 3.4 for ``policy`` (``CollectionPolicy`` protocol) over the fixed
     ``pairs``: success rate, time to success, final position (cm) and yaw (degrees) errors
-    (mean and std over successful flights). Yaw counts when the env actuates it."""
+    (mean and std over successful flights), and the closest approach to the goal of every
+    flight (cm; progress where none succeeds). Yaw counts when the env actuates it."""
     yaw_on = bool(getattr(env.unwrapped, "yaw_enabled", False))
     dt = float(env.unwrapped.robot_config.control_period)
     rng = np.random.default_rng(seed)
@@ -86,7 +87,8 @@ def evaluate_fly_to_marker(policy, env, pairs=PAIRS, max_s: float = 30.0, radius
     for start, goal in pairs:
         f = fly(policy, env, start, goal, max_s, rng, done)
         i = success_window(f["position_error"], f["yaw_error"] if yaw_on else None, dt, radius_m, max_deg, hold_s)
-        row: dict[str, Any] = {"start": list(start), "goal": list(goal), "success": i is not None}
+        row: dict[str, Any] = {"start": list(start), "goal": list(goal), "success": i is not None,
+                               "closest_cm": 100 * float(f["position_error"].min())}
         if i is not None:
             after = slice(i + int(round(hold_s / dt)), i + int(round((hold_s + 1.0) / dt)))
             row.update(time_s=float(f["time"][i]), final_position_cm=100 * float(f["position_error"][after].mean()),
@@ -102,6 +104,9 @@ def evaluate_fly_to_marker(policy, env, pairs=PAIRS, max_s: float = 30.0, radius
 
     summary = {"protocol": "fly-to-marker", "yaw": yaw_on, "flights": len(rows), "success_rate": len(ok) / len(rows),
                "time_to_success_s": stat("time_s"), "final_position_error_cm": stat("final_position_cm"),
-               "final_yaw_error_deg": stat("final_yaw_deg"), "radius_cm": 100 * radius_m,
+               "final_yaw_error_deg": stat("final_yaw_deg"),
+               "closest_approach_cm": {"mean": float(np.mean([r["closest_cm"] for r in rows])),
+                                       "std": float(np.std([r["closest_cm"] for r in rows]))},
+               "radius_cm": 100 * radius_m,
                "max_yaw_deg": max_deg if yaw_on else None, "hold_s": hold_s, "max_s": max_s, "per_flight": rows}
     return summary, flights
