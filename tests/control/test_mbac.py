@@ -181,3 +181,16 @@ def test_batched_start_states_equal_filtering_each_episode_alone(panda_config, m
     torch.testing.assert_close(goals, expect[1])
     torch.testing.assert_close(prev, expect[2])
     torch.testing.assert_close(last, expect[3])
+
+
+def test_clipped_rollout_rewards_stay_in_the_range_seen():
+    agent = _agent()
+    z0 = torch.randn(16, agent.model.state_dim) * 3
+    goal = torch.randn(16, 3)
+    torch.manual_seed(2)
+    _, _, free, _ = imagine_rollout(agent, z0, goal, horizon=4)
+    lo, hi = float(free.quantile(0.3)), float(free.quantile(0.7))
+    torch.manual_seed(2)
+    _, _, clipped, _ = imagine_rollout(agent, z0, goal, horizon=4, reward_range=(lo, hi))
+    assert float(clipped.min()) >= lo and float(clipped.max()) <= hi
+    torch.testing.assert_close(clipped, free.clamp(lo, hi))
