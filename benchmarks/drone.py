@@ -35,10 +35,6 @@ policy found actions for which the head predicted rewards near 0 wherever the dr
 and flew away from the goal."""
 
 
-POLICY_SETTINGS = {"clip_reward": True, "clip_value": True}
-"""MBAC safeguards against a policy exploiting the model's reward head and value function."""
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--flights", type=int, default=30, help="PID flights of 60 s")
@@ -91,7 +87,7 @@ def main() -> None:
             t0 = time.perf_counter()
             fit_config = FitConfig(params=MODEL_SETTINGS, train={"relabel_goals": 0.5})
             fit([data], model, fit_config, args.model_steps, robot=config)
-            fit_policy(model, [data], policy, args.policy_steps, overrides=POLICY_SETTINGS)
+            fit_policy(model, [data], policy, args.policy_steps)
             wall_file.write_text(json.dumps({"train_s": time.perf_counter() - t0}))
         t0 = time.perf_counter()
         result = fly_to_marker(load_policy(policy), config)
