@@ -189,7 +189,7 @@ def test_clipped_rollout_rewards_stay_in_the_range_seen():
     goal = torch.randn(16, 3)
     torch.manual_seed(2)
     _, _, free, _ = imagine_rollout(agent, z0, goal, horizon=4)
-    lo, hi = float(free.quantile(0.3)), float(free.quantile(0.7))
+    lo, hi = float(free.detach().quantile(0.3)), float(free.detach().quantile(0.7))
     torch.manual_seed(2)
     _, _, clipped, _ = imagine_rollout(agent, z0, goal, horizon=4, reward_range=(lo, hi))
     assert float(clipped.min()) >= lo and float(clipped.max()) <= hi
