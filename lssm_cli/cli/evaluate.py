@@ -29,7 +29,7 @@ def evaluate(
     checkpoint: Path = typer.Argument(..., help="A model checkpoint (with --data), a policy checkpoint (with --env), or random / ou for a scripted baseline."),
     data: Optional[list[Path]] = typer.Option(None, "--data", "-d", help="Model: dataset(s) to evaluate on (repeatable)."),
     env: Optional[str] = typer.Option(None, "--env", help="Policy: environment (default: the one the policy was trained for)."),
-    episodes: int = typer.Option(100, "--episodes", min=1, help="Policy: evaluation episodes."),
+    episodes: int = typer.Option(100, "--episodes", min=1, help="Policy: evaluation episodes (fly-to-marker always flies its nine pairs)."),
     success_cm: float = typer.Option(5.0, "--success-cm", min=0, help="Policy: success when the final position error is within this (cm)..."),
     success_deg: float = typer.Option(15.0, "--success-deg", min=0, help="...and the final orientation error within this (degrees)."),
     filter_steps: int = typer.Option(10, "--filter-steps", "-k", min=1, help="Observations filtered before predicting open loop."),
