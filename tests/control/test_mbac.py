@@ -192,5 +192,5 @@ def test_clipped_rollout_rewards_stay_in_the_range_seen():
     lo, hi = float(free.detach().quantile(0.3)), float(free.detach().quantile(0.7))
     torch.manual_seed(2)
     _, _, clipped, _ = imagine_rollout(agent, z0, goal, horizon=4, reward_range=(lo, hi))
-    assert float(clipped.min()) >= lo and float(clipped.max()) <= hi
+    assert float(clipped.detach().min()) >= lo and float(clipped.detach().max()) <= hi
     torch.testing.assert_close(clipped, free.clamp(lo, hi))
