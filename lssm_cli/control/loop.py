@@ -25,7 +25,7 @@ import os
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -50,6 +50,10 @@ class LoopParams(BaseModel):
     policy_preset: Literal["small", "thesis"] = Field("small", description="MBAC preset.")
     critic: Literal["value", "mc"] = Field("value", description="value or mc.")
     policy: dict[str, Any] = Field(default_factory=dict, description='MBAC parameter overrides on the preset, e.g. {"horizon": 10, "gamma": 0.99} (Table A.4, Panda).')
+    initial_policy: str = Field("random", description="Policy of the initial dataset: random, ou, or pid on drone-sim (thesis 3.5.1: a PID explores, the learned policy collects the rest).")
+    robot: Optional[str] = Field(None, description="Robot config file the model reads the data through (e.g. examples/robots/drone-mocapvel.yaml); default: the env's own, which also records the data.")
+    model_params: dict[str, Any] = Field(default_factory=dict, description="Model hyperparameter overrides on the preset, e.g. {\"z_dim\": 32}.")
+    model_train: dict[str, Any] = Field(default_factory=dict, description="Model training overrides, e.g. {\"relabel_goals\": 0.5}.")
 
 
 def _episodes_for(steps: int, episode_steps: int) -> int:
@@ -68,6 +72,7 @@ def run_loop(
     run keeps its saved settings; ``env_steps`` (when given) sets a new total budget."""
     from lssm_cli.control.mbac import MBACRuntime, fit_policy, resolve_params
     from lssm_cli.control.runtime import make_collection_policy
+    from lssm_cli.config import load_robot_config
     from lssm_cli.data.collect import CollectSpec, collect
     from lssm_cli.data.sequences import Sequences
     from lssm_cli.data.store import DatasetWriter, read_header
@@ -80,7 +85,10 @@ def run_loop(
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: is a file; the run folder must be a directory")
-    FitConfig(model=params.model, preset=params.model_preset).resolve()  # refuse bad settings early
+    FitConfig(model=params.model, preset=params.model_preset, params=params.model_params, train=params.model_train).resolve()  # refuse bad settings early
+    if params.robot:
+        load_robot_config(params.robot)
+        params = params.model_copy(update={"robot": str(Path(params.robot).resolve())})
     resolve_params(params.policy_preset, {**params.policy, "critic": params.critic})
     out.mkdir(parents=True, exist_ok=True)
     state_file = out / "loop.json"
@@ -109,7 +117,8 @@ def run_loop(
     probe.close()
     data, model_ckpt, policy_ckpt = out / "data.h5", out / "model.ckpt", out / "policy.ckpt"
     metrics = out / "metrics.jsonl"
-    fit_config = FitConfig(model=params.model, preset=params.model_preset)
+    model_robot = load_robot_config(params.robot) if params.robot else None
+    fit_config = FitConfig(model=params.model, preset=params.model_preset, params=params.model_params, train=params.model_train)
 
     def emit(line: dict[str, Any]) -> None:
         line = {"time": time.time(), **line}
@@ -132,7 +141,7 @@ def run_loop(
             spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params={}, seed=seed)
             collect(w, spec, missing)
 
-    collect_until("random", _episodes_for(params.initial_steps, episode_steps))
+    collect_until(params.initial_policy, _episodes_for(params.initial_steps, episode_steps))
     per_collect = _episodes_for(params.collect_steps, episode_steps)
     if state.get("collect_until"):  # killed while collecting: finish that collection first
         collect_until(str(policy_ckpt), int(state["collect_until"]))
@@ -141,7 +150,7 @@ def run_loop(
     cycle = int(state["cycle"])
     last: dict[str, Any] = {}
     eval_env = make_env(env_id)
-    seqs = Sequences.from_datasets([data])
+    seqs = Sequences.from_datasets([data], robot=model_robot)
     try:
         while True:
             steps_now = read_header(data).total_steps

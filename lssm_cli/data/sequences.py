@@ -128,9 +128,7 @@ class Sequences:
     def extend_from(self, path: str | Path) -> int:
         """Append the episodes a dataset gained since these sequences were read from it (the
         learn-to-control loop's growing buffer, without rereading it); returns how many."""
-        with DatasetReader(path) as r:
-            if r.header.robot_config != self.robot:
-                raise UsageError(f"{path}: robot config differs from the sequences read before")
+        with DatasetReader(path) as r:  # read through self.robot (missing streams raise)
             first = self.ids[-1] + 1 if self.ids else 0
             new = Sequences.from_episodes(self.robot, [r.episode(i) for i in range(first, len(r))])
         for mine, theirs in ((self.x, new.x), (self.u, new.u), (self.r, new.r), (self.g, new.g)):

@@ -193,7 +193,6 @@ def fit(
     reading ``datasets`` again. ``robot``: read the datasets through this robot config (a
     resumed fit reads them through its checkpoint's)."""
     out = Path(out)
-    from_memory = data is not None
     start_step, optimizer_state, rng_state, np_state = 0, None, None, None
     if resume:
         ck = read_checkpoint(out)
@@ -241,7 +240,7 @@ def fit(
     def checkpoint(step: int, val: dict[str, float]) -> None:
         save_checkpoint(out, {**meta, "step": step, "val": val, "numpy_rng": rng.bit_generator.state}, model, opt)
 
-    relabeller, reward_env = _relabeller(datasets, data, train.relabel_goals, from_memory) if train.relabel_goals > 0 else (None, None)
+    relabeller, reward_env = _relabeller(datasets, data, train.relabel_goals) if train.relabel_goals > 0 else (None, None)
     model.train()
     t0 = time.perf_counter()
     last: dict[str, float] = {}
@@ -294,15 +293,14 @@ def fit(
     return FitResult(str(out), config.model, steps, start_step, time.perf_counter() - t0, last, val, len(train_data), len(val_data))
 
 
-def _relabeller(datasets, data: Sequences, share: float, from_memory: bool):
+def _relabeller(datasets, data: Sequences, share: float):
     """Goal relabelling (``lssm_cli.data.relabel``) with the reward of the datasets' env;
-    returns it and the env (to close after training)."""
+    returns it and the env (to close after training). ``data.ids`` index the episodes of
+    ``datasets`` (as read by ``Sequences.from_datasets``, or a buffer of them)."""
     from lssm_cli.data.relabel import GoalRelabeller
     from lssm_cli.data.store import load_episodes, read_header
     from lssm_cli.envs import make_env
 
-    if from_memory:
-        raise UsageError("train.relabel_goals needs the datasets read by fit itself")
     env_id = read_header(datasets[0]).env_id
     try:
         env = make_env(env_id, robot_config=data.robot)

@@ -76,3 +76,22 @@ def test_train_passes_policy_settings_and_refuses_bad_ones(tmp_path):
                             *SETTINGS, "--set", 'policy={"horizon": 0}'])
     assert r.exit_code == 2 and "horizon" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "bad" / "data.h5").exists()
+
+
+def test_train_on_drone_sim_starts_from_pid_flights_and_reads_through_a_config(tmp_path):
+    from pathlib import Path
+
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    out = tmp_path / "run"
+    mocap = Path(__file__).resolve().parents[2] / "examples" / "robots" / "drone-mocap.yaml"
+    r = runner.invoke(app, ["train", "--env", "drone-sim", "--out", str(out), "--env-steps", "1600", "-q",
+                            "--set", "initial_steps=800", "--set", "initial_policy=\"pid\"", "--set", f"robot=\"{mocap}\"",
+                            "--set", "iterations=3", "--set", "initial_model_steps=3", "--set", "eval_every=100000",
+                            "--set", "eval_episodes=1", "--set", 'model_params={"z_dim": 4}'])
+    assert r.exit_code == 0, r.output
+    h = read_header(out / "data.h5")
+    assert [c["policy"] for c in h.collections] == ["pid", "mbac"] and h.total_steps == 2 * 833
+    meta = read_checkpoint(out / "model.ckpt").meta
+    assert meta["robot_config"]["name"] == "drone-mocap" and meta["fit_config"]["params"]["z_dim"] == 4
+    assert read_checkpoint(out / "policy.ckpt").meta["params"]["prev_actions"] == 2
