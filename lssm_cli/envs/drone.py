@@ -1,7 +1,7 @@
 """Simulated quadrotor flying to a goal marker in its cage (thesis 3.4, 3.5, Table 3.2).
 
 A rigid-body X quadrotor of 0.821 kg (frame 0.640 + battery 0.181) in a 3.0 x 3.0 x 2.4 m
-cage, integrated in plain Python floats at 1 kHz (the cost of one 72 ms step is a few ms).
+cage, integrated in plain Python floats at 1 kHz (one 72 ms step costs about 1 ms).
 
 Frames and conventions: cage frame x, y horizontal in [-1.5, 1.5], z up in [0, 2.4]; body
 frame x forward, y left, z up; attitude as ZYX Euler angles (roll, pitch, yaw), quaternions
