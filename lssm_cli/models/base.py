@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import torch
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
 
@@ -60,6 +60,8 @@ class ModelParams(BaseModel):
     """Base of each model's hyperparameters (pydantic, every field described)."""
 
     model_config = ConfigDict(extra="forbid")
+
+    reward_actions: bool = Field(True, description="The reward head sees u_t and u_{t-1}; false: r(state, g) only, which a policy cannot exploit through its actions (for rewards whose action terms are negligible, e.g. the drone's eq. 3.15).")
 
 
 class LatentModel(nn.Module, ABC):
@@ -106,6 +108,12 @@ class LatentModel(nn.Module, ABC):
     @abstractmethod
     def decode(self, state: Tensor) -> tuple[Tensor, Tensor]:
         """Mean and standard deviation of p(x_t | state_t), each (..., obs_dim)."""
+
+    def reward_action_inputs(self, u: Tensor, u_prev: Tensor) -> tuple[Tensor, Tensor]:
+        """The actions the reward head sees: as given, or zeros with ``reward_actions=false``."""
+        if self.params.reward_actions:
+            return u, u_prev
+        return torch.zeros_like(u), torch.zeros_like(u_prev)
 
     @abstractmethod
     def reward(self, state: Tensor, u: Tensor, g: Tensor, u_prev: Tensor) -> Tensor:

@@ -166,4 +166,5 @@ class RSSM(LatentModel):
     def reward(self, state: Tensor, u: Tensor, g: Tensor, u_prev: Tensor) -> Tensor:
         """Mean predicted reward; differentiable in ``state`` (for policy learning), the
         stop-gradient of eq. 3.6 is applied in ``loss`` only."""
+        u, u_prev = self.reward_action_inputs(u, u_prev)
         return self.reward_net(torch.cat([state, u, u_prev, g], -1)).squeeze(-1)

@@ -58,7 +58,6 @@ class SLDSParams(ModelParams):
     temp_anneal_rate: float = Field(0.97, gt=0, le=1, description="Temperature factor per annealing period.")
     kl_samples: int = Field(10, ge=1, description="Monte Carlo samples of the Concrete KL.")
     beta: float = Field(0.1, ge=0, description="Scale of the switching KL (thesis 0.1).")
-    reward_actions: bool = Field(True, description="The reward head sees u_t and u_{t-1}; false: r(z_t, g) only, which a policy cannot exploit through its actions (rewards whose action terms are negligible, e.g. the drone's eq. 3.15).")
 
 
 class _Consts(NamedTuple):
@@ -377,6 +376,5 @@ class SLDSDVBF(LatentModel):
         return mean, std
 
     def reward(self, state: Tensor, u: Tensor, g: Tensor, u_prev: Tensor) -> Tensor:
-        if not self.params.reward_actions:
-            u, u_prev = torch.zeros_like(u), torch.zeros_like(u_prev)
+        u, u_prev = self.reward_action_inputs(u, u_prev)
         return self.reward_head(torch.cat([state[..., : self.z_dim], u, u_prev, g], -1)).squeeze(-1)

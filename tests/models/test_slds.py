@@ -148,14 +148,14 @@ def test_sgd_reduces_the_loss_on_a_fixed_batch():
 def test_a_reward_head_without_actions_cannot_be_moved_by_them():
     import torch
 
-    from lssm_cli.models.slds import SLDSDVBF, SLDSParams
+    from lssm_cli.models import model_class
 
-    m = SLDSDVBF(SLDSParams(**{**SLDSDVBF.presets["small"], "reward_actions": False}), 5, 2, 3)
-    state = torch.randn(4, m.state_dim)
-    u = torch.randn(4, 2, requires_grad=True)
-    m.reward(state, u, torch.randn(4, 3), torch.randn(4, 2)).sum().backward()
-    assert u.grad is None or float(u.grad.abs().sum()) == 0.0
-    m2 = SLDSDVBF(SLDSParams(**SLDSDVBF.presets["small"]), 5, 2, 3)
-    u2 = torch.randn(4, 2, requires_grad=True)
-    m2.reward(state, u2, torch.randn(4, 3), torch.randn(4, 2)).sum().backward()
-    assert float(u2.grad.abs().sum()) > 0
+    for name in ("slds-dvbf", "rssm", "lstm"):
+        cls = model_class(name)
+        for reward_actions in (False, True):
+            m = cls(cls.Params(**{**cls.presets["small"], "reward_actions": reward_actions}), 5, 2, 3)
+            state = torch.randn(4, m.state_dim)
+            u = torch.randn(4, 2, requires_grad=True)
+            m.reward(state, u, torch.randn(4, 3), torch.randn(4, 2)).sum().backward()
+            moved = u.grad is not None and float(u.grad.abs().sum()) > 0
+            assert moved == reward_actions, (name, reward_actions)
