@@ -54,7 +54,7 @@ def main() -> None:
     from lssm_cli.data.collect import CollectSpec, collect
     from lssm_cli.data.store import DatasetWriter, read_header
     from lssm_cli.envs import default_robot_config, make_env
-    from lssm_cli.evaluate.fly_to_marker import evaluate_fly_to_marker
+    from lssm_cli.evaluate.fly_to_marker import evaluate_fly_to_marker, format_stat as fmt
     from lssm_cli.models.train import FitConfig, fit
 
     out = Path(args.out)
@@ -93,9 +93,6 @@ def main() -> None:
         result = fly_to_marker(load_policy(policy), config)
         wall = json.loads(wall_file.read_text())["train_s"] + time.perf_counter() - t0
         rows.append(dict(config=name, **result, wall_s=wall))
-
-    def fmt(stat):
-        return "-" if stat is None else f"{stat['mean']:.1f} ± {stat['std']:.1f}"
 
     print(f"drone-sim fly to marker, yaw disabled, 9 flights each; data: {header.total_episodes} PID flights, "
           f"{header.total_steps} model steps ({header.total_steps * 0.072 / 60:.0f} min), {collected}")

@@ -147,7 +147,7 @@ def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, succ
 
 def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out) -> None:
     from lssm_cli.envs import make_env
-    from lssm_cli.evaluate.fly_to_marker import evaluate_fly_to_marker
+    from lssm_cli.evaluate.fly_to_marker import evaluate_fly_to_marker, format_stat as fmt
 
     e = make_env(env_id, robot_config=robot)
     try:
@@ -162,9 +162,6 @@ def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out) -> 
     if json_out:
         print_json(summary)
         return
-
-    def fmt(stat, scale=1.0):
-        return "-" if stat is None else f"{stat['mean'] * scale:.1f} ± {stat['std'] * scale:.1f}"
 
     t = Table(title=f"fly to marker, yaw {'enabled' if summary['yaw'] else 'disabled'} ({summary['flights']} flights)", title_justify="left")
     for col in ("policy", "success rate", "time [s]", "final pos. [cm]", "final yaw [deg]", "closest [cm]"):

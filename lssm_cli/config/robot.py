@@ -168,26 +168,29 @@ class RobotConfig(_Strict):
                 return s
         raise KeyError(name)
 
+    def _resolve(self, stream: SensorStream | str) -> SensorStream:
+        return self.stream(stream) if isinstance(stream, str) else stream
+
     def per_step(self, stream: SensorStream | str) -> int:
         """Measurements of a stream per control step, stacked as the model's input:
         round(control_period / period), at least 1 (a 9 ms stream at 72 ms gives 8; thesis
         Table 3.2's effective dimension is ``per_step * dim``)."""
         from lssm_cli.data.multirate import per_step
 
-        s = self.stream(stream) if isinstance(stream, str) else stream
+        s = self._resolve(stream)
         return s.window or per_step(self.control_period, s.period)
 
     def obs_shape(self, stream: SensorStream | str) -> tuple[int, ...]:
         """Shape of one step's raw observation of a stream: (dim,), or (per_step, dim),
         oldest measurement first, when the stream is faster than the control period."""
-        s = self.stream(stream) if isinstance(stream, str) else stream
+        s = self._resolve(stream)
         n = self.per_step(s)
         return (s.dim,) if n == 1 else (n, s.dim)
 
     def step_feature_dim(self, stream: SensorStream | str) -> int:
         """Model inputs a stream gives per step: per_step * feature_dim (feature_dim for a
         window transform, which reduces the window)."""
-        s = self.stream(stream) if isinstance(stream, str) else stream
+        s = self._resolve(stream)
         return s.feature_dim if s.transform in transforms.WINDOW_TRANSFORMS else self.per_step(s) * s.feature_dim
 
     def to_json(self) -> str:

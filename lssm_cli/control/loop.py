@@ -55,6 +55,12 @@ class LoopParams(BaseModel):
     model_params: dict[str, Any] = Field(default_factory=dict, description="Model hyperparameter overrides on the preset, e.g. {\"z_dim\": 32}.")
     model_train: dict[str, Any] = Field(default_factory=dict, description="Model training overrides, e.g. {\"relabel_goals\": 0.5}.")
 
+    def fit_config(self):
+        """The model fit the loop runs (``lssm_cli.models.train.FitConfig``)."""
+        from lssm_cli.models.train import FitConfig
+
+        return FitConfig(model=self.model, preset=self.model_preset, params=self.model_params, train=self.model_train)
+
 
 def _episodes_for(steps: int, episode_steps: int) -> int:
     return max(1, -(-steps // episode_steps))
@@ -79,13 +85,13 @@ def run_loop(
     from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
     from lssm_cli.evaluate.policy_eval import evaluate_policy
     from lssm_cli.models.checkpoint import read_checkpoint
-    from lssm_cli.models.train import FitConfig, fit
+    from lssm_cli.models.train import fit
 
     env_id = resolve_env_id(env)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: is a file; the run folder must be a directory")
-    FitConfig(model=params.model, preset=params.model_preset, params=params.model_params, train=params.model_train).resolve()  # refuse bad settings early
+    params.fit_config().resolve()  # refuse bad settings early
     if params.robot:
         load_robot_config(params.robot)
         params = params.model_copy(update={"robot": str(Path(params.robot).resolve())})
@@ -118,7 +124,7 @@ def run_loop(
     data, model_ckpt, policy_ckpt = out / "data.h5", out / "model.ckpt", out / "policy.ckpt"
     metrics = out / "metrics.jsonl"
     model_robot = load_robot_config(params.robot) if params.robot else None
-    fit_config = FitConfig(model=params.model, preset=params.model_preset, params=params.model_params, train=params.model_train)
+    fit_config = params.fit_config()
 
     def emit(line: dict[str, Any]) -> None:
         line = {"time": time.time(), **line}
@@ -150,7 +156,8 @@ def run_loop(
     cycle = int(state["cycle"])
     last: dict[str, Any] = {}
     eval_env = make_env(env_id)
-    seqs = Sequences.from_datasets([data], robot=model_robot)
+    relabel = fit_config.resolve()[1].relabel_goals > 0  # keep the raw episodes for it
+    seqs = Sequences.from_datasets([data], robot=model_robot, keep_raw=relabel)
     try:
         while True:
             steps_now = read_header(data).total_steps

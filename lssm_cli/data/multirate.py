@@ -34,18 +34,24 @@ def per_step(control_period: float, period: float) -> int:
     return max(1, int(round(control_period / period)))
 
 
-def slot_times(step_times: np.ndarray, n: int, period: float, tolerance: float | None = None) -> np.ndarray:
-    """Latest admissible arrival time of each slot (T, n): min(tau_j + tolerance, t),
-    ``tolerance`` period / 2 unless given."""
+def slot_times(step_times: np.ndarray, n: int, period: float, step: float | None = None) -> np.ndarray:
+    """Latest admissible arrival time of each slot (T, n): min(tau_j + period / 2, t); for a
+    stream no faster than the model ``step`` (when given) the slots are the step times
+    themselves, without tolerance (see the module doc)."""
     t = np.asarray(step_times, dtype=np.float64)[:, None]
-    offsets = (np.arange(n) - (n - 1)) * period
-    return np.minimum(t + offsets + (0.5 * period if tolerance is None else tolerance), t)
+    if step is not None and period >= step - 1e-12:
+        spacing, tolerance = step, 1e-9  # absorbs rounding of arrival times at step times
+    else:
+        spacing, tolerance = period, 0.5 * period
+    offsets = (np.arange(n) - (n - 1)) * spacing
+    return np.minimum(t + offsets + tolerance, t)
 
 
 def stack(times: np.ndarray, values: np.ndarray, step_times: np.ndarray, n: int, period: float, name: str = "stream",
-          tolerance: float | None = None) -> np.ndarray:
+          step: float | None = None) -> np.ndarray:
     """The ``n`` measurements of each step (see the module doc): (N,) arrival times and
-    (N, dim) values to (T, n, dim) for the T steps observed at ``step_times``."""
+    (N, dim) values to (T, n, dim) for the T steps observed at ``step_times``; ``step`` the
+    model step (``slot_times``)."""
     times = np.asarray(times, dtype=np.float64)
     values = np.asarray(values)
     if times.ndim != 1 or len(times) != len(values):
@@ -54,7 +60,7 @@ def stack(times: np.ndarray, values: np.ndarray, step_times: np.ndarray, n: int,
         raise DatasetError(f"{name}: no measurements")
     if np.any(np.diff(times) < 0):
         raise DatasetError(f"{name}: timestamps are not in arrival order")
-    idx = np.searchsorted(times, slot_times(step_times, n, period, tolerance), side="right") - 1
+    idx = np.searchsorted(times, slot_times(step_times, n, period, step), side="right") - 1
     return values[np.maximum(idx, 0)]
 
 
@@ -73,9 +79,9 @@ class StreamBuffer:
         self.times.append(float(time))
         self.values.append(value)
 
-    def at(self, t: float, n: int, period: float) -> np.ndarray:
-        """The (n, dim) stack of the step observed at time ``t``."""
-        return stack(np.asarray(self.times), np.stack(self.values), np.array([t]), n, period)[0]
+    def at(self, t: float, n: int, period: float, step: float | None = None) -> np.ndarray:
+        """The (n, dim) stack of the step observed at time ``t`` (``stack``)."""
+        return stack(np.asarray(self.times), np.stack(self.values), np.array([t]), n, period, step=step)[0]
 
     def since(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(times, values) of the measurements that arrived after ``t``."""
@@ -99,9 +105,7 @@ def assemble(robot, measurements, step_times, streams=None) -> dict[str, np.ndar
         if np.ndim(values) != 2 or np.shape(values)[1] != s.dim:
             raise DatasetError(f"measurements of '{s.name}' have shape {np.shape(values)}, expected (N, {s.dim})")
         n = robot.per_step(s)
-        at_steps = s.period >= robot.control_period - 1e-12  # slots at step times (a window)
-        stacked = stack(times, values, step_times, n, robot.control_period if at_steps else s.period, s.name,
-                        tolerance=1e-9 if at_steps else None)
+        stacked = stack(times, values, step_times, n, s.period, s.name, step=robot.control_period)
         out[s.name] = stacked if n > 1 else stacked[:, 0]
     return out
 

@@ -44,7 +44,9 @@ def step_observations(robot: RobotConfig, ep: Episode) -> dict[str, np.ndarray]:
 @dataclass
 class Sequences:
     """Normalised episodes: per episode x (T+1, obs_dim), u (T, act_dim), r (T,),
-    g (T+1, goal_dim); ``ids`` numbers them in their dataset (0, 1, ... unless a subset)."""
+    g (T+1, goal_dim); ``ids`` numbers them in their dataset (0, 1, ... unless a subset);
+    ``raw``, when kept, the recorded episodes themselves, indexed by those ids (goal
+    relabelling recomputes rewards from them)."""
 
     robot: RobotConfig
     x: list[np.ndarray]
@@ -52,6 +54,7 @@ class Sequences:
     r: list[np.ndarray]
     g: list[np.ndarray]
     ids: list[int] | None = None
+    raw: list[Episode] | None = None
 
     def __post_init__(self) -> None:
         if self.ids is None:
@@ -103,10 +106,11 @@ class Sequences:
         return cls(robot, xs, us, rs, gs)
 
     @classmethod
-    def from_datasets(cls, paths: Sequence[str | Path], robot: RobotConfig | None = None) -> "Sequences":
+    def from_datasets(cls, paths: Sequence[str | Path], robot: RobotConfig | None = None, keep_raw: bool = False) -> "Sequences":
         """Read and normalise the episodes of one or more datasets of the same robot; with
         ``robot``, read them through that config instead (e.g. a subset of their streams,
-        as the thesis learns the Mocap and LiDARVel drones from MocapVel's data)."""
+        as the thesis learns the Mocap and LiDARVel drones from MocapVel's data);
+        ``keep_raw`` keeps the recorded episodes too (``raw``)."""
         if not paths:
             raise UsageError("no dataset given")
         through, episodes = robot, []
@@ -119,20 +123,25 @@ class Sequences:
                 episodes.extend(r.episodes())
         if not episodes:
             raise DatasetError(f"{paths[0]}: dataset holds no episodes")
-        return cls.from_episodes(robot, episodes)
+        seqs = cls.from_episodes(robot, episodes)
+        seqs.raw = episodes if keep_raw else None
+        return seqs
 
     def subset(self, idx: Sequence[int]) -> "Sequences":
         return Sequences(self.robot, [self.x[i] for i in idx], [self.u[i] for i in idx], [self.r[i] for i in idx],
-                         [self.g[i] for i in idx], [self.ids[i] for i in idx])
+                         [self.g[i] for i in idx], [self.ids[i] for i in idx], self.raw)
 
     def extend_from(self, path: str | Path) -> int:
         """Append the episodes a dataset gained since these sequences were read from it (the
         learn-to-control loop's growing buffer, without rereading it); returns how many."""
         with DatasetReader(path) as r:  # read through self.robot (missing streams raise)
             first = self.ids[-1] + 1 if self.ids else 0
-            new = Sequences.from_episodes(self.robot, [r.episode(i) for i in range(first, len(r))])
+            episodes = [r.episode(i) for i in range(first, len(r))]
+            new = Sequences.from_episodes(self.robot, episodes)
         for mine, theirs in ((self.x, new.x), (self.u, new.u), (self.r, new.r), (self.g, new.g)):
             mine.extend(theirs)
+        if self.raw is not None:
+            self.raw.extend(episodes)
         self.ids.extend(first + i for i in new.ids)
         return len(new)
 

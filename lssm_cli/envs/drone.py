@@ -670,7 +670,7 @@ class DroneSimEnv(gymnasium.Env):
     def _observation(self, t: float) -> dict[str, np.ndarray]:
         obs = {}
         for name, (_, period) in STREAMS.items():
-            stack = self.buffers[name].at(t, self.stack[name], period)
+            stack = self.buffers[name].at(t, self.stack[name], period, step=STEP)
             obs[name] = stack if self.stack[name] > 1 else stack[0]
         return obs
 

@@ -33,6 +33,16 @@ PAIRS: list[tuple[tuple[float, float, float], tuple[float, float, float, float]]
 ]
 
 
+def mean_std(values) -> dict[str, float] | None:
+    """{"mean", "std"} of ``values``, None when there are none."""
+    return {"mean": float(np.mean(values)), "std": float(np.std(values))} if len(values) else None
+
+
+def format_stat(stat: dict[str, float] | None) -> str:
+    """``mean ± std`` with one decimal, ``-`` for None (tables of this protocol)."""
+    return "-" if stat is None else f"{stat['mean']:.1f} ± {stat['std']:.1f}"
+
+
 def success_window(pos_err: np.ndarray, yaw_err: np.ndarray | None, dt: float, radius_m: float = 0.3,
                    max_deg: float = 15.0, hold_s: float = 3.0) -> int | None:
     """First step index from which ``hold_s`` seconds of steps are all inside the goal
@@ -98,15 +108,13 @@ def evaluate_fly_to_marker(policy, env, pairs=PAIRS, max_s: float = 30.0, radius
         flights.append(f)
     ok = [r for r in rows if r["success"]]
 
-    def stat(key):
-        v = [r[key] for r in ok if r.get(key) is not None]
-        return {"mean": float(np.mean(v)), "std": float(np.std(v))} if v else None
+    def stat(key, flights=ok):
+        return mean_std([r[key] for r in flights if r.get(key) is not None])
 
     summary = {"protocol": "fly-to-marker", "yaw": yaw_on, "flights": len(rows), "success_rate": len(ok) / len(rows),
                "time_to_success_s": stat("time_s"), "final_position_error_cm": stat("final_position_cm"),
                "final_yaw_error_deg": stat("final_yaw_deg"),
-               "closest_approach_cm": {"mean": float(np.mean([r["closest_cm"] for r in rows])),
-                                       "std": float(np.std([r["closest_cm"] for r in rows]))},
+               "closest_approach_cm": stat("closest_cm", rows),
                "radius_cm": 100 * radius_m,
                "max_yaw_deg": max_deg if yaw_on else None, "hold_s": hold_s, "max_s": max_s, "per_flight": rows}
     return summary, flights

@@ -203,14 +203,12 @@ def fit(
         seed = int(ck.meta["seed"])
         optimizer_state, rng_state = ck.optimizer_state, ck.rng_state
         np_state = ck.meta.get("numpy_rng")
-        ck_robot = RobotConfig.model_validate(ck.meta["robot_config"])
-        if data is None:
-            data = Sequences.from_datasets(datasets, robot=ck_robot)
-        if data.robot != ck_robot:
-            raise UsageError(f"{out}: cannot resume: datasets come from another robot config")
-    if data is None:
-        data = Sequences.from_datasets(datasets, robot=robot)
+        robot = RobotConfig.model_validate(ck.meta["robot_config"])
     params, train = config.resolve()
+    if data is None:  # the raw episodes too when relabelling recomputes rewards from them
+        data = Sequences.from_datasets(datasets, robot=robot, keep_raw=train.relabel_goals > 0)
+    if resume and data.robot != robot:
+        raise UsageError(f"{out}: cannot resume: datasets come from another robot config")
     train_data, val_data = data.split(train.val_fraction, seed)
     if min(len(u) for u in train_data.u) < getattr(params, "init_steps", 1):
         raise UsageError("episodes are shorter than the model's init_steps")
@@ -295,8 +293,9 @@ def fit(
 
 def _relabeller(datasets, data: Sequences, share: float):
     """Goal relabelling (``lssm_cli.data.relabel``) with the reward of the datasets' env;
-    returns it and the env (to close after training). ``data.ids`` index the episodes of
-    ``datasets`` (as read by ``Sequences.from_datasets``, or a buffer of them)."""
+    returns it and the env (to close after training). The recorded episodes come from
+    ``data.raw`` (``from_datasets(keep_raw=True)``), else from ``datasets``, indexed by
+    ``data.ids``."""
     from lssm_cli.data.relabel import GoalRelabeller
     from lssm_cli.data.store import load_episodes, read_header
     from lssm_cli.envs import make_env
@@ -310,7 +309,8 @@ def _relabeller(datasets, data: Sequences, share: float):
     if reward is None:
         env.close()
         raise UsageError(f"train.relabel_goals: env {env_id} exposes no compute_reward")
-    return GoalRelabeller(data.robot, [ep for p in datasets for ep in load_episodes(p)], reward, share), env
+    episodes = data.raw if data.raw is not None else [ep for p in datasets for ep in load_episodes(p)]
+    return GoalRelabeller(data.robot, episodes, reward, share), env
 
 
 def _tensorboard(logdir):
