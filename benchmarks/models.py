@@ -10,6 +10,9 @@ pairings of "equal latent size" (the flat state: SLDS [z, s], RSSM [h, z]):
       z 16, h 32, hidden 64 (state 48), both one residual block;
   (b) thesis sizes: the SLDS ``thesis`` preset (state 128) vs the RSSM ``thesis`` preset
       (state 320) and vs the RSSM thesis preset with z 64, h 64 (state 128).
+The SLDS-DVBF trains with its default ``fused=true`` (the filter recursion as one autograd node
+with a hand-written backward, ``lssm_cli/models/slds_fused.py``); pairing (a) also shows it
+with ``fused=false`` (plain autograd) for reference.
 The baseline of each ratio is the RSSM measured in the same run; the target is SLDS/RSSM
 >= 1.5.
 
@@ -99,6 +102,8 @@ def training(args) -> None:
         "(a) small widths, state 48": {
             "SLDS z32 s16 M16 h64 L64": slds("small", z_dim=32, s_dim=16, num_systems=16, hidden=64, lstm_hidden=64),
             "RSSM z16 h32 hidden64": rssm("small", z_dim=16, h_dim=32, hidden=64),
+            "SLDS as above, fused=false": slds("small", z_dim=32, s_dim=16, num_systems=16, hidden=64, lstm_hidden=64,
+                                               fused=False),
         },
         "(b) thesis sizes": {
             "SLDS thesis (state 128)": slds("thesis"),
@@ -119,6 +124,8 @@ def training(args) -> None:
             ratio = "" if name == slds_name else f"{slds_rate / rate:>11.2f}"
             print(f"  {name:<32}{m.state_dim:>6}{n_params:>10}{rate:>13.0f}{ratio}")
         for name, rate in others:
+            if name.startswith("SLDS"):
+                continue
             met = "met" if slds_rate / rate >= TRAIN_TARGET else "NOT met"
             print(f"  SLDS / {name}: {slds_rate / rate:.2f}x (target >= {TRAIN_TARGET}x: {met})")
 

@@ -34,6 +34,7 @@ from torch.distributions.relaxed_categorical import ExpRelaxedCategorical
 from lssm_cli.errors import UsageError
 from lssm_cli.models.base import Batch, Belief, LatentModel, ModelParams
 from lssm_cli.models.nn import ResMLP, fusion_precision, gaussian_nll, kl_normal
+from lssm_cli.models.slds_fused import FusedConfig, FusedRecursion
 
 MIN_VAR = 1e-4
 
@@ -58,6 +59,7 @@ class SLDSParams(ModelParams):
     temp_anneal_rate: float = Field(0.97, gt=0, le=1, description="Temperature factor per annealing period.")
     kl_samples: int = Field(10, ge=1, description="Monte Carlo samples of the Concrete KL.")
     beta: float = Field(0.1, ge=0, description="Scale of the switching KL (thesis 0.1).")
+    fused: bool = Field(True, description="Training: run filter steps t >= 3 as one autograd node with a hand-written backward (slds_fused.py; same values and gradients, faster); false: plain autograd.")
 
 
 class _Consts(NamedTuple):
@@ -266,7 +268,8 @@ class SLDSDVBF(LatentModel):
         """Batched inference over a window: states (B, T, state_dim), the summed KLs of z and
         s per sequence (when ``kl``), the KL of the initial state and the LSTM state. The
         per-step inputs are split along time once (``unbind``: one autograd node each, not
-        one per step) and everything that does not depend on the recursion is hoisted."""
+        one per step) and everything that does not depend on the recursion is hoisted. With
+        ``fused`` (and gradients on) steps t >= 3 run as one ``FusedRecursion`` node."""
         b, t_len, _ = x.shape
         if t_len < self.params.init_steps:
             raise UsageError(f"windows need at least init_steps={self.params.init_steps} steps, got {t_len}")
@@ -277,31 +280,51 @@ class SLDSDVBF(LatentModel):
         g_u = self.action_term(u_prev, c)
         z, kl_h = self.initial(x, u, sample)
         s = x.new_zeros(b, self.s_dim)
-        zs, ss, stats = [z], [s], []
+        zs, ss, stats = [z.unsqueeze(0)], [s.unsqueeze(0)], []
         if t_len > 1:
-            steps = [t.unbind(1) for t in (*z_meas, *s_meas, g_u, u_prev)]
-            noise = [self._noise((t_len, b, self.s_dim), x).unbind(0), torch.randn(t_len, b, self.z_dim, dtype=x.dtype).unbind(0)] if sample else None
-            for t in range(1, t_len):
-                zm, zp, sm, sp, gu, up = (seq[t] for seq in steps)
+            steps = [t.transpose(0, 1).contiguous() for t in (*z_meas, *s_meas, g_u, u_prev)]  # (T, B, .)
+            if sample:
+                noise = (self._noise((t_len, b, self.s_dim), x), torch.randn(t_len, b, self.z_dim, dtype=x.dtype))
+            else:
+                noise = (x.new_zeros(t_len, b, self.s_dim), x.new_zeros(t_len, b, self.z_dim))
+            fused = self.params.fused and torch.is_grad_enabled() and t_len > 2
+            per_step = [seq.unbind(0) for seq in (*steps, *noise)] if not fused else None
+            for t in range(1, 2 if fused else t_len):
+                zm, zp, sm, sp, gu, up, ns, nz = (seq[t] for seq in (per_step or (*steps, *noise)))
                 z, s, st = self.fuse_step(z, s, up, (zm, zp), (sm, sp), gu, c, first=t == 1,
-                                          s_noise=None if noise is None else noise[0][t],
-                                          z_noise=None if noise is None else noise[1][t])
-                zs.append(z)
-                ss.append(s)
-                stats.append(st)
+                                          s_noise=ns if sample else None, z_noise=nz if sample else None)
+                zs.append(z.unsqueeze(0))
+                ss.append(s.unsqueeze(0))
+                stats.append([v.unsqueeze(0) for v in (*st[:5], *st[5][:2])])  # s stats: posterior only
+            if fused:
+                out = self._fused_steps(z, s, [seq[2:] for seq in steps], [n[2:] for n in noise], c)
+                zs.append(out[0])
+                ss.append(out[1])
+                stats.append(out[2:])
         kl_z = kl_s = x.new_zeros(b)
         if kl and stats:
-            m_q, v_q, mean, alpha = (torch.stack([st[i] for st in stats]) for i in range(4))
+            m_q, v_q, mean, alpha, prior_raw, *s_stats = (torch.cat(parts) for parts in zip(*stats))
             kl_z = kl_normal(m_q, v_q, mean, alpha @ c.q_gen).sum(0)
             if self.concrete:
-                q_logits = torch.stack([st[5][0] for st in stats])
-                p_logits = torch.stack([st[4] for st in stats])
-                kl_s = self.concrete_kl(q_logits, p_logits).sum(0)
+                kl_s = self.concrete_kl(s_stats[0], prior_raw).sum(0)
             else:
-                sm_q, sv_q, sm_p, sv_p = (torch.stack([st[5][i] for st in stats]) for i in range(4))
-                kl_s = kl_normal(sm_q, sv_q, sm_p, sv_p).sum(0)
-        states = torch.cat([torch.stack(zs, 1), torch.stack(ss, 1)], -1)
+                kl_s = kl_normal(*s_stats, prior_raw[..., : self.s_dim], self._var(prior_raw[..., self.s_dim :])).sum(0)
+        states = torch.cat([torch.cat(zs).transpose(0, 1), torch.cat(ss).transpose(0, 1)], -1)
         return states, kl_z, kl_s, kl_h, lstm_state
+
+    def _fused_steps(self, z, s, steps, noise, c: "_Consts") -> list[Tensor]:
+        """Steps t >= 3 of the recursion as one ``FusedRecursion`` node (same values and
+        gradients as ``fuse_step`` in a loop, faster to train): stacks (T-2, B, .) of z, s and
+        the statistics ``fuse_step`` returns (the Concrete ones without the empty second)."""
+        zm, zp, sm, sp, gu, up = steps
+        net = self.s_trans
+        cfg = FusedConfig(self.concrete, self.params.mixing == "sigmoid", self.temperatures()[1], self.z_dim,
+                          self.s_dim, self.m, len(net.blocks), MIN_VAR)
+        mix = (None, None) if self.concrete else (self.mix.weight, self.mix.bias)
+        blocks = [w for blk in net.blocks for w in (blk.fc1.weight, blk.fc1.bias, blk.fc2.weight, blk.fc2.bias)]
+        out = FusedRecursion.apply(cfg, z, s, gu, up, zm, zp, sm, sp, *noise, c.wg_z, c.wg_s, net.out.weight,
+                                   net.out.bias, *mix, c.w_sys, c.q_inf, *blocks)
+        return list(out[:8]) if self.concrete else list(out)
 
     # -- the LatentModel interface -------------------------------------------------------
     def loss(self, batch: Batch, step: int = 0) -> tuple[Tensor, dict[str, float]]:
