@@ -60,6 +60,8 @@ class MBACParams(BaseModel):
     target_rate: float = Field(5e-3, gt=0, le=1, description="Target network rate alpha in eq. 3.10.")
     critic: Literal["value", "mc"] = Field("value", description="value: eq. 3.13 with V; mc: Monte Carlo sum over the horizon.")
     prev_actions: int = Field(0, ge=0, description="Previous actions the policy and value also see (eq. 3.14); 0: pi(u | z, goal).")
+    action_range: Literal["full", "data"] = Field("full", description="Range of the policy's commands: full: [-1, 1]; data: per command the 0.5-99.5 percent range of the data's actions (sub-commands pooled with ramp), so the policy cannot pick actions where the model never saw any.")
+    ramp: int = Field(0, ge=0, description="Actions made of this many sub-commands (the drone: 8 of 9 ms per 72 ms step, figure 3.4): the policy emits one command and the action ramps linearly from the last sub-command of the previous action to it, as the exploration data do; 0: the policy emits the whole action.")
     clip_reward: bool = Field(True, description="Clip imagined rewards to the range seen in the data, so the policy gains nothing where the reward head extrapolates.")
     clip_value: bool = Field(True, description="Clip bootstrapped values to the discounted sums of that range.")
     init_std: float = Field(0.5, gt=0, description="Initial policy standard deviation (before tanh).")
@@ -130,27 +132,46 @@ class Value(nn.Module):
 class MBACAgent(nn.Module):
     """The frozen model, policy, value function and its target: one checkpointable module."""
 
-    def __init__(self, model: LatentModel, p: MBACParams):
+    def __init__(self, model: LatentModel, p: MBACParams, command_range: Sequence[Sequence[float]] | None = None):
         super().__init__()
         self.model = model
         for q in model.parameters():
             q.requires_grad_(False)
         self.prev_actions = p.prev_actions
+        if p.ramp and model.act_dim % p.ramp:
+            raise ConfigError(f"policy ramp={p.ramp} does not divide the {model.act_dim} action dimensions")
+        self.ramp = p.ramp
+        self.command_dim = model.act_dim // p.ramp if p.ramp else model.act_dim
         cond = model.goal_dim + p.prev_actions * model.act_dim
-        self.policy = Policy(model.state_dim, cond, model.act_dim, p)
+        self.policy = Policy(model.state_dim, cond, self.command_dim, p)
+        # the policy's tanh output maps affinely onto [low, high] per command (``action_range``)
+        low, high = (torch.as_tensor(r, dtype=torch.float32) for r in (command_range or ([-1.0], [1.0])))
+        self.command_mid, self.command_half = (high + low) / 2, (high - low) / 2
         self.value = Value(model.state_dim, cond, p)
-        self.target = Value(model.state_dim, cond, p)
+        self.target = Value(model.state_dim, cond, p)  # V' of eq. 3.10, starts as V
+        self.target.load_state_dict(self.value.state_dict())
+        for q in self.target.parameters():
+            q.requires_grad_(False)
 
     def condition(self, goal: Tensor, prev: Tensor) -> Tensor:
         """[goal, u_{t-k}, ..., u_{t-1}] (prev: (B, k * act_dim), oldest first)."""
         return torch.cat([goal, prev], -1)
 
+    def act(self, state: Tensor, cond: Tensor, u_last: Tensor, sample: bool = True,
+            generator: torch.Generator | None = None) -> Tensor:
+        """The action in ``state``: the policy's output, or with ``ramp`` the ramp from the
+        last sub-command of ``u_last`` (the previous action) to the policy's command,
+        sub-command j of ``ramp`` at c_last + (j / ramp) (c - c_last)."""
+        c = self.command_mid + self.command_half * self.policy(state, cond, sample=sample, generator=generator)
+        if not self.ramp:
+            return c
+        c_last = u_last[:, -self.command_dim :]
+        w = torch.arange(1, self.ramp + 1, dtype=c.dtype).div_(self.ramp).view(1, -1, 1)
+        return (c_last.unsqueeze(1) + w * (c - c_last).unsqueeze(1)).flatten(1)
+
     def shift(self, prev: Tensor, u: Tensor) -> Tensor:
         """The previous-action window after taking ``u``."""
         return torch.cat([prev[:, u.shape[-1] :], u], -1) if self.prev_actions else prev
-        self.target.load_state_dict(self.value.state_dict())
-        for q in self.target.parameters():
-            q.requires_grad_(False)
 
 
 def n_step_targets(rewards: Tensor, last_value: Tensor, gamma: float) -> Tensor:
@@ -194,7 +215,7 @@ def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int,
         u_last = state.new_zeros(state.shape[0], agent.model.act_dim)
     states, actions, rewards, conds = [state], [], [], [agent.condition(goal, prev)]
     for _ in range(horizon):
-        u = agent.policy(state, conds[-1])
+        u = agent.act(state, conds[-1], u_last)
         r = agent.model.reward(state, u, goal, u_last)
         rewards.append(r if reward_range is None else r.clamp(*reward_range))
         u_last = u
@@ -248,11 +269,21 @@ class PolicyFitResult:
                 "seconds": round(self.seconds, 2), "steps_per_s": round(rate, 2), **self.metrics}
 
 
+def data_command_range(actions: Sequence[np.ndarray], ramp: int = 0, tail: float = 0.5) -> list[list[float]]:
+    """[low, high] per command: the ``tail``-percent and (100 - ``tail``)-percent points of
+    the data's actions, with ``ramp`` the sub-commands of a channel pooled."""
+    u = np.concatenate(list(actions))
+    if ramp:
+        u = u.reshape(-1, u.shape[1] // ramp)
+    low, high = np.percentile(u, [tail, 100 - tail], axis=0)
+    return [low.tolist(), high.tolist()]
+
+
 def build_agent(meta: dict[str, Any]) -> MBACAgent:
     """An agent with the architecture a policy checkpoint's metadata describes."""
     d = meta["model_dims"]
     model = build_model(FitConfig(**meta["model_fit_config"]), d["obs"], d["act"], d["goal"])
-    return MBACAgent(model, MBACParams(**meta["params"]))
+    return MBACAgent(model, MBACParams(**meta["params"]), meta.get("command_range"))
 
 
 def fit_policy(
@@ -294,7 +325,7 @@ def fit_policy(
         defaults = policy_defaults(read_header(datasets[0]).env_id) if datasets else {}
         params = resolve_params(preset, {**defaults, **(overrides or {})})
         model, model_meta = load_model(model_path)
-        agent = MBACAgent(model, params)
+        agent = None  # built once the data are read (``action_range``)
         meta = {
             "kind": "mbac-policy",
             "params": params.model_dump(),
@@ -313,6 +344,10 @@ def fit_policy(
     if json.loads(data.robot.to_json()) != meta["robot_config"]:
         raise UsageError(f"{datasets[0]}: recorded with another robot config than the model was trained on")
     meta.update(datasets=[str(p) for p in datasets], env_id=read_header(datasets[0]).env_id)
+    if agent is None:
+        if params.action_range == "data":
+            meta["command_range"] = data_command_range(data.u, params.ramp)
+        agent = MBACAgent(model, params, meta.get("command_range"))
     agent.model.eval()
     pool_states, pool_goals, pool_prev, pool_last = filtered_start_states(agent.model, data, params.prev_actions)
     rewards_seen = np.concatenate(data.r)
@@ -420,7 +455,7 @@ class MBACRuntime:
         g = torch.as_tensor(self.norm.flatten(observation, goal=True), dtype=torch.float32).reshape(1, -1) if has_goal else torch.zeros(1, 0)
         self.belief = self.agent.model.filter_step(self.belief, self.prev, x)
         cond = self.agent.condition(g, self.window)
-        u = self.agent.policy(self.belief.state, cond, sample=not self.deterministic, generator=self._gen)
+        u = self.agent.act(self.belief.state, cond, self.prev, sample=not self.deterministic, generator=self._gen)
         self.prev = u
         self.window = self.agent.shift(self.window, u)
         return self.norm.denormalise_action(u[0].numpy())

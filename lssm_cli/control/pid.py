@@ -52,6 +52,9 @@ I_Z_ZONE = 0.2
 of the target, so it learns the hover throttle without winding up on target jumps."""
 K_YAW = 1.0
 """Yaw rate per yaw error (1/s)."""
+LAND_Z = -0.3
+"""Height target of a landing (``land_prob``): below the floor, so the PID descends firmly and
+keeps the craft pressed onto it with a low throttle until the next height target."""
 NOISE_TIME = 0.2
 """Correlation time (s) of the command noise."""
 
@@ -62,7 +65,7 @@ class PIDExplorer:
     name = "pid"
 
     def __init__(self, action_dim: int = 24, mean_interval: float = 1.0, max_speed: float = 1.5,
-                 max_tilt: float = 0.25, noise: float = 0.05, goal: bool = False):
+                 max_tilt: float = 0.25, noise: float = 0.05, goal: bool = False, land_prob: float = 0.2):
         if action_dim not in (3 * TICKS_PER_STEP, 4 * TICKS_PER_STEP):
             raise UsageError(f"pid policy: drone actions are 24 or 32 commands, got {action_dim}")
         for key, value, ok in (
@@ -70,12 +73,14 @@ class PIDExplorer:
             ("max_speed", max_speed, max_speed > 0),
             ("max_tilt", max_tilt, 0 < max_tilt <= ROLL_LIMIT),
             ("noise", noise, noise >= 0),
+            ("land_prob", land_prob, 0 <= land_prob <= 1),
         ):
             if not ok:
                 raise UsageError(f"pid policy: invalid {key} {value}")
         self.commands = action_dim // TICKS_PER_STEP
         self.mean_interval, self.max_speed = float(mean_interval), float(max_speed)
         self.max_tilt, self.noise = float(max_tilt), float(noise)
+        self.land_prob = float(land_prob)
         self.goal = bool(goal)
         if self.goal:
             self.name = "pid-goal"
@@ -84,7 +89,7 @@ class PIDExplorer:
 
     def params(self) -> dict[str, Any]:
         return {"mean_interval": self.mean_interval, "max_speed": self.max_speed,
-                "max_tilt": self.max_tilt, "noise": self.noise, "goal": self.goal}
+                "max_tilt": self.max_tilt, "noise": self.noise, "goal": self.goal, "land_prob": self.land_prob}
 
     def _reset_state(self) -> None:
         self._t = 0.0
@@ -105,6 +110,8 @@ class PIDExplorer:
         high = np.array([GOAL_XY, GOAL_XY, GOAL_Z[1], math.pi])
         for i in np.flatnonzero(self._due <= self._t):
             self.target[i] = self._rng.uniform(low[i], high[i])
+            if i == 2 and self.land_prob and self._rng.random() < self.land_prob:
+                self.target[i] = LAND_Z  # land, sit on the floor until the next height target
             while self._due[i] <= self._t:
                 self._due[i] += self._rng.exponential(self.mean_interval)
 
@@ -150,7 +157,7 @@ def _limit(x: np.ndarray, bound: float) -> np.ndarray:
 def make_pid_explorer(robot, params: Mapping[str, Any] | None = None, goal: bool = False) -> PIDExplorer:
     """``PIDExplorer`` for ``robot`` (a drone ``RobotConfig``) with numeric ``params``;
     ``goal``: the ``pid-goal`` reference (noise 0 unless given)."""
-    allowed = ("mean_interval", "max_speed", "max_tilt", "noise")
+    allowed = ("mean_interval", "max_speed", "max_tilt", "noise", "land_prob")
     params = dict(params or {})
     unknown = sorted(set(params) - set(allowed))
     if unknown:

@@ -310,9 +310,15 @@ class DroneSimEnv(gymnasium.Env):
     """
 
     metadata = {"render_modes": [], "render_fps": round(1.0 / STEP)}
-    POLICY_DEFAULTS = {"prev_actions": 2}
+    POLICY_DEFAULTS = {"prev_actions": 2, "ramp": 8, "action_range": "data"}
     """The policy also sees the last two actions, pi(u_{t+1} | z_t, u_t, u_{t-1}) (eq. 3.14):
-    the 72 ms step leaves the policy one step to act (thesis 3.4.2)."""
+    the 72 ms step leaves the policy one step to act (thesis 3.4.2). It emits one command per
+    step, which the action ramps to over its 8 sub-commands (``MBACParams.ramp``): the PID's
+    flights vary by 0.015 within a step and 0.3 between steps, and a policy free to set all 8
+    sub-commands switched them by 0.5-0.9 within every step, where the model has no data. Its
+    commands stay within the range of the data's (``action_range``): with the full range the
+    policy chose throttles of -0.95 and 1 that the PID's flights never show (-0.27 to 0.38
+    for 99% of them)."""
 
     def __init__(
         self,

@@ -51,6 +51,44 @@ def test_target_network_moves_by_the_stated_rate():
         torch.testing.assert_close(p, torch.full_like(p, 0.01 * 1.0 + 0.99 * 3.0))
 
 
+def test_target_network_starts_as_the_value_function_and_is_not_trained():
+    agent = _agent()
+    for t, v in zip(agent.target.parameters(), agent.value.parameters()):
+        torch.testing.assert_close(t, v)
+        assert not t.requires_grad
+
+
+def _ramp_agent(**over):
+    torch.manual_seed(0)
+    model = SLDSDVBF(SLDSParams(**SLDSDVBF.presets["small"]), obs_dim=4, act_dim=6, goal_dim=3)
+    return MBACAgent(model, MBACParams(hidden=16, ramp=3, **over))
+
+
+def test_ramped_actions_go_linearly_from_the_last_sub_command_to_the_policy_command():
+    agent = _ramp_agent()
+    assert agent.command_dim == 2 and agent.policy.act_dim == 2
+    z0, goal = torch.randn(5, agent.model.state_dim), torch.randn(5, 3)
+    u_last = torch.rand(5, 6) * 2 - 1
+    _, actions, _, _ = imagine_rollout(agent, z0, goal, horizon=3, u_last=u_last)
+    assert actions.shape == (5, 3, 6)
+    subs = actions.view(5, 3, 3, 2)  # (batch, step, sub-command, command)
+    starts = torch.cat([u_last.view(5, 1, 3, 2)[:, :, -1], subs[:, :-1, -1]], 1)  # last sub-command before each step
+    for j in range(3):
+        torch.testing.assert_close(subs[:, :, j], starts + (j + 1) / 3 * (subs[:, :, -1] - starts))
+    assert actions.abs().max() <= 1
+    # gradients reach the policy through the ramp
+    rewards = imagine_rollout(agent, z0, goal, horizon=3, u_last=u_last)[2]
+    rewards.sum().backward()
+    assert agent.policy.net[0].weight.grad.abs().sum() > 0
+
+
+def test_a_ramp_must_divide_the_action():
+    from lssm_cli.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="ramp=4"):
+        _agent(ramp=4)
+
+
 def test_rollout_gradients_reach_the_policy_through_the_model():
     agent = _agent()
     z0 = torch.randn(8, agent.model.state_dim)

@@ -308,6 +308,30 @@ def test_pid_explorer_flies_varied_and_stable():
     assert np.std(actions[:, 1::3]) > 0.1 and np.std(actions[:, 2::3]) > 0.1
 
 
+def test_pid_explorer_lands_and_takes_off_again_when_asked():
+    """land_prob: some height targets are the floor, so the data show landings, the craft
+    sitting on the floor and take-offs (the fly-to-marker protocol starts on the floor)."""
+    env = D.DroneSimEnv(episode_seconds=30.0)
+    on_floor = {}
+    for land in (0.0, 0.3):
+        policy = make_collection_policy("pid", env.robot_config, {"land_prob": land})
+        obs, _ = env.reset(seed=3)
+        policy.reset(np.random.default_rng(3), obs)
+        flags, truncated = [], False
+        while not truncated:
+            obs, _, terminated, truncated, info = env.step(policy.act(obs))
+            flags.append(bool(info["on_floor"]))
+            assert not terminated
+        flags = np.array(flags)
+        on_floor[land] = flags.mean()
+        take_offs = np.sum(flags[:-1] & ~flags[1:])
+        if land:
+            assert take_offs >= 2  # landed and lifted off again
+    assert on_floor[0.0] < 0.01 and on_floor[0.3] > 0.02
+    with pytest.raises(UsageError):
+        make_collection_policy("pid", env.robot_config, {"land_prob": 2})
+
+
 def test_pid_explorer_yaw_and_reproducibility():
     env = D.DroneSimEnv(yaw=True, episode_seconds=6.0)
     runs = []

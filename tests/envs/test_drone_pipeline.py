@@ -112,8 +112,10 @@ def test_lidarvel_reads_the_rangefinders_as_average_and_a_velocity_that_tracks_t
         feats = Normaliser(robot).features("lidar", obs["lidar"])
         rot = quat_to_matrix(ep.observations["mocap_pose"][:, -1, 3:])
         v_body = np.einsum("tji,tj->ti", rot, ep.observations["mocap_velocity"][:, -1])
-        est.append(feats[20:, 24:26])  # after lift-off, horizontal components
-        true.append(v_body[20:, :2])
+        flying = ep.observations["mocap_pose"][:, -1, 2] > 0.2  # airborne (the PID also lands)
+        flying[:20] = False  # and after the first lift-off
+        est.append(feats[flying, 24:26])  # horizontal components
+        true.append(v_body[flying, :2])
     est, true = np.concatenate(est), np.concatenate(true)
     corr = [np.corrcoef(est[:, k], true[:, k])[0, 1] for k in range(2)]
     print("LiDARVel velocity estimate vs true body velocity, correlation x, y:", np.round(corr, 3))
