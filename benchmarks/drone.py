@@ -2,18 +2,22 @@
 and LiDARVel configurations (yaw disabled) from PID exploration flights, against the
 goal-seeking PID.
 
-Run: python benchmarks/drone.py [--flights 30] [--out bench-drone] [--workers 2]
+Run: python benchmarks/drone.py [--flights 30] [--out bench-drone] [--workers 2] [--only MocapVel]
      python benchmarks/drone.py --quick        # a few minutes, tiny budget
 
 1. ``lssm collect --env drone-sim --policy pid``: ``--flights`` flights of 60 s (30 flights
-   = 30 minutes, about 25,000 model steps as the thesis's data set).
+   = 30 minutes, about 25,000 model steps as the thesis's data set), with the PID's default
+   landings (``land_prob`` 0.2: the flights also stand on the floor and take off again).
 2. Per configuration (``examples/robots/drone-{mocapvel,mocap,lidarvel}.yaml``, read from the same
    data as the thesis does): an SLDS-DVBF (``MODEL_SETTINGS``, with goal relabelling of half
-   the windows, thesis 3.5.1), then an MBAC policy (previous actions, eq. 3.14).
+   the windows, thesis 3.5.1), then an MBAC policy (``POLICY_SETTINGS`` plus the env's
+   defaults: previous actions, eq. 3.14; one command per step ramped over the 8 sub-commands;
+   commands within the data's range).
 3. The fly-to-marker protocol (nine fixed start and goal pairs): success rate, time to
-   success, final position error; and wall time per configuration.
+   success, final position error, closest approach; and wall time per configuration.
 The data set and finished configurations (checkpoints with their training time) are reused
-when the run folder is given again.
+when the run folder is given again; ``--only`` trains a subset, so two processes can train
+different configurations into one folder (collect first, with one of them).
 """
 
 from __future__ import annotations
@@ -35,17 +39,27 @@ policy found actions for which the head predicted rewards near 0 wherever the dr
 and flew away from the goal."""
 
 
+POLICY_SETTINGS = {"batch_size": 128}
+"""The small MBAC preset (horizon 5 and discount 0.95 as Table A.4's drone column) with the
+drone column's batch of 128; the env adds prev_actions=2, ramp=8 and action_range=data."""
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--flights", type=int, default=30, help="PID flights of 60 s")
-    ap.add_argument("--model-steps", type=int, default=2000)
-    ap.add_argument("--policy-steps", type=int, default=1500)
+    ap.add_argument("--model-steps", type=int, default=8000)
+    ap.add_argument("--policy-steps", type=int, default=8000)
+    ap.add_argument("--only", default="", help="comma-separated configurations to train (e.g. MocapVel); the "
+                    "table shows every finished one, so runs with different --only can share a folder")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", default="bench-drone")
     ap.add_argument("--quick", action="store_true", help="4 flights, 200 model and 100 policy steps")
     args = ap.parse_args()
     if args.quick:
         args.flights, args.model_steps, args.policy_steps = 4, 200, 100
+    only = {n.strip() for n in args.only.split(",") if n.strip()}
+    if only - set(CONFIGS):
+        ap.error(f"--only: unknown configuration(s) {', '.join(sorted(only - set(CONFIGS)))}; known: {', '.join(CONFIGS)}")
     torch.set_num_threads(1)
 
     from lssm_cli.config import load_robot_config
@@ -84,10 +98,12 @@ def main() -> None:
         model, policy = out / f"{name}.model.ckpt", out / f"{name}.policy.ckpt"
         wall_file = out / f"{name}.wall.json"  # training wall time, kept for reruns that reuse the checkpoints
         if not (model.exists() and policy.exists() and wall_file.exists()):
+            if only and name not in only:
+                continue
             t0 = time.perf_counter()
             fit_config = FitConfig(params=MODEL_SETTINGS, train={"relabel_goals": 0.5})
             fit([data], model, fit_config, args.model_steps, robot=config)
-            fit_policy(model, [data], policy, args.policy_steps)
+            fit_policy(model, [data], policy, args.policy_steps, overrides=POLICY_SETTINGS)
             wall_file.write_text(json.dumps({"train_s": time.perf_counter() - t0}))
         t0 = time.perf_counter()
         result = fly_to_marker(load_policy(policy), config)

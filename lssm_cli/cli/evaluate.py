@@ -27,7 +27,7 @@ def _horizons(text: str) -> list[int]:
 @handle_errors
 def evaluate(
     checkpoint: Path = typer.Argument(..., help="A model checkpoint (with --data), a policy checkpoint (with --env), or random / ou for a scripted baseline."),
-    data: Optional[list[Path]] = typer.Option(None, "--data", "-d", help="Model: dataset(s) to evaluate on (repeatable)."),
+    data: Optional[list[Path]] = typer.Option(None, "--data", "-d", help="Model: dataset(s) to evaluate on (repeatable). Drone MBAC policy with --plots: the flights the quiver plot averages over (default: the policy's training data)."),
     env: Optional[str] = typer.Option(None, "--env", help="Policy: environment (default: the one the policy was trained for)."),
     episodes: int = typer.Option(100, "--episodes", min=1, help="Policy: evaluation episodes (fly-to-marker always flies its nine pairs)."),
     success_cm: float = typer.Option(5.0, "--success-cm", min=0, help="Policy: success when the final position error is within this (cm)..."),
@@ -51,9 +51,9 @@ def evaluate(
     scripted = str(checkpoint) in (*POLICIES, *DRONE_POLICIES) and not checkpoint.exists()
     kind = "policy" if scripted else read_checkpoint(checkpoint).meta.get("kind")
     if kind != "model":
-        if data:
-            raise UsageError("--data is for models; a policy is evaluated in --env")
-        _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol)
+        if data and kind != "mbac-policy":
+            raise UsageError("--data is for models (and drone MBAC policies' quiver plots); a policy is evaluated in --env")
+        _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol, data)
         return
     if not data:
         raise UsageError("evaluating a model needs --data")
@@ -94,7 +94,7 @@ def evaluate(
         stderr.print(f"wrote {len(metrics['plots'])} plots to {plots}")
 
 
-def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol="auto") -> None:
+def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol="auto", data=None) -> None:
     from lssm_cli.control.runtime import load_policy, make_collection_policy
     from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
     from lssm_cli.evaluate.policy_eval import evaluate_policy
@@ -115,8 +115,10 @@ def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, succ
     if protocol == "fly-to-marker" or (protocol == "auto" and env_id == DRONE_ID):
         if env_id != DRONE_ID:
             raise UsageError("--protocol fly-to-marker needs --env drone-sim")
-        _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out)
+        _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out, data)
         return
+    if data:
+        raise UsageError("--data with a policy is for the fly-to-marker quiver plot (--env drone-sim --plots DIR)")
     e = make_env(env_id, robot_config=robot)
     try:
         summary, eps = evaluate_policy(policy, e, episodes=episodes, seed=seed, success_cm=success_cm, success_deg=success_deg)
@@ -145,7 +147,28 @@ def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, succ
     Console().print(line)
 
 
-def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out) -> None:
+def _quiver(policy, robot, data, out: Path):
+    """Figure 3.5b for an MBAC policy over ``data`` (or the datasets it was trained on, when
+    they are still there); None for other policies or without flights to average over."""
+    from lssm_cli.control.mbac import MBACRuntime
+
+    if not isinstance(policy, MBACRuntime):
+        return None
+    if not data:
+        from lssm_cli.models.checkpoint import read_checkpoint
+
+        data = [Path(p) for p in read_checkpoint(policy.source).meta.get("datasets", []) if Path(p).exists()]
+        if not data:
+            return None
+    from lssm_cli.data.sequences import Sequences
+    from lssm_cli.evaluate.fly_to_marker import policy_quiver
+    from lssm_cli.evaluate.policy_plots import plot_policy_quiver
+
+    seqs = Sequences.from_datasets(data, robot=robot, keep_raw=True)
+    return plot_policy_quiver(policy_quiver(policy.agent, robot, seqs), out)
+
+
+def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out, data=None) -> None:
     from lssm_cli.envs import make_env
     from lssm_cli.evaluate.fly_to_marker import evaluate_fly_to_marker, format_stat as fmt
 
@@ -159,6 +182,9 @@ def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out) -> 
         from lssm_cli.evaluate.policy_plots import plot_flights
 
         summary["plots"] = [str(p) for p in plot_flights(flights, plots)]
+        quiver = _quiver(policy, robot, data, Path(plots) / "policy_quiver.png")
+        if quiver is not None:
+            summary["plots"].append(str(quiver))
     if json_out:
         print_json(summary)
         return

@@ -118,3 +118,69 @@ def evaluate_fly_to_marker(policy, env, pairs=PAIRS, max_s: float = 30.0, radius
                "radius_cm": 100 * radius_m,
                "max_yaw_deg": max_deg if yaw_on else None, "hold_s": hold_s, "max_s": max_s, "per_flight": rows}
     return summary, flights
+
+
+def command_direction(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """World-frame horizontal direction (..., 2) a drone-sim roll / pitch command pushes the
+    craft: positive pitch accelerates towards body +x and positive roll towards body -y
+    (the env's convention), turned by the yaw."""
+    ax, ay = np.asarray(pitch, dtype=np.float64), -np.asarray(roll, dtype=np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * ax - s * ay, s * ax + c * ay], -1)
+
+
+def policy_quiver(agent, robot, data, goal: tuple[float, float, float, float] = PAIRS[0][1], cells: int = 10,
+                  min_count: int = 3) -> dict[str, np.ndarray]:
+    """Thesis figure 3.5b: the MBAC ``agent``'s roll and pitch commands (mean over an
+    action's sub-commands, as a world-frame direction) for the goal ``goal`` (x, y, z, yaw),
+    averaged over the filtered states of the recorded flights ``data`` (``Sequences`` read
+    through ``robot`` with ``keep_raw``) in a ``cells`` x ``cells`` grid over the cage;
+    cells with fewer than ``min_count`` steps are left out. Returns the cell centres (K, 2),
+    mean directions (K, 2), step counts (K,) and the goal."""
+    import torch
+
+    from lssm_cli.config.normalise import Normaliser
+    from lssm_cli.envs.drone import CAGE_HIGH, yaw_of_quaternion
+
+    names = [a.name for a in robot.actions]
+    roll_idx = [i for i, n in enumerate(names) if n.startswith("roll")]
+    pitch_idx = [i for i, n in enumerate(names) if n.startswith("pitch")]
+    goal_stream = next(s for s in robot.streams if s.goal)
+    gx, gy, gz, gyaw = goal
+    marker = np.array([gx, gy, gz, 0.0, 0.0, np.sin(gyaw / 2), np.cos(gyaw / 2)])
+    norm = Normaliser(robot)
+    g = torch.as_tensor(norm.flatten({goal_stream.name: marker}, goal=True), dtype=torch.float32)
+    model, k = agent.model, agent.prev_actions
+    xy, vec = [], []
+    by_length: dict[int, list[int]] = {}
+    for i, u in enumerate(data.u):
+        by_length.setdefault(len(u), []).append(i)
+    with torch.no_grad():
+        for t_len, idx in by_length.items():  # equal-length flights filter as one batch
+            us = torch.from_numpy(np.stack([data.u[i] for i in idx]))  # (E, T, A)
+            states = model.filter(torch.from_numpy(np.stack([data.x[i][:t_len] for i in idx])), us, sample=False)
+            last = torch.cat([torch.zeros_like(us[:, :1]), us[:, :-1]], 1)
+            padded = torch.cat([us.new_zeros(len(idx), k, us.shape[2]), us], 1)
+            prev = torch.cat([padded[:, j : j + t_len] for j in range(k)] or [us[..., :0]], -1)  # u_{t-k}, ..., u_{t-1}
+            n = len(idx) * t_len
+            cond = agent.condition(g.expand(n, -1), prev.reshape(n, -1))
+            act = norm.denormalise_action(agent.act(states.reshape(n, -1), cond, last.reshape(n, -1), sample=False).numpy())
+            pose = np.concatenate([np.asarray(data.raw[i].observations["mocap_pose"])[:t_len] for i in idx])
+            pose = pose[:, -1] if pose.ndim == 3 else pose  # the step's last measurement
+            xy.append(pose[:, :2])
+            vec.append(command_direction(act[:, roll_idx].mean(1), act[:, pitch_idx].mean(1), yaw_of_quaternion(pose[:, 3:7])))
+    xy, vec = np.concatenate(xy), np.concatenate(vec)
+    half = float(CAGE_HIGH[0])
+    edges = np.linspace(-half, half, cells + 1)
+    ix = np.clip(np.digitize(xy[:, 0], edges) - 1, 0, cells - 1)
+    iy = np.clip(np.digitize(xy[:, 1], edges) - 1, 0, cells - 1)
+    centres, means, counts = [], [], []
+    for i in range(cells):
+        for j in range(cells):
+            sel = (ix == i) & (iy == j)
+            if sel.sum() >= min_count:
+                centres.append([(edges[i] + edges[i + 1]) / 2, (edges[j] + edges[j + 1]) / 2])
+                means.append(vec[sel].mean(0))
+                counts.append(int(sel.sum()))
+    return {"centres": np.array(centres).reshape(-1, 2), "directions": np.array(means).reshape(-1, 2),
+            "counts": np.array(counts, dtype=int), "goal": np.array(goal)}

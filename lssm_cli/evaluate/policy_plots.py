@@ -107,3 +107,29 @@ def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float =
     fig.savefig(top_path, dpi=80)
     plt.close(fig)
     return [error_path, top_path]
+
+
+def plot_policy_quiver(quiver: dict, out: str | Path) -> Path:
+    """Thesis figure 3.5b from ``fly_to_marker.policy_quiver``: the cage from above, arrows
+    for the policy's mean roll / pitch command per cell, coloured by their magnitude relative
+    to the largest, and the goal."""
+    import numpy as np
+
+    plt = _pyplot()
+    c, d = quiver["centres"], quiver["directions"]
+    mag = np.linalg.norm(d, axis=1) if len(d) else np.zeros(0)
+    fig, ax = plt.subplots(figsize=(5, 4.5))
+    if len(d):
+        q = ax.quiver(c[:, 0], c[:, 1], d[:, 0], d[:, 1], mag / max(mag.max(), 1e-9), cmap="viridis", pivot="mid")
+        fig.colorbar(q, ax=ax, label="relative command magnitude")
+    ax.plot(*quiver["goal"][:2], marker="*", ms=14, color="red")
+    ax.set_xlim(-1.5, 1.5)
+    ax.set_ylim(-1.5, 1.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("policy roll / pitch commands (star: goal)")
+    fig.tight_layout()
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
+    return Path(out)

@@ -88,6 +88,44 @@ def test_model_policy_and_fly_to_marker_through_the_cli(drone_data, tmp_path):
     assert r.exit_code == 0, r.output
 
 
+def test_command_direction_is_where_the_craft_goes():
+    from lssm_cli.evaluate.fly_to_marker import command_direction
+
+    env = make_env("drone-sim")
+    for yaw in (0.0, np.pi / 2, -3 * np.pi / 4):
+        for roll, pitch in ((0.0, 0.5), (0.5, 0.0), (-0.4, 0.3)):
+            obs, _ = env.reset(seed=0, options={"start": [0.0, 0.0, yaw], "start_height": 0.8})
+            start = env.unwrapped.state["position"][:2].copy()
+            for _ in range(8):
+                env.step(np.tile(np.array([0.0, roll, pitch], np.float32), 8))
+            moved = env.unwrapped.state["position"][:2] - start
+            want = command_direction(roll, pitch, yaw)
+            assert moved @ want / (np.linalg.norm(moved) * np.linalg.norm(want)) > 0.95, (yaw, roll, pitch, moved)
+    env.close()
+
+
+def test_policy_quiver_of_an_mbac_policy_through_the_cli(drone_data, tmp_path):
+    """Figure 3.5b: mean roll / pitch direction per cage cell over recorded flights."""
+    from lssm_cli.control.runtime import load_policy
+    from lssm_cli.data.sequences import Sequences
+    from lssm_cli.evaluate.fly_to_marker import PAIRS, policy_quiver
+
+    model, policy = tmp_path / "m.ckpt", tmp_path / "p.ckpt"
+    assert runner.invoke(app, ["fit-model", str(drone_data), "--robot", str(MOCAPVEL), "--out", str(model), "--steps", "3", "-q"]).exit_code == 0
+    assert runner.invoke(app, ["fit-policy", str(model), "--data", str(drone_data), "--out", str(policy), "--steps", "2", "-q"]).exit_code == 0
+    runtime = load_policy(policy)
+    seqs = Sequences.from_datasets([drone_data], robot=runtime.robot_config, keep_raw=True)
+    q = policy_quiver(runtime.agent, runtime.robot_config, seqs, min_count=1)
+    assert q["counts"].sum() == sum(len(u) for u in seqs.u) and q["centres"].shape == q["directions"].shape
+    assert np.all(np.abs(q["centres"]) < 1.5) and np.all(np.isfinite(q["directions"]))
+    np.testing.assert_allclose(q["goal"], PAIRS[0][1])
+    r = runner.invoke(app, ["evaluate", str(policy), "--env", "drone-sim", "--plots", str(tmp_path / "plots"), "--json"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "plots" / "policy_quiver.png").stat().st_size > 0  # from the policy's own training data
+    r = runner.invoke(app, ["evaluate", str(policy), "--env", "panda-sim", "--protocol", "episodes", "--data", str(drone_data)])
+    assert r.exit_code == 2 and "quiver" in r.output
+
+
 def test_the_goal_seeking_pid_reference_completes_fly_to_marker():
     r = runner.invoke(app, ["evaluate", "pid-goal", "--env", "drone-sim", "--json"])
     assert r.exit_code == 0, r.output
