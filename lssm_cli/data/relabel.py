@@ -36,9 +36,18 @@ class GoalRelabeller:
         compute_reward: ``(obs, action, prev_action) -> rewards`` with leading batch axes,
             raw obs after the action, physical actions (an env's ``compute_reward``).
         share: probability that a window is relabelled.
+        hindsight: probability that a relabelled window's goal is the one achieved at a
+            random step of the same window (``achieved_goal``: raw one-step observation ->
+            {goal stream: raw value}, an env's ``achieved_goal``) instead of one recorded
+            elsewhere; such windows hold steps at and near the goal, which goals drawn at
+            random rarely give.
     """
 
-    def __init__(self, robot: RobotConfig, episodes: Sequence[Episode], compute_reward: RewardFn, share: float):
+    def __init__(self, robot: RobotConfig, episodes: Sequence[Episode], compute_reward: RewardFn, share: float,
+                 hindsight: float = 0.0, achieved_goal=None):
+        if hindsight and achieved_goal is None:
+            raise UsageError("hindsight relabelling needs the env's achieved_goal")
+        self.hindsight, self.achieved_goal = hindsight, achieved_goal
         self.goals = [s.name for s in robot.streams if s.goal]
         if not self.goals:
             raise UsageError(f"robot config {robot.name} has no goal stream to relabel")
@@ -69,6 +78,12 @@ class GoalRelabeller:
         r, g = batch.r.clone(), batch.g.clone()
         length = batch.r.shape[1]
         for b in np.flatnonzero(rng.random(len(episodes)) < self.share):
-            rewards, goal = self.window(int(episodes[b]), int(starts[b]), length, self._goal_at(rng))
+            ep, start = int(episodes[b]), int(starts[b])
+            if self.hindsight and rng.random() < self.hindsight:
+                t = start + 1 + int(rng.integers(length))  # an observation after one of the window's actions
+                goal = self.achieved_goal({k: np.asarray(v)[t] for k, v in self.episodes[ep].observations.items()})
+            else:
+                goal = self._goal_at(rng)
+            rewards, goal = self.window(ep, start, length, goal)
             r[b], g[b] = torch.from_numpy(rewards), torch.from_numpy(goal)
         return Batch(batch.x, batch.u, r, g, batch.u_prev)

@@ -493,6 +493,13 @@ class DroneSimEnv(gymnasium.Env):
         vel = np.asarray(obs["mocap_velocity"], dtype=np.float64)[..., -1, :]
         return self.reward_fn(pose[..., :3], vel, yaw_of_quaternion(pose[..., 3:]), action, obs["goal_pose"])
 
+    @staticmethod
+    def achieved_goal(obs) -> dict[str, np.ndarray]:
+        """The goal marker pose that the recorded observation ``obs`` (one step, raw) already
+        achieves: the craft's latest motion-capture pose (hindsight goal relabelling,
+        ``lssm_cli.data.relabel``)."""
+        return {"goal_pose": np.array(np.atleast_2d(obs["mocap_pose"])[-1], dtype=np.float64)}
+
     # ---------------------------------------------------------------- simulation
 
     @staticmethod

@@ -512,6 +512,13 @@ class PandaReachEnv(gymnasium.Env):
         truncated = self._steps >= self.episode_steps and not collision
         return obs, reward, collision, truncated, self._info(obs, collision)
 
+    @staticmethod
+    def achieved_goal(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The goal pose the recorded observation ``obs`` (one step, raw) already achieves:
+        the end effector's (hindsight goal relabelling, ``lssm_cli.data.relabel``)."""
+        return {"goal_position": np.array(obs["ee_position"], dtype=np.float64),
+                "goal_orientation": np.array(obs["ee_orientation"], dtype=np.float64)}
+
     def compute_reward(self, obs: Mapping[str, np.ndarray], action, prev_action) -> float:
         """Reward of eq. 3.16 on normalised quantities (normaliser ranges, Table 3.5).
 

@@ -47,6 +47,7 @@ class TrainParams(BaseModel):
     grad_clip: float = Field(100.0, gt=0, description="Gradient norm clip.")
     threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default). Small models run fastest on 1.")
     relabel_goals: float = Field(0.0, ge=0, le=1, description="Share of training windows whose goal is replaced by one recorded elsewhere in the data, rewards recomputed by the env's compute_reward (thesis 3.5.1).")
+    relabel_hindsight: float = Field(0.0, ge=0, le=1, description="Of the relabelled windows, the share whose goal is the one the robot achieves at a random step of the same window (the env's achieved_goal) instead of one recorded elsewhere: steps at and near the goal, which random goals rarely give.")
 
 
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
@@ -238,7 +239,7 @@ def fit(
     def checkpoint(step: int, val: dict[str, float]) -> None:
         save_checkpoint(out, {**meta, "step": step, "val": val, "numpy_rng": rng.bit_generator.state}, model, opt)
 
-    relabeller, reward_env = _relabeller(datasets, data, train.relabel_goals) if train.relabel_goals > 0 else (None, None)
+    relabeller, reward_env = _relabeller(datasets, data, train.relabel_goals, train.relabel_hindsight) if train.relabel_goals > 0 else (None, None)
     model.train()
     t0 = time.perf_counter()
     last: dict[str, float] = {}
@@ -291,7 +292,7 @@ def fit(
     return FitResult(str(out), config.model, steps, start_step, time.perf_counter() - t0, last, val, len(train_data), len(val_data))
 
 
-def _relabeller(datasets, data: Sequences, share: float):
+def _relabeller(datasets, data: Sequences, share: float, hindsight: float = 0.0):
     """Goal relabelling (``lssm_cli.data.relabel``) with the reward of the datasets' env;
     returns it and the env (to close after training). The recorded episodes come from
     ``data.raw`` (``from_datasets(keep_raw=True)``), else from ``datasets``, indexed by
@@ -309,8 +310,12 @@ def _relabeller(datasets, data: Sequences, share: float):
     if reward is None:
         env.close()
         raise UsageError(f"train.relabel_goals: env {env_id} exposes no compute_reward")
+    achieved = getattr(env.unwrapped, "achieved_goal", None)
+    if hindsight and achieved is None:
+        env.close()
+        raise UsageError(f"train.relabel_hindsight: env {env_id} exposes no achieved_goal")
     episodes = data.raw if data.raw is not None else [ep for p in datasets for ep in load_episodes(p)]
-    return GoalRelabeller(data.robot, episodes, reward, share), env
+    return GoalRelabeller(data.robot, episodes, reward, share, hindsight, achieved), env
 
 
 def _tensorboard(logdir):

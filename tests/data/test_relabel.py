@@ -55,3 +55,35 @@ def test_fit_model_relabels_goals_when_asked(tmp_path, write_dataset):
     r = CliRunner().invoke(app, ["fit-model", str(data), "--out", str(tmp_path / "n.ckpt"), "--steps", "4", "-q",
                                  "--set", "train.relabel_goals=2"])
     assert r.exit_code == 2 and "relabel_goals" in r.output
+
+
+def test_hindsight_goals_are_poses_the_window_reaches(panda_config, make_episode):
+    from lssm_cli.envs import make_env
+
+    rng = np.random.default_rng(0)
+    eps = [make_episode(panda_config, 12, rng) for _ in range(3)]
+    seqs = Sequences.from_episodes(panda_config, eps)
+    env = make_env("panda-sim")
+    relabel = GoalRelabeller(panda_config, eps, env.unwrapped.compute_reward, share=1.0, hindsight=1.0,
+                             achieved_goal=env.unwrapped.achieved_goal)
+    episodes, starts, length = seqs.sample_spans(np.random.default_rng(1), 8, 5)
+    batch = seqs.batch(list(zip(episodes, starts)), length)
+    out = relabel(batch, episodes, starts, np.random.default_rng(2))
+    for b, (e, s) in enumerate(zip(episodes, starts)):
+        g_pos = out.g[b, 0, :3].numpy()  # normalised (and clipped to the goal range) like the poses below
+        reached = relabel.norm.normalise("goal_position", eps[e].observations["ee_position"][s + 1 : s + 1 + length])
+        j = int(np.argmin(np.linalg.norm(reached - g_pos, axis=1)))  # after one of the window's actions
+        np.testing.assert_allclose(g_pos, reached[j], atol=1e-5)  # one of the window's own poses
+        # at that step the position and orientation errors vanish: the largest reward terms
+        obs = {k: v[s + 1 + j : s + 2 + j].copy() for k, v in eps[e].observations.items()}
+        obs["goal_position"][:] = obs["ee_position"]
+        obs["goal_orientation"][:] = obs["ee_orientation"]
+        prev = eps[e].actions[s + j - 1 : s + j] if s + j > 0 else np.zeros((1, 7))
+        np.testing.assert_allclose(out.r[b, j].item(), env.unwrapped.compute_reward(obs, eps[e].actions[s + j : s + j + 1], prev)[0], rtol=1e-5, atol=1e-5)
+    env.close()
+    try:
+        GoalRelabeller(panda_config, eps, env.unwrapped.compute_reward, share=1.0, hindsight=0.5)
+    except Exception as err:
+        assert "achieved_goal" in str(err)
+    else:
+        raise AssertionError("hindsight without achieved_goal must be refused")
