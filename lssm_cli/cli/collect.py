@@ -27,7 +27,7 @@ def collect(
     episodes: int = typer.Option(10, "--episodes", "-n", min=1, help="Number of episodes to collect."),
     policy: str = typer.Option("random", "--policy", help="Collection policy: random (uniform in the limits), ou (Ornstein-Uhlenbeck), pid or pid-goal (drone-sim) or a policy checkpoint (MBAC or SAC)."),
     policy_param: Optional[list[str]] = typer.Option(
-        None, "--policy-param", "-p", help="Policy parameter KEY=VALUE, repeatable (ou: damping=0.05, std=0.2; checkpoints: deterministic=1)."
+        None, "--policy-param", "-p", help="Policy parameter KEY=VALUE, repeatable (ou: damping=0.05, std=0.2; pid: land_prob=0.2, ceiling_prob=0.1, mean_interval=1; checkpoints: deterministic=1)."
     ),
     seed: Optional[int] = typer.Option(
         None, "--seed", min=0, help="Base seed; episode i is seeded from (seed, i). Drawn at random and recorded when omitted."

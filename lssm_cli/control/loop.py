@@ -82,7 +82,7 @@ def run_loop(
     from lssm_cli.data.collect import CollectSpec, collect
     from lssm_cli.data.sequences import Sequences
     from lssm_cli.data.store import DatasetWriter, read_header
-    from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
+    from lssm_cli.envs import default_robot_config, make_env, policy_defaults, resolve_env_id
     from lssm_cli.evaluate.policy_eval import evaluate_policy
     from lssm_cli.models.checkpoint import read_checkpoint
     from lssm_cli.models.train import fit
@@ -157,7 +157,8 @@ def run_loop(
     last: dict[str, Any] = {}
     eval_env = make_env(env_id)
     relabel = fit_config.resolve()[1].relabel_goals > 0  # keep the raw episodes for it
-    seqs = Sequences.from_datasets([data], robot=model_robot, keep_raw=relabel)
+    hindsight = {**policy_defaults(env_id), **params.policy}.get("hindsight_goals", 0) > 0  # and for this
+    seqs = Sequences.from_datasets([data], robot=model_robot, keep_raw=relabel or hindsight)
     try:
         while True:
             steps_now = read_header(data).total_steps

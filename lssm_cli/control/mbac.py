@@ -64,6 +64,8 @@ class MBACParams(BaseModel):
     ramp: int = Field(0, ge=0, description="Actions made of this many sub-commands (the drone: 8 of 9 ms per 72 ms step, figure 3.4): the policy emits one command and the action ramps linearly from the last sub-command of the previous action to it, as the exploration data do; 0: the policy emits the whole action.")
     clip_reward: bool = Field(True, description="Clip imagined rewards to the range seen in the data, so the policy gains nothing where the reward head extrapolates.")
     clip_value: bool = Field(True, description="Clip bootstrapped values to the discounted sums of that range.")
+    hindsight_goals: float = Field(0.0, ge=0, le=1, description="Share of imagined rollouts whose goal is one the recorded robot reached within hindsight_steps after the rollout's start state (the env's achieved_goal) instead of the recorded goal: goals at every reachable distance, holding position included.")
+    hindsight_steps: int = Field(40, ge=0, description="How far after the start state (env steps) a hindsight goal may lie.")
     init_std: float = Field(0.5, gt=0, description="Initial policy standard deviation (before tanh).")
     min_std: float = Field(0.01, gt=0, description="Smallest policy standard deviation.")
     log_every: int = Field(50, ge=1, description="Steps between metrics lines.")
@@ -227,6 +229,34 @@ def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int,
     return torch.stack(states, 1), torch.stack(actions, 1), torch.stack(rewards, 1), torch.stack(conds, 1)
 
 
+def _pool_order(data: Sequences, k: int):
+    """The order of the start-state pool: (length, chunk of episode indices) batches of
+    equal-length episodes, each episode's steps k-1 .. T-1 in turn."""
+    by_length: dict[int, list[int]] = {}
+    for i, u in enumerate(data.u):
+        if len(u) >= k:
+            by_length.setdefault(len(u), []).append(i)
+    for t, idx in by_length.items():
+        for chunk in (idx[j : j + FILTER_BATCH] for j in range(0, len(idx), FILTER_BATCH)):
+            yield t, chunk
+
+
+def achieved_goal_pool(data: Sequences, achieved_goal, k: int = 1) -> tuple[Tensor, Tensor]:
+    """For every entry of the start-state pool (``filtered_start_states`` order): the
+    normalised goal features that the recorded observation at its step already achieves
+    (``achieved_goal``: an env's, raw one-step observation -> {goal stream: raw value}), and
+    the pool index of its episode's last entry. Needs ``data.raw``."""
+    norm = Normaliser(data.robot)
+    goals, ends = [], []
+    for t, chunk in _pool_order(data, k):
+        for i in chunk:
+            obs = data.raw[data.ids[i]].observations  # raw is indexed by episode id
+            for s in range(k - 1, t):
+                goals.append(norm.flatten(achieved_goal({n: np.asarray(v)[s] for n, v in obs.items()}), goal=True))
+            ends += [len(goals) - 1] * (t - k + 1)
+    return torch.as_tensor(np.array(goals), dtype=torch.float32), torch.as_tensor(ends)
+
+
 @torch.no_grad()
 def filtered_start_states(model: LatentModel, data: Sequences, prev_actions: int = 0) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Latent states filtered (posterior means) at every step of every episode, the goal at
@@ -235,21 +265,16 @@ def filtered_start_states(model: LatentModel, data: Sequences, prev_actions: int
     (N, goal_dim), (N, prev_actions * act_dim), (N, act_dim)."""
     states, goals, prevs, lasts = [], [], [], []
     k = getattr(model.params, "init_steps", 1)
-    by_length: dict[int, list[int]] = {}
-    for i, u in enumerate(data.u):
-        if len(u) >= k:
-            by_length.setdefault(len(u), []).append(i)
-    for t, idx in by_length.items():  # episodes of one length filter as one batch
-        for chunk in (idx[j : j + FILTER_BATCH] for j in range(0, len(idx), FILTER_BATCH)):
-            xs = torch.from_numpy(np.stack([data.x[i][:t] for i in chunk]))
-            us = torch.from_numpy(np.stack([data.u[i] for i in chunk]))
-            states.append(model.filter(xs, us, sample=False)[:, k - 1 :].flatten(0, 1))
-            goals.append(torch.from_numpy(np.stack([data.g[i][k - 1 : t] for i in chunk])).flatten(0, 1))
-            for i in chunk:
-                u = data.u[i]
-                padded = np.concatenate([np.zeros((prev_actions, u.shape[1]), np.float32), u])
-                prevs.append(torch.from_numpy(np.stack([padded[j : j + prev_actions].reshape(-1) for j in range(k - 1, t)])))
-                lasts.append(torch.from_numpy(np.concatenate([np.zeros_like(u[:1]), u])[k - 1 : t]))
+    for t, chunk in _pool_order(data, k):  # episodes of one length filter as one batch
+        xs = torch.from_numpy(np.stack([data.x[i][:t] for i in chunk]))
+        us = torch.from_numpy(np.stack([data.u[i] for i in chunk]))
+        states.append(model.filter(xs, us, sample=False)[:, k - 1 :].flatten(0, 1))
+        goals.append(torch.from_numpy(np.stack([data.g[i][k - 1 : t] for i in chunk])).flatten(0, 1))
+        for i in chunk:
+            u = data.u[i]
+            padded = np.concatenate([np.zeros((prev_actions, u.shape[1]), np.float32), u])
+            prevs.append(torch.from_numpy(np.stack([padded[j : j + prev_actions].reshape(-1) for j in range(k - 1, t)])))
+            lasts.append(torch.from_numpy(np.concatenate([np.zeros_like(u[:1]), u])[k - 1 : t]))
     if not states:
         raise UsageError("no episode is long enough to filter a start state")
     return torch.cat(states), torch.cat(goals), torch.cat(prevs), torch.cat(lasts)
@@ -267,6 +292,24 @@ class PolicyFitResult:
         rate = (self.steps - self.start_step) / self.seconds if self.seconds > 0 else float("nan")
         return {"checkpoint": self.checkpoint, "algo": "mbac", "steps": self.steps, "resumed_from": self.start_step,
                 "seconds": round(self.seconds, 2), "steps_per_s": round(rate, 2), **self.metrics}
+
+
+def _achieved_goal_fn(env_id: str, data: Sequences):
+    """The env's ``achieved_goal`` for hindsight goals (a clear error where it has none or
+    the recorded episodes are not in memory)."""
+    from lssm_cli.envs import make_env
+
+    if data.raw is None:
+        raise UsageError("hindsight_goals needs the recorded episodes (Sequences with keep_raw)")
+    try:
+        env = make_env(env_id, robot_config=data.robot)
+    except UsageError:
+        raise UsageError(f"hindsight_goals: the datasets' env {env_id!r} is not known here") from None
+    fn = getattr(env.unwrapped, "achieved_goal", None)
+    env.close()
+    if fn is None:
+        raise UsageError(f"hindsight_goals: env {env_id} exposes no achieved_goal")
+    return fn
 
 
 def data_command_range(actions: Sequence[np.ndarray], ramp: int = 0, tail: float = 0.5) -> list[list[float]]:
@@ -340,7 +383,8 @@ def fit_policy(
     if params.threads:
         torch.set_num_threads(params.threads)
     if data is None:  # read through the model's robot config (it may use a subset of the streams)
-        data = Sequences.from_datasets(datasets, robot=RobotConfig.model_validate(meta["robot_config"]))
+        data = Sequences.from_datasets(datasets, robot=RobotConfig.model_validate(meta["robot_config"]),
+                                       keep_raw=params.hindsight_goals > 0)
     if json.loads(data.robot.to_json()) != meta["robot_config"]:
         raise UsageError(f"{datasets[0]}: recorded with another robot config than the model was trained on")
     meta.update(datasets=[str(p) for p in datasets], env_id=read_header(datasets[0]).env_id)
@@ -350,6 +394,8 @@ def fit_policy(
         agent = MBACAgent(model, params, meta.get("command_range"))
     agent.model.eval()
     pool_states, pool_goals, pool_prev, pool_last = filtered_start_states(agent.model, data, params.prev_actions)
+    if params.hindsight_goals > 0:
+        ach_goals, ach_ends = achieved_goal_pool(data, _achieved_goal_fn(meta["env_id"], data), getattr(agent.model.params, "init_steps", 1))
     rewards_seen = np.concatenate(data.r)
     seen = (float(rewards_seen.min()), float(rewards_seen.max()))
     reward_range = seen if params.clip_reward else None
@@ -373,6 +419,10 @@ def fit_policy(
     for step in range(start_step, steps):
         idx = torch.from_numpy(rng.integers(0, len(pool_states), params.batch_size))
         z0, goal = pool_states[idx], pool_goals[idx]
+        if params.hindsight_goals > 0:  # a goal the recording reached 0..hindsight_steps steps later
+            later = torch.minimum(idx + torch.from_numpy(rng.integers(0, params.hindsight_steps + 1, len(idx))), ach_ends[idx])
+            swap = torch.from_numpy(rng.random(len(idx)) < params.hindsight_goals)
+            goal = torch.where(swap.unsqueeze(1), ach_goals[later], goal)
         states, actions, rewards, conds = imagine_rollout(agent, z0, goal, params.horizon, pool_prev[idx], pool_last[idx], reward_range)
         last_v = agent.value(states[:, -1], conds[:, -1]).clamp(*value_range) if params.critic == "value" else None
         ret = discounted_return(rewards, last_v, params.gamma)

@@ -35,7 +35,7 @@ import numpy as np
 
 from lssm_cli.envs.drone import (
     G, GOAL_XY, GOAL_Z, PITCH_LIMIT, ROLL_LIMIT, STEP, TICK_MS, TICKS_PER_STEP,
-    YAW_RATE_LIMIT, wrap_angle, yaw_of_quaternion,
+    YAW_RATE_LIMIT, Z_LIMIT, wrap_angle, yaw_of_quaternion,
 )
 from lssm_cli.errors import UsageError
 
@@ -52,6 +52,9 @@ I_Z_ZONE = 0.2
 of the target, so it learns the hover throttle without winding up on target jumps."""
 K_YAW = 1.0
 """Yaw rate per yaw error (1/s)."""
+CEILING_Z = Z_LIMIT + 0.3
+"""Height target of a climb to the limit (``ceiling_prob``): above what the throttle limiter
+allows (``Z_LIMIT``), so the flights show the craft held at its height limit."""
 LAND_Z = -0.3
 """Height target of a landing (``land_prob``): below the floor, so the PID descends firmly and
 keeps the craft pressed onto it with a low throttle until the next height target."""
@@ -65,7 +68,8 @@ class PIDExplorer:
     name = "pid"
 
     def __init__(self, action_dim: int = 24, mean_interval: float = 1.0, max_speed: float = 1.5,
-                 max_tilt: float = 0.25, noise: float = 0.05, goal: bool = False, land_prob: float = 0.2):
+                 max_tilt: float = 0.25, noise: float = 0.05, goal: bool = False, land_prob: float = 0.2,
+                 ceiling_prob: float = 0.1):
         if action_dim not in (3 * TICKS_PER_STEP, 4 * TICKS_PER_STEP):
             raise UsageError(f"pid policy: drone actions are 24 or 32 commands, got {action_dim}")
         for key, value, ok in (
@@ -74,13 +78,14 @@ class PIDExplorer:
             ("max_tilt", max_tilt, 0 < max_tilt <= ROLL_LIMIT),
             ("noise", noise, noise >= 0),
             ("land_prob", land_prob, 0 <= land_prob <= 1),
+            ("ceiling_prob", ceiling_prob, 0 <= ceiling_prob <= 1 - land_prob),
         ):
             if not ok:
                 raise UsageError(f"pid policy: invalid {key} {value}")
         self.commands = action_dim // TICKS_PER_STEP
         self.mean_interval, self.max_speed = float(mean_interval), float(max_speed)
         self.max_tilt, self.noise = float(max_tilt), float(noise)
-        self.land_prob = float(land_prob)
+        self.land_prob, self.ceiling_prob = float(land_prob), float(ceiling_prob)
         self.goal = bool(goal)
         if self.goal:
             self.name = "pid-goal"
@@ -89,7 +94,8 @@ class PIDExplorer:
 
     def params(self) -> dict[str, Any]:
         return {"mean_interval": self.mean_interval, "max_speed": self.max_speed,
-                "max_tilt": self.max_tilt, "noise": self.noise, "goal": self.goal, "land_prob": self.land_prob}
+                "max_tilt": self.max_tilt, "noise": self.noise, "goal": self.goal, "land_prob": self.land_prob,
+                "ceiling_prob": self.ceiling_prob}
 
     def _reset_state(self) -> None:
         self._t = 0.0
@@ -110,8 +116,12 @@ class PIDExplorer:
         high = np.array([GOAL_XY, GOAL_XY, GOAL_Z[1], math.pi])
         for i in np.flatnonzero(self._due <= self._t):
             self.target[i] = self._rng.uniform(low[i], high[i])
-            if i == 2 and self.land_prob and self._rng.random() < self.land_prob:
-                self.target[i] = LAND_Z  # land, sit on the floor until the next height target
+            if i == 2 and (self.land_prob or self.ceiling_prob):
+                draw = self._rng.random()
+                if draw < self.land_prob:
+                    self.target[i] = LAND_Z  # land, sit on the floor until the next height target
+                elif draw < self.land_prob + self.ceiling_prob:
+                    self.target[i] = CEILING_Z  # climb into the throttle limit and stay held there
             while self._due[i] <= self._t:
                 self._due[i] += self._rng.exponential(self.mean_interval)
 
@@ -157,7 +167,7 @@ def _limit(x: np.ndarray, bound: float) -> np.ndarray:
 def make_pid_explorer(robot, params: Mapping[str, Any] | None = None, goal: bool = False) -> PIDExplorer:
     """``PIDExplorer`` for ``robot`` (a drone ``RobotConfig``) with numeric ``params``;
     ``goal``: the ``pid-goal`` reference (noise 0 unless given)."""
-    allowed = ("mean_interval", "max_speed", "max_tilt", "noise", "land_prob")
+    allowed = ("mean_interval", "max_speed", "max_tilt", "noise", "land_prob", "ceiling_prob")
     params = dict(params or {})
     unknown = sorted(set(params) - set(allowed))
     if unknown:

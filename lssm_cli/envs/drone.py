@@ -310,7 +310,7 @@ class DroneSimEnv(gymnasium.Env):
     """
 
     metadata = {"render_modes": [], "render_fps": round(1.0 / STEP)}
-    POLICY_DEFAULTS = {"prev_actions": 2, "ramp": 8, "action_range": "data"}
+    POLICY_DEFAULTS = {"prev_actions": 2, "ramp": 8, "action_range": "data", "hindsight_goals": 0.5}
     """The policy also sees the last two actions, pi(u_{t+1} | z_t, u_t, u_{t-1}) (eq. 3.14):
     the 72 ms step leaves the policy one step to act (thesis 3.4.2). It emits one command per
     step, which the action ramps to over its 8 sub-commands (``MBACParams.ramp``): the PID's

@@ -165,7 +165,7 @@ def policy_quiver(agent, robot, data, goal: tuple[float, float, float, float] = 
             n = len(idx) * t_len
             cond = agent.condition(g.expand(n, -1), prev.reshape(n, -1))
             act = norm.denormalise_action(agent.act(states.reshape(n, -1), cond, last.reshape(n, -1), sample=False).numpy())
-            pose = np.concatenate([np.asarray(data.raw[i].observations["mocap_pose"])[:t_len] for i in idx])
+            pose = np.concatenate([np.asarray(data.raw[data.ids[i]].observations["mocap_pose"])[:t_len] for i in idx])
             pose = pose[:, -1] if pose.ndim == 3 else pose  # the step's last measurement
             xy.append(pose[:, :2])
             vec.append(command_direction(act[:, roll_idx].mean(1), act[:, pitch_idx].mean(1), yaw_of_quaternion(pose[:, 3:7])))

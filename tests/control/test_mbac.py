@@ -221,6 +221,37 @@ def test_batched_start_states_equal_filtering_each_episode_alone(panda_config, m
     torch.testing.assert_close(last, expect[3])
 
 
+def test_hindsight_goal_pool_is_the_pose_reached_at_each_start(panda_config, make_episode):
+    from lssm_cli.config.normalise import Normaliser
+    from lssm_cli.control.mbac import achieved_goal_pool, filtered_start_states
+    from lssm_cli.data.sequences import Sequences
+    from lssm_cli.envs.panda import PandaReachEnv
+
+    rng = np.random.default_rng(2)
+    eps = [make_episode(panda_config, n, rng) for n in (5, 7, 5)]
+    data = Sequences.from_episodes(panda_config, eps)
+    data.raw = eps
+    model = SLDSDVBF(SLDSParams(**SLDSDVBF.presets["small"]), data.obs_dim, data.act_dim, data.goal_dim)
+    states, *_ = filtered_start_states(model, data)
+    goals, ends = achieved_goal_pool(data, PandaReachEnv.achieved_goal)
+    assert goals.shape == (len(states), data.goal_dim)
+    norm = Normaliser(panda_config)
+    order = [(0, s) for s in range(5)] + [(2, s) for s in range(5)] + [(1, s) for s in range(7)]  # by length
+    for j, (e, s) in enumerate(order):
+        obs = {k: v[s] for k, v in eps[e].observations.items()}
+        want = norm.flatten({"goal_position": obs["ee_position"], "goal_orientation": obs["ee_orientation"]}, goal=True)
+        torch.testing.assert_close(goals[j], torch.as_tensor(want, dtype=torch.float32))
+    assert ends.tolist() == [4] * 5 + [9] * 5 + [16] * 7
+
+
+def test_fit_policy_with_hindsight_goals(tmp_path, write_dataset):
+    data = write_dataset(tmp_path / "d.h5", 4, steps=12)
+    model = tmp_path / "m.ckpt"
+    fit([data], model, FitConfig(params={"z_dim": 4}, train={"batch_size": 4, "min_window": 6, "max_window": 8}), 2)
+    out = fit_policy(model, [data], tmp_path / "p.ckpt", 3, overrides={"hindsight_goals": 0.5, "hindsight_steps": 5})
+    assert out.steps == 3 and np.isfinite(out.metrics["imagined_return"])
+
+
 def test_clipped_rollout_rewards_stay_in_the_range_seen():
     agent = _agent()
     z0 = torch.randn(16, agent.model.state_dim) * 3

@@ -314,7 +314,7 @@ def test_pid_explorer_lands_and_takes_off_again_when_asked():
     env = D.DroneSimEnv(episode_seconds=30.0)
     on_floor = {}
     for land in (0.0, 0.3):
-        policy = make_collection_policy("pid", env.robot_config, {"land_prob": land})
+        policy = make_collection_policy("pid", env.robot_config, {"land_prob": land, "ceiling_prob": 0})
         obs, _ = env.reset(seed=3)
         policy.reset(np.random.default_rng(3), obs)
         flags, truncated = [], False
@@ -330,6 +330,27 @@ def test_pid_explorer_lands_and_takes_off_again_when_asked():
     assert on_floor[0.0] < 0.01 and on_floor[0.3] > 0.02
     with pytest.raises(UsageError):
         make_collection_policy("pid", env.robot_config, {"land_prob": 2})
+
+
+def test_pid_explorer_climbs_into_the_height_limit_when_asked():
+    """ceiling_prob: some height targets lie above the throttle limit, so the data show the
+    craft held at its height limit (which the learned model must know, or a policy finds
+    climbing out of the cage in imagination)."""
+    env = D.DroneSimEnv(episode_seconds=30.0)
+    high = {}
+    for ceiling in (0.0, 0.3):
+        policy = make_collection_policy("pid", env.robot_config, {"land_prob": 0, "ceiling_prob": ceiling})
+        obs, _ = env.reset(seed=4)
+        policy.reset(np.random.default_rng(4), obs)
+        z, truncated = [], False
+        while not truncated:
+            obs, _, _, truncated, _ = env.step(policy.act(obs))
+            z.append(env.state["position"][2])
+        high[ceiling] = np.mean(np.array(z) > D.Z_LIMIT - 0.05)
+        assert max(z) <= D.Z_LIMIT + 0.01
+    assert high[0.0] < 0.01 and high[0.3] > 0.05
+    with pytest.raises(UsageError):
+        make_collection_policy("pid", env.robot_config, {"land_prob": 0.6, "ceiling_prob": 0.6})
 
 
 def test_pid_explorer_yaw_and_reproducibility():
