@@ -332,7 +332,6 @@ class SLDSDVBF(LatentModel):
         self.train_step.fill_(step)
         states, kz, ks, kh, _ = self._run(batch.x, batch.u, sample=True, kl=True)
         b, t_len, _ = batch.x.shape
-        z = states[..., : self.z_dim]
         mean, std = self.decode(states)
         recon = gaussian_nll(batch.x, mean, std).sum(1)
         elbo = -(recon + kz + kh) - self.params.beta * ks
