@@ -10,9 +10,11 @@ Run: python benchmarks/drone.py [--flights 30] [--out bench-drone] [--workers 2]
    landings and climbs into the height limit (``land_prob`` 0.2, ``ceiling_prob`` 0.1).
 2. Per configuration (``examples/robots/drone-{mocapvel,mocap,lidarvel}.yaml``, read from the same
    data as the thesis does): an SLDS-DVBF (``MODEL_SETTINGS``, ``TRAIN_SETTINGS``: goal
-   relabelling, thesis 3.5.1, half of it hindsight), then an MBAC policy (``POLICY_SETTINGS``
-   plus the env's defaults: previous actions, eq. 3.14; one command per step ramped over the
-   8 sub-commands; commands within the data's range; hindsight goals for half the rollouts).
+   relabelling, thesis 3.5.1, half of it hindsight), then an MBAC policy (the small preset,
+   discount 0.95 as Table A.4's drone column, with the env's defaults,
+   ``DroneSimEnv.POLICY_DEFAULTS``: previous actions, eq. 3.14; one command per step ramped
+   over the 8 sub-commands; commands within the data's range; hindsight goals for half the
+   rollouts; batch 128 and horizon 10).
 3. The fly-to-marker protocol (nine fixed start and goal pairs): success rate, time to
    success, final position error, closest approach; and wall time per configuration.
 The data set and finished configurations (checkpoints with their training time) are reused
@@ -43,12 +45,6 @@ and flew away from the goal."""
 TRAIN_SETTINGS = {"relabel_goals": 0.5, "relabel_hindsight": 0.5}
 """Goal relabelling of half the windows (thesis 3.5.1), half of those with a goal the window
 itself reaches (hindsight), so the reward head also sees steps at and near the goal."""
-POLICY_SETTINGS: dict = {}
-"""Overrides on the small MBAC preset besides the env's defaults (``DroneSimEnv.POLICY_DEFAULTS``:
-prev_actions=2, ramp=8, action_range=data, hindsight_goals=0.5, batch 128 as Table A.4's
-drone column and horizon 10 instead of its 5, discount 0.95 from the preset)."""
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--flights", type=int, default=30, help="PID flights of 60 s")
@@ -112,7 +108,7 @@ def main() -> None:
             t0 = time.perf_counter()
             fit_config = FitConfig(params=MODEL_SETTINGS, train=TRAIN_SETTINGS)
             fit([data], model, fit_config, args.model_steps, robot=config)
-            fit_policy(model, [data], policy, args.policy_steps, overrides=POLICY_SETTINGS)
+            fit_policy(model, [data], policy, args.policy_steps)  # the env's policy defaults
             wall_file.write_text(json.dumps({"train_s": time.perf_counter() - t0}))
         t0 = time.perf_counter()
         result = fly_to_marker(load_policy(policy), config)

@@ -229,7 +229,7 @@ def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int,
     return torch.stack(states, 1), torch.stack(actions, 1), torch.stack(rewards, 1), torch.stack(conds, 1)
 
 
-def _pool_order(data: Sequences, k: int):
+def pool_order(data: Sequences, k: int):
     """The order of the start-state pool: (length, chunk of episode indices) batches of
     equal-length episodes, each episode's steps k-1 .. T-1 in turn."""
     by_length: dict[int, list[int]] = {}
@@ -241,20 +241,26 @@ def _pool_order(data: Sequences, k: int):
             yield t, chunk
 
 
+def pool_episodes(data: Sequences, k: int):
+    """(raw observations, slice of the pool's steps) of every episode, in pool order; needs
+    ``data.raw`` (indexed by episode id)."""
+    for t, chunk in pool_order(data, k):
+        for i in chunk:
+            yield data.raw[data.ids[i]].observations, slice(k - 1, t)
+
+
 def achieved_goal_pool(data: Sequences, achieved_goal, k: int = 1) -> tuple[Tensor, Tensor]:
     """For every entry of the start-state pool (``filtered_start_states`` order): the
     normalised goal features that the recorded observation at its step already achieves
-    (``achieved_goal``: an env's, raw one-step observation -> {goal stream: raw value}), and
-    the pool index of its episode's last entry. Needs ``data.raw``."""
+    (``achieved_goal``: an env's, raw observations with leading axes -> {goal stream: raw
+    value}), and the pool index of its episode's last entry. Needs ``data.raw``."""
     norm = Normaliser(data.robot)
-    goals, ends = [], []
-    for t, chunk in _pool_order(data, k):
-        for i in chunk:
-            obs = data.raw[data.ids[i]].observations  # raw is indexed by episode id
-            for s in range(k - 1, t):
-                goals.append(norm.flatten(achieved_goal({n: np.asarray(v)[s] for n, v in obs.items()}), goal=True))
-            ends += [len(goals) - 1] * (t - k + 1)
-    return torch.as_tensor(np.array(goals), dtype=torch.float32), torch.as_tensor(ends)
+    goals, ends, n = [], [], 0
+    for obs, steps in pool_episodes(data, k):
+        goals.append(norm.flatten(achieved_goal({name: np.asarray(v)[steps] for name, v in obs.items()}), goal=True))
+        n += len(goals[-1])
+        ends += [n - 1] * len(goals[-1])
+    return torch.as_tensor(np.concatenate(goals), dtype=torch.float32), torch.as_tensor(ends)
 
 
 @torch.no_grad()
@@ -265,7 +271,7 @@ def filtered_start_states(model: LatentModel, data: Sequences, prev_actions: int
     (N, goal_dim), (N, prev_actions * act_dim), (N, act_dim)."""
     states, goals, prevs, lasts = [], [], [], []
     k = getattr(model.params, "init_steps", 1)
-    for t, chunk in _pool_order(data, k):  # episodes of one length filter as one batch
+    for t, chunk in pool_order(data, k):  # episodes of one length filter as one batch
         xs = torch.from_numpy(np.stack([data.x[i][:t] for i in chunk]))
         us = torch.from_numpy(np.stack([data.u[i] for i in chunk]))
         states.append(model.filter(xs, us, sample=False)[:, k - 1 :].flatten(0, 1))

@@ -499,10 +499,10 @@ class DroneSimEnv(gymnasium.Env):
 
     @staticmethod
     def achieved_goal(obs) -> dict[str, np.ndarray]:
-        """The goal marker pose that the recorded observation ``obs`` (one step, raw) already
-        achieves: the craft's latest motion-capture pose (hindsight goal relabelling,
-        ``lssm_cli.data.relabel``)."""
-        return {"goal_pose": np.array(np.atleast_2d(obs["mocap_pose"])[-1], dtype=np.float64)}
+        """The goal marker pose that recorded observations ``obs`` (raw, the step's stacks,
+        leading axes) already achieve: the craft's latest motion-capture pose (hindsight goal
+        relabelling, ``lssm_cli.data.relabel``)."""
+        return {"goal_pose": np.array(np.asarray(obs["mocap_pose"])[..., -1, :], dtype=np.float64)}
 
     # ---------------------------------------------------------------- simulation
 

@@ -514,7 +514,7 @@ class PandaReachEnv(gymnasium.Env):
 
     @staticmethod
     def achieved_goal(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """The goal pose the recorded observation ``obs`` (one step, raw) already achieves:
+        """The goal pose recorded observations ``obs`` (raw, leading axes) already achieve:
         the end effector's (hindsight goal relabelling, ``lssm_cli.data.relabel``)."""
         return {"goal_position": np.array(obs["ee_position"], dtype=np.float64),
                 "goal_orientation": np.array(obs["ee_orientation"], dtype=np.float64)}

@@ -140,6 +140,7 @@ def policy_quiver(agent, robot, data, goal: tuple[float, float, float, float] = 
     import torch
 
     from lssm_cli.config.normalise import Normaliser
+    from lssm_cli.control.mbac import filtered_start_states, pool_episodes
     from lssm_cli.envs.drone import CAGE_HIGH, yaw_of_quaternion
 
     names = [a.name for a in robot.actions]
@@ -150,26 +151,16 @@ def policy_quiver(agent, robot, data, goal: tuple[float, float, float, float] = 
     marker = np.array([gx, gy, gz, 0.0, 0.0, np.sin(gyaw / 2), np.cos(gyaw / 2)])
     norm = Normaliser(robot)
     g = torch.as_tensor(norm.flatten({goal_stream.name: marker}, goal=True), dtype=torch.float32)
-    model, k = agent.model, agent.prev_actions
-    xy, vec = [], []
-    by_length: dict[int, list[int]] = {}
-    for i, u in enumerate(data.u):
-        by_length.setdefault(len(u), []).append(i)
+    # the start-state pool of policy training: every filtered state with the actions before it
+    states, _, prev, last = filtered_start_states(agent.model, data, agent.prev_actions)
     with torch.no_grad():
-        for t_len, idx in by_length.items():  # equal-length flights filter as one batch
-            us = torch.from_numpy(np.stack([data.u[i] for i in idx]))  # (E, T, A)
-            states = model.filter(torch.from_numpy(np.stack([data.x[i][:t_len] for i in idx])), us, sample=False)
-            last = torch.cat([torch.zeros_like(us[:, :1]), us[:, :-1]], 1)
-            padded = torch.cat([us.new_zeros(len(idx), k, us.shape[2]), us], 1)
-            prev = torch.cat([padded[:, j : j + t_len] for j in range(k)] or [us[..., :0]], -1)  # u_{t-k}, ..., u_{t-1}
-            n = len(idx) * t_len
-            cond = agent.condition(g.expand(n, -1), prev.reshape(n, -1))
-            act = norm.denormalise_action(agent.act(states.reshape(n, -1), cond, last.reshape(n, -1), sample=False).numpy())
-            pose = np.concatenate([np.asarray(data.raw[data.ids[i]].observations["mocap_pose"])[:t_len] for i in idx])
-            pose = pose[:, -1] if pose.ndim == 3 else pose  # the step's last measurement
-            xy.append(pose[:, :2])
-            vec.append(command_direction(act[:, roll_idx].mean(1), act[:, pitch_idx].mean(1), yaw_of_quaternion(pose[:, 3:7])))
-    xy, vec = np.concatenate(xy), np.concatenate(vec)
+        act = agent.act(states, agent.condition(g.expand(len(states), -1), prev), last, sample=False)
+    act = norm.denormalise_action(act.numpy())
+    k = getattr(agent.model.params, "init_steps", 1)
+    pose = np.concatenate([np.asarray(obs["mocap_pose"])[steps] for obs, steps in pool_episodes(data, k)])
+    pose = pose[:, -1] if pose.ndim == 3 else pose  # the step's last measurement
+    xy = pose[:, :2]
+    vec = command_direction(act[:, roll_idx].mean(1), act[:, pitch_idx].mean(1), yaw_of_quaternion(pose[:, 3:7]))
     half = float(CAGE_HIGH[0])
     edges = np.linspace(-half, half, cells + 1)
     ix = np.clip(np.digitize(xy[:, 0], edges) - 1, 0, cells - 1)

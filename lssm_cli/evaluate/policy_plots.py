@@ -62,6 +62,18 @@ def plot_returns(metrics_jsonl: str | Path, out: str | Path, key: str = "eval_re
     return Path(out)
 
 
+def _cage_from_above(ax, title: str) -> None:
+    """Axes showing drone-sim's cage from above, to scale."""
+    from lssm_cli.envs.drone import CAGE_HIGH, CAGE_LOW
+
+    ax.set_xlim(CAGE_LOW[0], CAGE_HIGH[0])
+    ax.set_ylim(CAGE_LOW[1], CAGE_HIGH[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+
+
 def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float = 0.3) -> list[Path]:
     """Fly-to-marker figures: position error over time of every flight with the mean and
     one standard deviation of the successful ones (thesis figures 3.6 and 3.7), and the
@@ -98,10 +110,7 @@ def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float =
         if i < len(PAIRS):
             gx, gy = PAIRS[i][1][:2]
             ax.plot(gx, gy, marker="*", ms=10, color=line.get_color())
-    ax.set_xlim(-1.5, 1.5)
-    ax.set_ylim(-1.5, 1.5)
-    ax.set_aspect("equal")
-    ax.set_title("flights from above (stars: goals)")
+    _cage_from_above(ax, "flights from above (stars: goals)")
     fig.tight_layout()
     top_path = out_dir / "flights_top.png"
     fig.savefig(top_path, dpi=80)
@@ -123,12 +132,7 @@ def plot_policy_quiver(quiver: dict, out: str | Path) -> Path:
         q = ax.quiver(c[:, 0], c[:, 1], d[:, 0], d[:, 1], mag / max(mag.max(), 1e-9), cmap="viridis", pivot="mid")
         fig.colorbar(q, ax=ax, label="relative command magnitude")
     ax.plot(*quiver["goal"][:2], marker="*", ms=14, color="red")
-    ax.set_xlim(-1.5, 1.5)
-    ax.set_ylim(-1.5, 1.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title("policy roll / pitch commands (star: goal)")
+    _cage_from_above(ax, "policy roll / pitch commands (star: goal)")
     fig.tight_layout()
     fig.savefig(out, dpi=80)
     plt.close(fig)
