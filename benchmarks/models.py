@@ -11,8 +11,9 @@ pairings of "equal latent size" (the flat state: SLDS [z, s], RSSM [h, z]):
   (b) thesis sizes: the SLDS ``thesis`` preset (state 128) vs the RSSM ``thesis`` preset
       (state 320) and vs the RSSM thesis preset with z 64, h 64 (state 128).
 The SLDS-DVBF trains with its default ``fused=true`` (the filter recursion as one autograd node
-with a hand-written backward, ``lssm_cli/models/slds_fused.py``); pairing (a) also shows it
-with ``fused=false`` (plain autograd) for reference.
+with a hand-written backward, ``lssm_cli/models/slds_fused.py``, its time loops in C++ where
+they build; ``LSSM_NATIVE=0`` measures the Python loops); pairing (a) also shows it with
+``fused=false`` (plain autograd) for reference.
 The baseline of each ratio is the RSSM measured in the same run; the target is SLDS/RSSM
 >= 1.5.
 
@@ -33,6 +34,7 @@ import torch
 
 from lssm_cli.models.base import Batch, LatentModel
 from lssm_cli.models.deploy import FastFilter
+from lssm_cli.models.native import fused_ops
 from lssm_cli.models.rssm import RSSM, RSSMParams
 from lssm_cli.models.slds import SLDSDVBF, SLDSParams
 
@@ -111,8 +113,9 @@ def training(args) -> None:
             "RSSM thesis z64 h64 (state 128)": rssm("thesis", z_dim=64, h_dim=64),
         },
     }
+    loops = "C++ (slds_fused.cpp)" if fused_ops() is not None else "Python (C++ loops off or not built)"
     print(f"training throughput: batch {args.batch} x {args.window} steps, {args.threads} torch threads, "
-          f"best of {args.repeats} x {args.train_steps} Adam steps")
+          f"best of {args.repeats} x {args.train_steps} Adam steps; fused recursion loops: {loops}")
     print(f"{'model':<34}{'state':>6}{'params':>10}{'seq steps/s':>13}{'SLDS/this':>11}")
     for title, models in pairings.items():
         rates = best_rates(models, batch, args.train_steps, args.repeats)

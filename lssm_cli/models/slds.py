@@ -59,7 +59,7 @@ class SLDSParams(ModelParams):
     temp_anneal_rate: float = Field(0.97, gt=0, le=1, description="Temperature factor per annealing period.")
     kl_samples: int = Field(10, ge=1, description="Monte Carlo samples of the Concrete KL.")
     beta: float = Field(0.1, ge=0, description="Scale of the switching KL (thesis 0.1).")
-    fused: bool = Field(True, description="Training: run filter steps t >= 3 as one autograd node with a hand-written backward (slds_fused.py; same values and gradients, faster); false: plain autograd.")
+    fused: bool = Field(True, description="Training: run filter steps t >= 3 as one autograd node with a hand-written backward (slds_fused.py, its loops in C++ where a compiler is found; same values and gradients, faster); false: plain autograd.")
 
 
 class _Consts(NamedTuple):

@@ -5,9 +5,11 @@ Why: at the sizes that train fast on a CPU the recursion is a chain of ~30 small
 per step, and plain autograd records, saves and replays every one of them. Here the forward
 runs without recording, and the backward walks back in time carrying only the recurrent
 gradients (of z_{t-1} and s_{t-1}); every parameter gradient is one matmul over all steps at
-the end. Same values and gradients as autograd (tested against it and with
-``torch.autograd.gradcheck``); about 1.3x faster training at small widths, no change at the
-thesis sizes, where the matmuls dominate (``benchmarks/models.py``).
+the end. The two time loops run in C++ where it can be built (slds_fused.cpp via native.py;
+the Python loops here are its reference and fallback). Same values and gradients as
+autograd (tested against it and with ``torch.autograd.gradcheck``); with the C++ loops about
+2x faster training at small widths, about 1.1-1.2x at the thesis sizes, where the matmuls
+dominate (``benchmarks/models.py``).
 
 Per step, from (z_{t-1}, s_{t-1}), the equations of ``SLDSDVBF.fuse_step``:
     pre   = g_u,t + z_{t-1} Wg_z + s_{t-1} Wg_s            (first layer of g(z, s, u))
@@ -27,6 +29,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from lssm_cli.models.native import fused_ops
+
 
 class FusedConfig(NamedTuple):
     concrete: bool
@@ -37,6 +41,7 @@ class FusedConfig(NamedTuple):
     m: int
     blocks: int  # residual blocks of the switching network
     min_var: float
+    native: bool = True  # the C++ loops (slds_fused.cpp) where they can be built
 
 
 def _mm_sum(a: Tensor, b: Tensor) -> Tensor:
@@ -45,6 +50,136 @@ def _mm_sum(a: Tensor, b: Tensor) -> Tensor:
 
 
 _relu_grad = torch.ops.aten.threshold_backward  # grad * (x > 0) in one op
+
+
+FWD_IN = ("gu", "zpm", "zp", "sa", "sb", "ns", "nz")
+FWD_W = ("wg_sz", "w_out_t", "b_out", "w_mix_t", "b_mix", "w_sys", "q_inf")  # then (w1_t, b1, w2_t, b2) per block
+FWD_OUT = ("szu", "mq", "vq", "mean", "raw", "s1", "s2", "ptz", "cz", "pts", "cs", "alpha", "xf", "each", "xin", "h1")
+GRADS = ("gz", "gs", "gmq", "gvq", "gmean", "galpha", "graw", "gs1", "gs2")
+BWD_IN = (*GRADS, "vq", "cz", "mean", "ptz", "nz", "alpha", "each", "raw", "sa", "sb", "ns", "s2", "cs", "pts", "xf",
+          "xin", "h1")
+BWD_W = ("q_inf", "v_sys", "w_mix", "w_out", "wg_sz_t")  # then (w1, w2) per block
+BWD_OUT = ("d_pre", "d_raw", "d_mean", "d_vt", "d_zpm", "d_zp", "d_sa", "d_sb", "d_la", "dxo", "dh1", "d_each", "dsz0")
+MIN_CHUNK = 16  # batch rows per thread of the native loops
+
+
+def _forward_loop(cfg: FusedConfig, ins: list[Tensor], w: list[Tensor], out: list[Tensor]) -> None:
+    """The forward time loop in Python: the reference for, and fallback of, ``forward_loop``
+    in slds_fused.cpp. Inputs ``FWD_IN`` (T, B, .), weights ``FWD_W``, outputs ``FWD_OUT``
+    written in place: ``szu`` (T + 1, B, S + Z + U) holds [s_{t-1}, z_{t-1}, u_{t-1}] in row t
+    (row 0 and the u columns filled by the caller), ``xf``, ``xin`` and ``h1`` (blocks, T, B,
+    hidden) the activations after the ReLU."""
+    i_ = dict(zip(FWD_IN, ins))
+    wg_sz, w_out_t, b_out, w_mix_t, b_mix, w_sys, q_inf, *bw = w
+    o = dict(zip(FWD_OUT, out))
+    sd, zd, m = cfg.s_dim, cfg.z_dim, cfg.m
+    szu = o["szu"]
+    for t in range(szu.shape[0] - 1):
+        prev = szu[t]
+        x = torch.addmm(i_["gu"][t], prev[:, : sd + zd], wg_sz)
+        for i in range(cfg.blocks):
+            w1t, b1, w2t, b2 = bw[4 * i : 4 * i + 4]
+            xr = torch.clamp_min(x, 0, out=o["xin"][i, t])
+            hr = torch.clamp_min(torch.addmm(b1, xr, w1t), 0, out=o["h1"][i, t])
+            x = torch.addmm(b2, hr, w2t).add_(x)
+        raw = torch.addmm(b_out, torch.clamp_min(x, 0, out=o["xf"][t]), w_out_t, out=o["raw"][t])
+        sa, sb, ns = i_["sa"][t], i_["sb"][t], i_["ns"][t]
+        if cfg.concrete:
+            s1 = torch.lerp(sa, raw, sb, out=o["s1"][t])  # posterior logits (eq. 2.5)
+            alpha = o["alpha"][t].copy_(torch.softmax((s1 + ns) / cfg.t_post, -1))
+            s = szu[t + 1, :, :sd].copy_(alpha)
+        else:
+            pts = torch.reciprocal(torch.nn.functional.softplus(raw[:, sd:]) + cfg.min_var, out=o["pts"][t])
+            s2 = torch.reciprocal(sb + pts, out=o["s2"][t])
+            s1 = torch.mul(s2, torch.addcmul(sa, raw[:, :sd], pts, out=o["cs"][t]), out=o["s1"][t])
+            s = szu[t + 1, :, :sd].copy_(torch.addcmul(s1, s2.sqrt(), ns))
+            logits = torch.addmm(b_mix, s, w_mix_t)
+            alpha = o["alpha"][t].copy_(logits.sigmoid() if cfg.sigmoid else torch.softmax(logits, -1))
+        each = torch.mm(prev[:, sd:], w_sys, out=o["each"][t]).view(-1, m, zd)  # [A_i | B_i] [z, u] (eq. 2.4)
+        mean = o["mean"][t].copy_(torch.bmm(alpha.unsqueeze(1), each).squeeze(1))
+        ptz = torch.reciprocal(alpha @ q_inf, out=o["ptz"][t])
+        vq = torch.reciprocal(i_["zp"][t] + ptz, out=o["vq"][t])
+        mq = torch.mul(vq, torch.addcmul(i_["zpm"][t], mean, ptz, out=o["cz"][t]), out=o["mq"][t])
+        szu[t + 1, :, sd : sd + zd] = torch.addcmul(mq, vq.sqrt(), i_["nz"][t])
+
+
+def _backward_loop(cfg: FusedConfig, ins: list[Tensor], w: list[Tensor], out: list[Tensor]) -> None:
+    """The backward time loop in Python (reference for, and fallback of, ``backward_loop`` in
+    slds_fused.cpp): inputs ``BWD_IN``, weights ``BWD_W``, outputs ``BWD_OUT`` written in
+    place; ``dsz0`` is the gradient of [s_0, z_0] (the carried state before the window)."""
+    p = dict(zip(BWD_IN, ins))
+    q_inf, v_sys, w_mix, w_out, wg_sz_t, *bw = w
+    d = dict(zip(BWD_OUT, out))
+    b, zd, sd, m = d["dsz0"].shape[0], cfg.z_dim, cfg.s_dim, cfg.m
+    dsz, dz_sys = torch.zeros_like(d["dsz0"]), torch.zeros_like(d["dsz0"][:, sd:])
+    for t in reversed(range(p["gz"].shape[0])):
+        # z_t = m_q + sqrt(v_q) eps, m_q = v_q c_z, c_z = pm_meas + mean / v_trans, v_q = 1 / (p_meas + 1 / v_trans)
+        vq, cz, ptz = p["vq"][t], p["cz"][t], p["ptz"][t]
+        dzt = p["gz"][t] + dsz[:, sd:] + dz_sys
+        dmq = p["gmq"][t] + dzt
+        dvq = p["gvq"][t] + dzt * (0.5 * p["nz"][t] / vq.sqrt()) + dmq * cz
+        dcz = torch.mul(dmq, vq, out=d["d_zpm"][t])
+        dden = torch.mul(-dvq, vq.square(), out=d["d_zp"][t])
+        dv = torch.mul(-(dden + dcz * p["mean"][t]), ptz.square(), out=d["d_vt"][t])
+        dmean = torch.addcmul(p["gmean"][t], dcz, ptz, out=d["d_mean"][t])
+        # v_trans = alpha Q_inf, mean = sum_i alpha_i each_i
+        alpha = p["alpha"][t]
+        dalpha = p["galpha"][t] + dv @ q_inf.t() + torch.bmm(p["each"][t].view(b, m, zd), dmean.unsqueeze(2)).squeeze(2)
+        d["d_each"][t] = (alpha.unsqueeze(2) * dmean.unsqueeze(1)).view(b, m * zd)
+        dz_sys = torch.bmm(alpha.unsqueeze(1), (dmean @ v_sys).view(b, m, zd)).squeeze(1)
+        raw, draw, ds = p["raw"][t], d["d_raw"][t], dsz[:, :sd]
+        if cfg.concrete:
+            dst = p["gs"][t] + ds + dalpha
+            dlog = p["gs1"][t] + (dst - (dst * alpha).sum(-1, keepdim=True)) * alpha / cfg.t_post
+            sb = p["sb"][t]
+            torch.addcmul(p["graw"][t], dlog, sb, out=draw)
+            torch.mul(dlog, 1 - sb, out=d["d_sa"][t])
+            torch.mul(dlog, raw - p["sa"][t], out=d["d_sb"][t])
+        else:
+            if cfg.sigmoid:
+                dl = torch.mul(dalpha * alpha, 1 - alpha, out=d["d_la"][t])
+            else:
+                dl = torch.mul(dalpha - (dalpha * alpha).sum(-1, keepdim=True), alpha, out=d["d_la"][t])
+            dst = p["gs"][t] + torch.addmm(ds, dl, w_mix)
+            s2, pts = p["s2"][t], p["pts"][t]
+            dmqs = p["gs1"][t] + dst
+            dvqs = p["gs2"][t] + dst * (0.5 * p["ns"][t] / s2.sqrt()) + dmqs * p["cs"][t]
+            dcs = torch.mul(dmqs, s2, out=d["d_sa"][t])
+            dden_s = torch.mul(-dvqs, s2.square(), out=d["d_sb"][t])
+            dvp = -(dden_s + dcs * raw[:, :sd]) * pts.square()
+            torch.addcmul(p["graw"][t][:, :sd], dcs, pts, out=draw[:, :sd])
+            torch.addcmul(p["graw"][t][:, sd:], dvp, torch.sigmoid(raw[:, sd:]), out=draw[:, sd:])  # softplus'
+        # raw = W_out relu(blocks(pre)) + b_out
+        dx = _relu_grad(draw @ w_out, p["xf"][t], 0)
+        for i in reversed(range(cfg.blocks)):
+            w1, w2 = bw[2 * i : 2 * i + 2]
+            d["dxo"][i, t] = dx
+            dh = d["dh1"][i, t].copy_(_relu_grad(dx @ w2, p["h1"][i, t], 0))
+            dx = dx + _relu_grad(dh @ w1, p["xin"][i, t], 0)
+        d["d_pre"][t] = dx
+        dsz = dx @ wg_sz_t
+    d["dsz0"].copy_(dsz)
+    d["dsz0"][:, sd:] += dz_sys
+
+
+def _loops(native: bool):
+    """(forward, backward) loop functions: the C++ ones (rows split over the intra-op
+    threads) where ``native`` and they could be built, else the Python ones."""
+    ops = fused_ops() if native else None
+    if ops is None:
+        return _forward_loop, _backward_loop
+
+    def chunks(b: int) -> int:
+        return max(1, min(torch.get_num_threads(), b // MIN_CHUNK))
+
+    def forward(cfg, ins, w, out):
+        ops.forward_loop(ins, w, out, cfg.concrete, cfg.sigmoid, cfg.t_post, cfg.min_var, cfg.blocks,
+                         chunks(ins[0].shape[1]))
+
+    def backward(cfg, ins, w, out):
+        ops.backward_loop(ins, w, out, cfg.concrete, cfg.sigmoid, cfg.t_post, cfg.blocks, chunks(ins[0].shape[1]))
+
+    return forward, backward
 
 
 class FusedRecursion(torch.autograd.Function):
@@ -57,175 +192,80 @@ class FusedRecursion(torch.autograd.Function):
     alpha, the raw prior parameters of s, and the switching posterior statistics (Gaussian:
     mean and variance; Concrete: the posterior logits and an empty (T, B, 0) tensor).
 
-    Only the recursion runs step by step: B_i u_{t-1} for all steps is one matmul before the
-    loop; results go straight into preallocated (T, B, .) buffers; the local derivatives the
-    backward needs are computed for all steps at once after the forward loop; and every
-    parameter gradient (and that of u_{t-1}) is one matmul over all steps after the backward
-    loop."""
+    Only the recursion runs step by step (``_forward_loop``, ``_backward_loop``, or their C++
+    versions in slds_fused.cpp where ``cfg.native``), writing into preallocated (T, B, .)
+    buffers; the derivatives of the elementwise steps are formed inside the backward loop
+    from the saved forward values; every parameter gradient (and that of u_{t-1}) is one
+    matmul over all steps after it."""
 
     @staticmethod
     def forward(ctx, cfg: FusedConfig, z0, s0, g_u, u_prev, zpm, zp, sa, sb, ns, nz,
                 wg_z, wg_s, w_out, b_out, w_mix, b_mix, w_sys, q_inf, *blocks):
         n_t, b = g_u.shape[:2]
-        zd, sd, m = cfg.z_dim, cfg.s_dim, cfg.m
-        bu = (u_prev @ w_sys[zd:]).unbind(0)  # B_i u_{t-1}, all steps at once
-        w_z = w_sys[:zd]
-        bl = [(w1.t(), b1, w2.t(), b2) for w1, b1, w2, b2 in (blocks[4 * i : 4 * i + 4] for i in range(cfg.blocks))]
-        w_out_t = w_out.t()
-        w_mix_t = None if w_mix is None else w_mix.t()
+        zd, sd, m, nb = cfg.z_dim, cfg.s_dim, cfg.m, cfg.blocks
+        hidden = g_u.shape[-1]
 
         def new(*shape):
             return z0.new_empty(n_t, b, *shape)
 
-        out = dict(z=new(zd), s=new(sd), mq=new(zd), vq=new(zd), mean=new(zd), raw=new(w_out.shape[0]), s1=new(sd),
-                   s2=new(0 if cfg.concrete else sd), ptz=new(zd), cz=new(zd))
-        if not cfg.concrete:
-            out.update(pts=new(sd), cs=new(sd))
-        v = {k: t.unbind(0) for k, t in out.items()}
-        mean3 = out["mean"].unsqueeze(2).unbind(0)  # (B, 1, Z) views for bmm's out
-        gu, zpm_, zp_, sa_, sb_, ns_, nz_ = (t.unbind(0) for t in (g_u, zpm, zp, sa, sb, ns, nz))
-        alphas, xfs, eachs = [], [], []  # per-step lists where a (T, B, .) buffer is not needed
-        xin: list[list[Tensor]] = [[] for _ in bl]
-        h1s: list[list[Tensor]] = [[] for _ in bl]
-        z, s = z0, s0
-        for t in range(n_t):
-            x = torch.addmm(torch.addmm(gu[t], z, wg_z), s, wg_s)
-            for i, (w1t, b1, w2t, b2) in enumerate(bl):
-                xin[i].append(x)
-                h1 = torch.addmm(b1, x.relu(), w1t)
-                h1s[i].append(h1)
-                x = torch.addmm(b2, h1.relu(), w2t).add_(x)
-            xfs.append(x)
-            raw = torch.addmm(b_out, x.relu(), w_out_t, out=v["raw"][t])
-            if cfg.concrete:
-                s1 = torch.lerp(sa_[t], raw, sb_[t], out=v["s1"][t])  # posterior logits (eq. 2.5)
-                alpha = torch.softmax((s1 + ns_[t]).div_(cfg.t_post), -1)
-                s = v["s"][t].copy_(alpha)
-            else:
-                pts = torch.reciprocal(torch.nn.functional.softplus(raw)[:, sd:] + cfg.min_var, out=v["pts"][t])
-                s2 = torch.reciprocal(sb_[t] + pts, out=v["s2"][t])
-                s1 = torch.mul(s2, torch.addcmul(sa_[t], raw[:, :sd], pts, out=v["cs"][t]), out=v["s1"][t])
-                s = torch.addcmul(s1, s2.sqrt(), ns_[t], out=v["s"][t])
-                alpha = torch.addmm(b_mix, s, w_mix_t)
-                alpha = alpha.sigmoid_() if cfg.sigmoid else torch.softmax(alpha, -1)
-            alphas.append(alpha)
-            each = (z @ w_z).add_(bu[t]).view(b, m, zd)  # (addmm is slower)
-            eachs.append(each)
-            mean = torch.bmm(alpha.unsqueeze(1), each, out=mean3[t]).squeeze(1)
-            ptz = torch.reciprocal(alpha @ q_inf, out=v["ptz"][t])
-            vq = torch.reciprocal(zp_[t] + ptz, out=v["vq"][t])
-            mq = torch.mul(vq, torch.addcmul(zpm_[t], mean, ptz, out=v["cz"][t]), out=v["mq"][t])
-            z = torch.addcmul(mq, vq.sqrt(), nz_[t], out=v["z"][t])
-        out["alpha"] = torch.stack(alphas)
-        out["xf"] = torch.stack(xfs)
-        # local derivatives for the backward, all steps at once
-        out["hz"] = nz.mul(0.5).mul_(out["vq"].rsqrt())  # d z / d v_q = eps / (2 sqrt(v_q))
-        out["nvq2"] = out["vq"].square().neg_()  # d v_q / d p_meas
-        out["nptz2"] = out["ptz"].square().neg_()  # d (1 / v_trans) / d v_trans
-        if cfg.concrete:
-            out["s_tau"] = out["s"] / cfg.t_post
-            out["one_m_gamma"] = 1 - sb
-            out["raw_m_a"] = out["raw"] - sa
-        else:
-            out["hs"] = ns.mul(0.5).mul_(out["s2"].rsqrt())
-            out["ns2"] = out["s2"].square().neg_()
-            out["npts2"] = out["pts"].square().neg_()
-            out["sig"] = torch.sigmoid(out["raw"][..., sd:])  # softplus'
-            out["mp"] = out["raw"][..., :sd]
+        empty = z0.new_empty(0)
+        szu = z0.new_empty(n_t + 1, b, sd + zd + u_prev.shape[-1])
+        szu[0, :, :sd], szu[0, :, sd : sd + zd] = s0, z0
+        szu[:n_t, :, sd + zd :], szu[n_t, :, sd + zd :] = u_prev, 0
+        gaussian = () if cfg.concrete else (sd,)
+        o = dict(szu=szu, mq=new(zd), vq=new(zd), mean=new(zd), raw=new(w_out.shape[0]), s1=new(sd),
+                 s2=new(0 if cfg.concrete else sd), ptz=new(zd), cz=new(zd),
+                 pts=new(*gaussian) if gaussian else empty, cs=new(*gaussian) if gaussian else empty,
+                 alpha=new(m), xf=new(hidden), each=new(m * zd), xin=z0.new_empty(nb, n_t, b, hidden),
+                 h1=z0.new_empty(nb, n_t, b, hidden))
+        ins = [t.detach().contiguous() for t in (g_u, zpm, zp, sa, sb, ns, nz)]
+        bw = [x for w1, b1, w2, b2 in (blocks[4 * i : 4 * i + 4] for i in range(nb)) for x in (w1.t(), b1, w2.t(), b2)]
+        w = [torch.cat([wg_s, wg_z]), w_out.t(), b_out, empty if w_mix is None else w_mix.t(),
+             empty if b_mix is None else b_mix, w_sys, q_inf.contiguous(), *bw]
+        forward_loop, _ = _loops(cfg.native)
+        forward_loop(cfg, ins, [x.detach() for x in w], [o[k] for k in FWD_OUT])
+        z, s = szu[1:, :, sd : sd + zd].contiguous(), szu[1:, :, :sd].contiguous()
         # everything goes through save_for_backward: outputs kept as ctx attributes would form a
         # reference cycle (output -> grad_fn -> ctx -> output) that is never freed
-        inputs = (z0, s0, u_prev, sb, wg_z, wg_s, w_out, w_sys, q_inf, *(() if w_mix is None else (w_mix,)), *blocks)
-        ctx.cfg, ctx.keys, ctx.n_inputs = cfg, list(out), len(inputs)
-        ctx.save_for_backward(*inputs, *out.values(), *(torch.stack(x) for x in xin), *(torch.stack(h) for h in h1s), *eachs)
-        alpha_out = out["alpha"].clone() if cfg.concrete else out["alpha"]  # not the same tensor as s
-        return out["z"], out["s"], out["mq"], out["vq"], out["mean"], alpha_out, out["raw"], out["s1"], out["s2"]
+        inputs = (u_prev, sa, sb, ns, nz, wg_z, wg_s, w_out, w_sys, q_inf, *(() if w_mix is None else (w_mix,)), *blocks)
+        keys = ("szu", "vq", "cz", "mean", "ptz", "alpha", "each", "raw", "s2", "cs", "pts", "xf", "xin", "h1")
+        ctx.cfg, ctx.keys, ctx.n_inputs = cfg, keys, len(inputs)
+        ctx.save_for_backward(*inputs, *(o[k] for k in keys), s)
+        alpha_out = o["alpha"].clone() if cfg.concrete else o["alpha"]  # not the same tensor as s
+        return z, s, o["mq"], o["vq"], o["mean"], alpha_out, o["raw"], o["s1"], o["s2"]
 
     @staticmethod
     def backward(ctx, *grads):
         cfg, saved = ctx.cfg, ctx.saved_tensors
-        n_in, n_out, nb = ctx.n_inputs, len(ctx.keys), cfg.blocks
-        z0, s0, u_prev, sb, wg_z, wg_s, w_out, w_sys, q_inf, *rest = saved[:n_in]
+        n_in = ctx.n_inputs
+        u_prev, sa, sb, ns, nz, wg_z, wg_s, w_out, w_sys, q_inf, *rest = saved[:n_in]
         w_mix, blocks = (None, rest) if cfg.concrete else (rest[0], rest[1:])
-        o = dict(zip(ctx.keys, saved[n_in : n_in + n_out]))
-        xin_all = saved[n_in + n_out : n_in + n_out + nb]
-        h1_all = saved[n_in + n_out + nb : n_in + n_out + 2 * nb]
-        eachs = saved[n_in + n_out + 2 * nb :]
-        bl = [(w1, w2) for w1, _, w2, _ in (blocks[4 * i : 4 * i + 4] for i in range(cfg.blocks))]
+        o = dict(zip(ctx.keys, saved[n_in:-1]), sa=sa, sb=sb, ns=ns, nz=nz)
+        s_out = saved[-1]
         n_t, b = u_prev.shape[:2]
-        zd, sd, m = cfg.z_dim, cfg.s_dim, cfg.m
-        gz, gs, gmq, gvq, gmean, galpha, graw, gs1, gs2 = (g.unbind(0) for g in grads)
-        p = {k: t.unbind(0) for k, t in o.items()}
-        xin = [x.unbind(0) for x in xin_all]
-        h1 = [h.unbind(0) for h in h1_all]
-        wg_z_t, wg_s_t, q_inf_t = wg_z.t(), wg_s.t(), q_inf.t()
+        zd, sd, m, nb = cfg.z_dim, cfg.s_dim, cfg.m, cfg.blocks
+        empty = u_prev.new_empty(0)
+        ins = [g.contiguous() for g in grads] + [o[k] for k in BWD_IN[len(GRADS):]]
         # dz of the transition: sum_i alpha_i A_i^T dmean = alpha (dmean V), V[k, i, j] = A_i[k, j]
         v_sys = w_sys[:zd].view(zd, m, zd).permute(2, 1, 0).reshape(zd, m * zd)
-
-        def new(like):
-            return torch.empty_like(like)
-
-        d = dict(pre=new(o["xf"]), raw=new(o["raw"]), mean=new(o["mean"]), vt=new(o["mean"]), zpm=new(o["mean"]),
-                 zp=new(o["mean"]), sa=new(o["s1"]), sb=new(sb), la=None if cfg.concrete else new(o["alpha"]))
-        dv_ = {k: t.unbind(0) for k, t in d.items() if t is not None}
-        raw_m, raw_v = d["raw"][..., :sd].unbind(0), d["raw"][..., sd:].unbind(0)
-        dxo = [new(x) for x in xin_all]
-        dh1 = [new(h) for h in h1_all]
-        dxo_, dh1_ = [x.unbind(0) for x in dxo], [h.unbind(0) for h in dh1]
-        dz, ds = torch.zeros_like(z0), torch.zeros_like(s0)
-        for t in reversed(range(n_t)):
-            # z_t = m_q + sqrt(v_q) eps, m_q = v_q (pm_meas + mean / v_trans), v_q = 1 / (p_meas + 1 / v_trans)
-            dzt = gz[t] + dz
-            dmq = gmq[t] + dzt
-            dvq = torch.addcmul(torch.addcmul(gvq[t], dzt, p["hz"][t]), dmq, p["cz"][t])
-            dcz = torch.mul(dmq, p["vq"][t], out=dv_["zpm"][t])
-            dden = torch.mul(dvq, p["nvq2"][t], out=dv_["zp"][t])
-            dv = torch.mul(torch.addcmul(dden, dcz, p["mean"][t]), p["nptz2"][t], out=dv_["vt"][t])
-            dmean = torch.addcmul(gmean[t], dcz, p["ptz"][t], out=dv_["mean"][t])
-            # v_trans = alpha Q_inf, mean = sum_i alpha_i (A_i z + B_i u)
-            alpha = p["alpha"][t]
-            dalpha = torch.addmm(galpha[t], dv, q_inf_t).add_(torch.bmm(eachs[t], dmean.unsqueeze(2)).squeeze(2))
-            dz_sys = torch.bmm(alpha.unsqueeze(1), (dmean @ v_sys).view(b, m, zd)).squeeze(1)
-            if cfg.concrete:
-                dst = (gs[t] + ds).add_(dalpha)
-                dlog = torch.addcmul(gs1[t], dst - (dst * alpha).sum(-1, keepdim=True), p["s_tau"][t])
-                gamma = sb[t]
-                torch.addcmul(graw[t], dlog, gamma, out=dv_["raw"][t])
-                torch.mul(dlog, p["one_m_gamma"][t], out=dv_["sa"][t])
-                torch.mul(dlog, p["raw_m_a"][t], out=dv_["sb"][t])
-            else:
-                if cfg.sigmoid:
-                    dl = torch.mul(dalpha * alpha, 1 - alpha, out=dv_["la"][t])
-                else:
-                    dl = torch.mul(dalpha - (dalpha * alpha).sum(-1, keepdim=True), alpha, out=dv_["la"][t])
-                dst = torch.addmm(gs[t] + ds, dl, w_mix)
-                dmqs = gs1[t] + dst
-                dvqs = torch.addcmul(torch.addcmul(gs2[t], dst, p["hs"][t]), dmqs, p["cs"][t])
-                dcs = torch.mul(dmqs, p["s2"][t], out=dv_["sa"][t])
-                dden_s = torch.mul(dvqs, p["ns2"][t], out=dv_["sb"][t])
-                dvp = torch.addcmul(dden_s, dcs, p["mp"][t]).mul_(p["npts2"][t])
-                torch.addcmul(graw[t][:, :sd], dcs, p["pts"][t], out=raw_m[t])
-                torch.addcmul(graw[t][:, sd:], dvp, p["sig"][t], out=raw_v[t])
-            # raw = W_out relu(blocks(pre)) + b_out
-            dx = _relu_grad(dv_["raw"][t] @ w_out, p["xf"][t], 0)
-            for i in reversed(range(cfg.blocks)):
-                w1, w2 = bl[i]
-                dxo_[i][t].copy_(dx)
-                dh = _relu_grad(dx @ w2, h1[i][t], 0)
-                dh1_[i][t].copy_(dh)
-                dx = dx + _relu_grad(dh @ w1, xin[i][t], 0)
-            dv_["pre"][t].copy_(dx)
-            dz = torch.addmm(dz_sys, dx, wg_z_t)
-            ds = dx @ wg_s_t
+        bw = [x for w1, _, w2, _ in (blocks[4 * i : 4 * i + 4] for i in range(nb)) for x in (w1, w2)]
+        w = [q_inf.contiguous(), v_sys, empty if w_mix is None else w_mix, w_out, torch.cat([wg_s, wg_z]).t(), *bw]
+        mean, like = o["mean"], torch.empty_like
+        d = dict(d_pre=like(o["xf"]), d_raw=like(o["raw"]), d_mean=like(mean), d_vt=like(mean), d_zpm=like(mean),
+                 d_zp=like(mean), d_sa=like(sa), d_sb=like(sb), d_la=empty if cfg.concrete else like(o["alpha"]),
+                 dxo=like(o["xin"]), dh1=like(o["h1"]), d_each=like(o["each"]), dsz0=u_prev.new_empty(b, sd + zd))
+        _, backward_loop = _loops(cfg.native)
+        backward_loop(cfg, ins, [x.detach() for x in w], [d[k] for k in BWD_OUT])
         # parameter gradients (and that of u_{t-1}): one matmul over all steps each
-        deach = (o["alpha"].unsqueeze(3) * d["mean"].unsqueeze(2)).view(n_t, b, m * zd)
-        z_prev = torch.cat([z0.unsqueeze(0), o["z"][:-1]])
-        s_prev = torch.cat([s0.unsqueeze(0), o["s"][:-1]])
+        prev = o["szu"][:-1]  # [s_{t-1}, z_{t-1}, u_{t-1}]
+        d_sz = _mm_sum(prev[..., : sd + zd], d["d_pre"])
         d_blocks = []
-        for i in range(cfg.blocks):
-            d_blocks += [_mm_sum(dh1[i], xin_all[i].relu()), dh1[i].sum((0, 1)),
-                         _mm_sum(dxo[i], h1_all[i].relu()), dxo[i].sum((0, 1))]
-        d_mix = (None, None) if cfg.concrete else (_mm_sum(d["la"], o["s"]), d["la"].sum((0, 1)))
-        d_sys = torch.cat([_mm_sum(z_prev, deach), _mm_sum(u_prev, deach)])
-        return (None, dz, ds, d["pre"], deach @ w_sys[zd:].t(), d["zpm"], d["zp"], d["sa"], d["sb"], None, None,
-                _mm_sum(z_prev, d["pre"]), _mm_sum(s_prev, d["pre"]), _mm_sum(d["raw"], o["xf"].relu()),
-                d["raw"].sum((0, 1)), *d_mix, d_sys, _mm_sum(o["alpha"], d["vt"]), *d_blocks)
+        for i in range(nb):
+            dh1, dxo = d["dh1"][i], d["dxo"][i]
+            d_blocks += [_mm_sum(dh1, o["xin"][i]), dh1.sum((0, 1)), _mm_sum(dxo, o["h1"][i]), dxo.sum((0, 1))]
+        d_mix = (None, None) if cfg.concrete else (_mm_sum(d["d_la"], s_out), d["d_la"].sum((0, 1)))
+        d_each = d["d_each"]
+        return (None, d["dsz0"][:, sd:], d["dsz0"][:, :sd], d["d_pre"], d_each @ w_sys[zd:].t(), d["d_zpm"],
+                d["d_zp"], d["d_sa"], d["d_sb"], None, None, d_sz[sd:], d_sz[:sd], _mm_sum(d["d_raw"], o["xf"]),
+                d["d_raw"].sum((0, 1)), *d_mix, _mm_sum(prev[..., sd:], d_each), _mm_sum(o["alpha"], d["d_vt"]),
+                *d_blocks)

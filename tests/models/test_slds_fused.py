@@ -1,6 +1,9 @@
-"""The fused filter recursion (slds_fused.py) against autograd."""
+"""The fused filter recursion (slds_fused.py) against autograd, and its C++ loops
+(slds_fused.cpp) against the Python ones."""
 
 import gc
+import shutil
+import warnings
 import weakref
 
 import pytest
@@ -8,6 +11,7 @@ import torch
 
 from lssm_cli.models.base import Batch
 from lssm_cli.models.slds import SLDSDVBF, SLDSParams
+from lssm_cli.models import native, slds_fused
 from lssm_cli.models.slds_fused import FusedConfig, FusedRecursion
 
 torch.set_num_threads(1)
@@ -16,16 +20,16 @@ CASES = [dict(), dict(mixing="sigmoid"), dict(blocks=0), dict(blocks=2), dict(sw
          dict(s_meas="backward")]
 
 
-def _inputs(concrete: bool, sigmoid: bool, blocks: int, seed: int = 0):
+def _inputs(concrete: bool, sigmoid: bool, blocks: int, seed: int = 0, b: int = 3, dtype=D):
     g = torch.Generator().manual_seed(seed)
-    t_len, b, z, m, u, h = 4, 3, 3, 3, 2, 5
+    t_len, z, m, u, h = 4, 3, 3, 2, 5
     s = m if concrete else 2
-    r = lambda *shape: (0.5 * torch.randn(*shape, generator=g, dtype=D)).requires_grad_()  # noqa: E731
-    pos = lambda *shape: (torch.rand(*shape, generator=g, dtype=D) + 0.5).requires_grad_()  # noqa: E731
-    s0 = torch.softmax(torch.randn(b, s, generator=g, dtype=D), -1).requires_grad_() if concrete else r(b, s)
-    s_meas = (r(t_len, b, s), torch.rand(t_len, b, s, generator=g, dtype=D).requires_grad_()) if concrete \
+    r = lambda *shape: (0.5 * torch.randn(*shape, generator=g, dtype=dtype)).requires_grad_()  # noqa: E731
+    pos = lambda *shape: (torch.rand(*shape, generator=g, dtype=dtype) + 0.5).requires_grad_()  # noqa: E731
+    s0 = torch.softmax(torch.randn(b, s, generator=g, dtype=dtype), -1).requires_grad_() if concrete else r(b, s)
+    s_meas = (r(t_len, b, s), torch.rand(t_len, b, s, generator=g, dtype=dtype).requires_grad_()) if concrete \
         else (r(t_len, b, s), pos(t_len, b, s))
-    noise = (torch.randn(t_len, b, s, generator=g, dtype=D), torch.randn(t_len, b, z, generator=g, dtype=D))
+    noise = (torch.randn(t_len, b, s, generator=g, dtype=dtype), torch.randn(t_len, b, z, generator=g, dtype=dtype))
     n_out = m if concrete else 2 * s
     mix = (None, None) if concrete else (r(m, s), r(m))
     block_params = [p for _ in range(blocks) for p in (r(h, h), r(h), r(h, h), r(h))]
@@ -34,9 +38,16 @@ def _inputs(concrete: bool, sigmoid: bool, blocks: int, seed: int = 0):
                  r(z, h), r(s, h), r(n_out, h), r(n_out), *mix, r(z + u, m * z), pos(m, z), *block_params)
 
 
-@pytest.mark.parametrize("concrete,sigmoid,blocks", [(False, False, 1), (False, True, 0), (False, False, 2), (True, False, 1)])
-def test_hand_written_backward_passes_gradcheck(concrete, sigmoid, blocks):
+CONFIGS = [(False, False, 1), (False, True, 0), (False, False, 2), (True, False, 1)]
+needs_compiler = pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
+                                    reason="no C++ compiler: the native loops cannot be built")
+
+
+@pytest.mark.parametrize("concrete,sigmoid,blocks", CONFIGS)
+@pytest.mark.parametrize("use_native", [False, pytest.param(True, marks=needs_compiler)])
+def test_hand_written_backward_passes_gradcheck(concrete, sigmoid, blocks, use_native):
     cfg, inputs = _inputs(concrete, sigmoid, blocks)
+    cfg = cfg._replace(native=use_native)
 
     def f(*args):
         return tuple(o for o in FusedRecursion.apply(cfg, *args) if o.numel())
@@ -80,3 +91,49 @@ def test_outputs_are_freed_after_backward():
     del outs
     gc.collect()
     assert ref() is None
+
+
+@needs_compiler
+@pytest.mark.parametrize("concrete,sigmoid,blocks", CONFIGS)
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
+def test_native_loops_equal_the_python_loops_with_rows_split_over_threads(concrete, sigmoid, blocks, dtype, tol,
+                                                                          monkeypatch):
+    assert native.fused_ops() is not None, "the native loops did not build"
+    monkeypatch.setattr(slds_fused, "MIN_CHUNK", 1)  # 5 rows over 3 threads: chunks of 1, 2 and 2 rows
+    threads = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        results = []
+        for use_native in (False, True):
+            cfg, inputs = _inputs(concrete, sigmoid, blocks, seed=3, b=5, dtype=dtype)
+            outs = FusedRecursion.apply(cfg._replace(native=use_native), *inputs)
+            torch.manual_seed(7)
+            weights = [torch.randn_like(o) for o in outs]
+            leaves = [x for x in inputs if x is not None and x.requires_grad]
+            grads = torch.autograd.grad(sum((o * wt).sum() for o, wt in zip(outs, weights)), leaves)
+            results.append((outs, grads))
+    finally:
+        torch.set_num_threads(threads)
+    (o_py, g_py), (o_nat, g_nat) = results
+    for a, b in zip(o_py + g_py, o_nat + g_nat):
+        assert a.dtype == b.dtype == dtype
+        torch.testing.assert_close(b, a, rtol=tol, atol=tol)
+
+
+def test_native_build_failure_falls_back_to_python_with_one_warning(monkeypatch, tmp_path):
+    monkeypatch.setattr(native, "_loaded", {})
+    monkeypatch.setenv("LSSM_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    with pytest.warns(UserWarning, match="native SLDS-DVBF loops unavailable"):
+        assert native.fused_ops() is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert native.fused_ops() is None  # decided once per process
+        forward, backward = slds_fused._loops(True)
+    assert (forward, backward) == (slds_fused._forward_loop, slds_fused._backward_loop)
+    assert not list(tmp_path.glob("native/*.so"))  # nothing half-built left behind
+    monkeypatch.setattr(native, "_loaded", {})
+    monkeypatch.setenv("LSSM_NATIVE", "0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert native.fused_ops() is None  # turned off: no warning

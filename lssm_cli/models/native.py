@@ -1,0 +1,95 @@
+"""Build and load the C++ loops of the fused SLDS-DVBF recursion (``slds_fused.cpp``).
+
+Built on first use with the system C++ compiler against the installed torch (about 20 s,
+once per torch version), cached as ``~/.cache/lssm/native/<hash>.so`` (``LSSM_CACHE_DIR``
+moves it); written to a temporary file and renamed, so a killed build leaves nothing
+half-written and concurrent builds are harmless. Where no compiler is found or the build
+fails, training falls back to the Python loops (same values, slower) with one warning.
+``LSSM_NATIVE=0`` turns the native loops off.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+import tempfile
+import warnings
+from pathlib import Path
+
+SOURCE = Path(__file__).with_name("slds_fused.cpp")
+_loaded: dict[str, object] = {}
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("LSSM_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "lssm")
+    return Path(root) / "native"
+
+
+def _compile_command(src: Path, out: Path) -> list[str]:
+    import torch
+    from torch.utils import cpp_extension
+
+    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+    if cxx is None:
+        raise RuntimeError("no C++ compiler found (c++ or g++; set CXX)")
+    abi = int(torch._C._GLIBCXX_USE_CXX11_ABI)
+    lib = cpp_extension.library_paths()[0]
+    return [cxx, "-O3", "-std=c++20", "-fPIC", "-shared", "-fopenmp", f"-D_GLIBCXX_USE_CXX11_ABI={abi}",
+            *(f"-I{p}" for p in cpp_extension.include_paths()), f"-I{sysconfig.get_paths()['include']}",
+            str(src), "-o", str(out), f"-L{lib}", f"-Wl,-rpath,{lib}", "-lc10", "-ltorch_cpu", "-ltorch"]
+
+
+def _library_path() -> Path:
+    """Cache path keyed by the source, the compile command (compiler, flags, torch's
+    headers and libraries) and the torch and Python versions."""
+    import torch
+
+    cmd = " ".join(_compile_command(SOURCE, Path("out.so")))
+    key = hashlib.sha256(SOURCE.read_bytes() + cmd.encode() + torch.__version__.encode() + sys.version.encode())
+    return cache_dir() / f"lssm_fused_{key.hexdigest()[:16]}.so"
+
+
+def build() -> Path:
+    """Compile ``slds_fused.cpp`` unless this build of it is cached."""
+    path = _library_path()
+    if path.exists():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
+    os.close(fd)
+    try:
+        try:
+            res = subprocess.run(_compile_command(SOURCE, Path(tmp)), capture_output=True, text=True)
+        except OSError as e:  # the compiler named by CXX cannot be run
+            raise RuntimeError(f"cannot run the C++ compiler: {e}") from e
+        if res.returncode != 0:
+            first = next((ln for ln in res.stderr.splitlines() if "error" in ln), res.stderr.strip()[:200])
+            raise RuntimeError(f"compiling {SOURCE.name} failed: {first}")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def fused_ops():
+    """``torch.ops.lssm_fused`` (``forward_loop``, ``backward_loop``), or None where the
+    native loops are turned off (``LSSM_NATIVE=0``) or could not be built (warned once)."""
+    if "ops" in _loaded:
+        return _loaded["ops"]
+    import torch
+
+    ops = None
+    if os.environ.get("LSSM_NATIVE", "1") != "0":
+        try:
+            torch.ops.load_library(str(build()))
+            ops = torch.ops.lssm_fused
+        except (RuntimeError, OSError) as e:
+            warnings.warn(f"lssm: native SLDS-DVBF loops unavailable ({e}); training uses the Python loops "
+                          "(same results, slower). LSSM_NATIVE=0 silences this.", stacklevel=2)
+    _loaded["ops"] = ops
+    return ops
