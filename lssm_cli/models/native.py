@@ -59,6 +59,8 @@ def build() -> Path:
     if path.exists():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
+    if sys.stderr.isatty():
+        print("lssm: compiling the native SLDS-DVBF loops (once, about 15 s)", file=sys.stderr)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
     os.close(fd)
     try:
