@@ -1,8 +1,8 @@
 """Build and load the C++ loops of the fused SLDS-DVBF recursion (``slds_fused.cpp``).
 
-Built on first use with the system C++ compiler against the installed torch (about 20 s,
-once per torch version), cached as ``~/.cache/lssm/native/<hash>.so`` (``LSSM_CACHE_DIR``
-moves it); written to a temporary file and renamed, so a killed build leaves nothing
+Built on first use with the system C++ compiler against the installed torch (about 12 s
+on 2 cores, once per source, compiler and torch), cached as ``~/.cache/lssm/native/<hash>.so``
+(``LSSM_CACHE_DIR`` moves it); written to a temporary file and renamed, so a killed build leaves nothing
 half-written and concurrent builds are harmless. Where no compiler is found or the build
 fails, training falls back to the Python loops (same values, slower) with one warning.
 ``LSSM_NATIVE=0`` turns the native loops off.
@@ -15,7 +15,6 @@ import os
 import shutil
 import subprocess
 import sys
-import sysconfig
 import tempfile
 import warnings
 from pathlib import Path
@@ -39,7 +38,7 @@ def _compile_command(src: Path, out: Path) -> list[str]:
     abi = int(torch._C._GLIBCXX_USE_CXX11_ABI)
     lib = cpp_extension.library_paths()[0]
     return [cxx, "-O3", "-std=c++20", "-fPIC", "-shared", "-fopenmp", f"-D_GLIBCXX_USE_CXX11_ABI={abi}",
-            *(f"-I{p}" for p in cpp_extension.include_paths()), f"-I{sysconfig.get_paths()['include']}",
+            *(f"-I{p}" for p in cpp_extension.include_paths()),
             str(src), "-o", str(out), f"-L{lib}", f"-Wl,-rpath,{lib}", "-lc10", "-ltorch_cpu", "-ltorch"]
 
 
@@ -60,7 +59,7 @@ def build() -> Path:
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     if sys.stderr.isatty():
-        print("lssm: compiling the native SLDS-DVBF loops (once, about 15 s)", file=sys.stderr)
+        print("lssm: compiling the native SLDS-DVBF loops (once, about 12 s)", file=sys.stderr)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
     os.close(fd)
     try:
