@@ -163,8 +163,9 @@ def _backward_loop(cfg: FusedConfig, ins: list[Tensor], w: list[Tensor], out: li
 
 
 def _loops(native: bool):
-    """(forward, backward) loop functions: the C++ ones (rows split over the intra-op
-    threads) where ``native`` and they could be built, else the Python ones."""
+    """(forward, backward) loop functions: the C++ ones (CPU tensors of float or double;
+    rows split over the intra-op threads) where ``native`` and they could be built, else the
+    Python ones."""
     ops = fused_ops() if native else None
     if ops is None:
         return _forward_loop, _backward_loop
@@ -212,17 +213,16 @@ class FusedRecursion(torch.autograd.Function):
         szu = z0.new_empty(n_t + 1, b, sd + zd + u_prev.shape[-1])
         szu[0, :, :sd], szu[0, :, sd : sd + zd] = s0, z0
         szu[:n_t, :, sd + zd :], szu[n_t, :, sd + zd :] = u_prev, 0
-        gaussian = () if cfg.concrete else (sd,)
         o = dict(szu=szu, mq=new(zd), vq=new(zd), mean=new(zd), raw=new(w_out.shape[0]), s1=new(sd),
                  s2=new(0 if cfg.concrete else sd), ptz=new(zd), cz=new(zd),
-                 pts=new(*gaussian) if gaussian else empty, cs=new(*gaussian) if gaussian else empty,
-                 alpha=new(m), xf=new(hidden), each=new(m * zd), xin=z0.new_empty(nb, n_t, b, hidden),
+                 pts=empty if cfg.concrete else new(sd), cs=empty if cfg.concrete else new(sd), alpha=new(m),
+                 xf=new(hidden), each=new(m * zd), xin=z0.new_empty(nb, n_t, b, hidden),
                  h1=z0.new_empty(nb, n_t, b, hidden))
         ins = [t.detach().contiguous() for t in (g_u, zpm, zp, sa, sb, ns, nz)]
         bw = [x for w1, b1, w2, b2 in (blocks[4 * i : 4 * i + 4] for i in range(nb)) for x in (w1.t(), b1, w2.t(), b2)]
         w = [torch.cat([wg_s, wg_z]), w_out.t(), b_out, empty if w_mix is None else w_mix.t(),
              empty if b_mix is None else b_mix, w_sys, q_inf.contiguous(), *bw]
-        forward_loop, _ = _loops(cfg.native)
+        forward_loop, _ = _loops(cfg.native and z0.is_cpu)
         forward_loop(cfg, ins, [x.detach() for x in w], [o[k] for k in FWD_OUT])
         z, s = szu[1:, :, sd : sd + zd].contiguous(), szu[1:, :, :sd].contiguous()
         # everything goes through save_for_backward: outputs kept as ctx attributes would form a
@@ -254,7 +254,7 @@ class FusedRecursion(torch.autograd.Function):
         d = dict(d_pre=like(o["xf"]), d_raw=like(o["raw"]), d_mean=like(mean), d_vt=like(mean), d_zpm=like(mean),
                  d_zp=like(mean), d_sa=like(sa), d_sb=like(sb), d_la=empty if cfg.concrete else like(o["alpha"]),
                  dxo=like(o["xin"]), dh1=like(o["h1"]), d_each=like(o["each"]), dsz0=u_prev.new_empty(b, sd + zd))
-        _, backward_loop = _loops(cfg.native)
+        _, backward_loop = _loops(cfg.native and u_prev.is_cpu)
         backward_loop(cfg, ins, [x.detach() for x in w], [d[k] for k in BWD_OUT])
         # parameter gradients (and that of u_{t-1}): one matmul over all steps each
         prev = o["szu"][:-1]  # [s_{t-1}, z_{t-1}, u_{t-1}]
