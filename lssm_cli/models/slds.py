@@ -34,7 +34,7 @@ from torch.distributions.relaxed_categorical import ExpRelaxedCategorical
 from lssm_cli.errors import UsageError
 from lssm_cli.models.base import Batch, Belief, LatentModel, ModelParams
 from lssm_cli.models.nn import ResMLP, fusion_precision, gaussian_nll, kl_normal
-from lssm_cli.models.slds_fused import FusedConfig, FusedRecursion
+from lssm_cli.models.slds_fused import FusedConfig, FusedRecursion, fused_filter
 
 MIN_VAR = 1e-4
 
@@ -59,7 +59,7 @@ class SLDSParams(ModelParams):
     temp_anneal_rate: float = Field(0.97, gt=0, le=1, description="Temperature factor per annealing period.")
     kl_samples: int = Field(10, ge=1, description="Monte Carlo samples of the Concrete KL.")
     beta: float = Field(0.1, ge=0, description="Scale of the switching KL (thesis 0.1).")
-    fused: bool = Field(True, description="Training: run filter steps t >= 3 as one autograd node with a hand-written backward (slds_fused.py, its loops in C++ where a compiler is found; same values and gradients, faster); false: plain autograd.")
+    fused: bool = Field(True, description="Batched filtering and training: run filter steps t >= 3 as one autograd node with a hand-written backward (slds_fused.py, its loops in C++ where a compiler is found; same values and gradients, faster); false: step by step with plain autograd.")
 
 
 class _Consts(NamedTuple):
@@ -269,7 +269,8 @@ class SLDSDVBF(LatentModel):
         s per sequence (when ``kl``), the KL of the initial state and the LSTM state. The
         per-step inputs are split along time once (``unbind``: one autograd node each, not
         one per step) and everything that does not depend on the recursion is hoisted. With
-        ``fused`` (and gradients on) steps t >= 3 run as one ``FusedRecursion`` node."""
+        ``fused`` steps t >= 3 run as one ``FusedRecursion`` node (``fused_filter`` without
+        gradients)."""
         b, t_len, _ = x.shape
         if t_len < self.params.init_steps:
             raise UsageError(f"windows need at least init_steps={self.params.init_steps} steps, got {t_len}")
@@ -287,7 +288,7 @@ class SLDSDVBF(LatentModel):
                 noise = (self._noise((t_len, b, self.s_dim), x), torch.randn(t_len, b, self.z_dim, dtype=x.dtype))
             else:
                 noise = (x.new_zeros(t_len, b, self.s_dim), x.new_zeros(t_len, b, self.z_dim))
-            fused = self.params.fused and torch.is_grad_enabled() and t_len > 2
+            fused = self.params.fused and t_len > 2
             per_step = [seq.unbind(0) for seq in (*steps, *noise)] if not fused else None
             for t in range(1, 2 if fused else t_len):
                 zm, zp, sm, sp, gu, up, ns, nz = (seq[t] for seq in (per_step or (*steps, *noise)))
@@ -313,17 +314,19 @@ class SLDSDVBF(LatentModel):
         return states, kl_z, kl_s, kl_h, lstm_state
 
     def _fused_steps(self, z, s, steps, noise, c: "_Consts") -> list[Tensor]:
-        """Steps t >= 3 of the recursion as one ``FusedRecursion`` node (same values and
-        gradients as ``fuse_step`` in a loop, faster to train): stacks (T-2, B, .) of z, s and
-        the statistics ``fuse_step`` returns (the Concrete ones without the empty second)."""
+        """Steps t >= 3 of the recursion as one ``FusedRecursion`` node, or ``fused_filter``
+        when gradients are off (same values and gradients as ``fuse_step`` in a loop, faster):
+        stacks (T-2, B, .) of z, s and the statistics ``fuse_step`` returns (the Concrete ones
+        without the empty second)."""
         zm, zp, sm, sp, gu, up = steps
         net = self.s_trans
         cfg = FusedConfig(self.concrete, self.params.mixing == "sigmoid", self.temperatures()[1], self.z_dim,
                           self.s_dim, self.m, len(net.blocks), MIN_VAR)
         mix = (None, None) if self.concrete else (self.mix.weight, self.mix.bias)
         blocks = [w for blk in net.blocks for w in (blk.fc1.weight, blk.fc1.bias, blk.fc2.weight, blk.fc2.bias)]
-        out = FusedRecursion.apply(cfg, z, s, gu, up, zm, zp, sm, sp, *noise, c.wg_z, c.wg_s, net.out.weight,
-                                   net.out.bias, *mix, c.w_sys, c.q_inf, *blocks)
+        run = FusedRecursion.apply if torch.is_grad_enabled() else fused_filter
+        out = run(cfg, z, s, gu, up, zm, zp, sm, sp, *noise, c.wg_z, c.wg_s, net.out.weight, net.out.bias, *mix,
+                  c.w_sys, c.q_inf, *blocks)
         return list(out[:8]) if self.concrete else list(out)
 
     # -- the LatentModel interface -------------------------------------------------------

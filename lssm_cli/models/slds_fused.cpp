@@ -6,6 +6,8 @@
 // use (native.py). The Python loops in slds_fused.py are the reference and the fallback;
 // the argument lists are documented there (FWD_IN, FWD_W, FWD_OUT, BWD_IN, BWD_W, BWD_OUT).
 //
+// EACH, XF, XIN and H1 hold one step only (T = 1) when no backward follows (fused_filter).
+//
 // Layout: SZU (T + 1, B, S + Z + U) holds [s_{t-1}, z_{t-1}, u_{t-1}] in row t, so that the
 // first layer of the switching network reads [s, z] and the base systems read [z, u] as
 // plain column ranges (row 0 and the u columns are filled by the caller; the loop writes
@@ -85,18 +87,20 @@ void forward_rows(const Cfg& c, const std::vector<Tensor>& in, const std::vector
   const T tau = T(c.t_post), min_var = T(c.min_var);
   Tensor x = at::empty({n, H}, gu.options()), h = at::empty({n, H}, gu.options());
   std::vector<T> acc_m(Z), acc_v(Z);
+  const bool keep = EACH.size(0) == n_t;  // else one step's scratch: filtering without gradients
   for (int64_t t = 0; t < n_t; ++t) {
+    const int64_t ts = keep ? t : 0;  // step index of EACH, XF, XIN, H1
     // switching network g(z_{t-1}, s_{t-1}, u_{t-1}): first layer, residual blocks, output
     Tensor prev = view(SZU, t, r0, n);
     at::addmm_out(x, view(gu, t, r0, n), prev.narrow(1, 0, S + Z), wg_sz);
     for (int64_t i = 0; i < c.blocks; ++i) {
-      Tensor xr = view(xin[i], t, r0, n), hr = view(h1[i], t, r0, n);
+      Tensor xr = view(xin[i], ts, r0, n), hr = view(h1[i], ts, r0, n);
       at::clamp_min_out(xr, x, 0);
       at::addmm_out(h, w[8 + 4 * i], xr, w[7 + 4 * i]);
       at::clamp_min_out(hr, h, 0);
       x.addmm_(hr, w[9 + 4 * i]).add_(w[10 + 4 * i]);
     }
-    Tensor xfr = view(XF, t, r0, n), raw = view(RAW, t, r0, n);
+    Tensor xfr = view(XF, ts, r0, n), raw = view(RAW, t, r0, n);
     at::clamp_min_out(xfr, x, 0);
     at::addmm_out(raw, b_out, xfr, w_out_t);
     const T *rw = ptr<T>(RAW, t, r0), *pa = ptr<T>(sa, t, r0), *pb = ptr<T>(sb, t, r0), *pn = ptr<T>(ns, t, r0);
@@ -129,9 +133,9 @@ void forward_rows(const Cfg& c, const std::vector<Tensor>& in, const std::vector
       }
     }
     // eq. 2.4: all M systems at once, [A_i | B_i] [z, u]; then mixed, and fused with q_meas(z)
-    Tensor each_t = view(EACH, t, r0, n);
+    Tensor each_t = view(EACH, ts, r0, n);
     at::mm_out(each_t, prev.narrow(1, S, W - S), w_sys);
-    const T *each = ptr<T>(EACH, t, r0), *pzm = ptr<T>(zpm, t, r0), *pzp = ptr<T>(zp, t, r0),
+    const T *each = ptr<T>(EACH, ts, r0), *pzm = ptr<T>(zpm, t, r0), *pzp = ptr<T>(zp, t, r0),
             *pnz = ptr<T>(nz, t, r0);
     T *mean = ptr<T>(MEAN, t, r0), *ptz = ptr<T>(PTZ, t, r0), *vq = ptr<T>(VQ, t, r0), *cz = ptr<T>(CZ, t, r0),
       *mq = ptr<T>(MQ, t, r0);

@@ -68,21 +68,23 @@ def _forward_loop(cfg: FusedConfig, ins: list[Tensor], w: list[Tensor], out: lis
     in slds_fused.cpp. Inputs ``FWD_IN`` (T, B, .), weights ``FWD_W``, outputs ``FWD_OUT``
     written in place: ``szu`` (T + 1, B, S + Z + U) holds [s_{t-1}, z_{t-1}, u_{t-1}] in row t
     (row 0 and the u columns filled by the caller), ``xf``, ``xin`` and ``h1`` (blocks, T, B,
-    hidden) the activations after the ReLU."""
+    hidden) the activations after the ReLU; ``each``, ``xf``, ``xin`` and ``h1`` may hold one
+    step only (T = 1) where no backward follows."""
     i_ = dict(zip(FWD_IN, ins))
     wg_sz, w_out_t, b_out, w_mix_t, b_mix, w_sys, q_inf, *bw = w
     o = dict(zip(FWD_OUT, out))
     sd, zd, m = cfg.s_dim, cfg.z_dim, cfg.m
     szu = o["szu"]
+    keep = o["each"].shape[0] == szu.shape[0] - 1  # else one step's scratch (``fused_filter``)
     for t in range(szu.shape[0] - 1):
-        prev = szu[t]
+        prev, ts = szu[t], t if keep else 0
         x = torch.addmm(i_["gu"][t], prev[:, : sd + zd], wg_sz)
         for i in range(cfg.blocks):
             w1t, b1, w2t, b2 = bw[4 * i : 4 * i + 4]
-            xr = torch.clamp_min(x, 0, out=o["xin"][i, t])
-            hr = torch.clamp_min(torch.addmm(b1, xr, w1t), 0, out=o["h1"][i, t])
+            xr = torch.clamp_min(x, 0, out=o["xin"][i, ts])
+            hr = torch.clamp_min(torch.addmm(b1, xr, w1t), 0, out=o["h1"][i, ts])
             x = torch.addmm(b2, hr, w2t).add_(x)
-        raw = torch.addmm(b_out, torch.clamp_min(x, 0, out=o["xf"][t]), w_out_t, out=o["raw"][t])
+        raw = torch.addmm(b_out, torch.clamp_min(x, 0, out=o["xf"][ts]), w_out_t, out=o["raw"][t])
         sa, sb, ns = i_["sa"][t], i_["sb"][t], i_["ns"][t]
         if cfg.concrete:
             s1 = torch.lerp(sa, raw, sb, out=o["s1"][t])  # posterior logits (eq. 2.5)
@@ -95,7 +97,7 @@ def _forward_loop(cfg: FusedConfig, ins: list[Tensor], w: list[Tensor], out: lis
             s = szu[t + 1, :, :sd].copy_(torch.addcmul(s1, s2.sqrt(), ns))
             logits = torch.addmm(b_mix, s, w_mix_t)
             alpha = o["alpha"][t].copy_(logits.sigmoid() if cfg.sigmoid else torch.softmax(logits, -1))
-        each = torch.mm(prev[:, sd:], w_sys, out=o["each"][t]).view(-1, m, zd)  # [A_i | B_i] [z, u] (eq. 2.4)
+        each = torch.mm(prev[:, sd:], w_sys, out=o["each"][ts]).view(-1, m, zd)  # [A_i | B_i] [z, u] (eq. 2.4)
         mean = o["mean"][t].copy_(torch.bmm(alpha.unsqueeze(1), each).squeeze(1))
         ptz = torch.reciprocal(alpha @ q_inf, out=o["ptz"][t])
         vq = torch.reciprocal(i_["zp"][t] + ptz, out=o["vq"][t])
@@ -183,6 +185,44 @@ def _loops(native: bool):
     return forward, backward
 
 
+def _run_forward(cfg: FusedConfig, z0, s0, g_u, u_prev, zpm, zp, sa, sb, ns, nz, wg_z, wg_s, w_out, b_out, w_mix,
+                 b_mix, w_sys, q_inf, *blocks, keep: bool) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+    """The forward recursion into fresh buffers: (the ``FWD_OUT`` buffers, z and s stacked
+    (T, B, .)). ``keep``: keep every step's transition outputs and activations for the
+    backward; else those buffers hold one step (filtering without gradients)."""
+    n_t, b = g_u.shape[:2]
+    zd, sd, m, nb = cfg.z_dim, cfg.s_dim, cfg.m, cfg.blocks
+    hidden, n_keep = g_u.shape[-1], n_t if keep else 1
+
+    def new(*shape):
+        return z0.new_empty(n_t, b, *shape)
+
+    empty = z0.new_empty(0)
+    szu = z0.new_empty(n_t + 1, b, sd + zd + u_prev.shape[-1])
+    szu[0, :, :sd], szu[0, :, sd : sd + zd] = s0, z0
+    szu[:n_t, :, sd + zd :], szu[n_t, :, sd + zd :] = u_prev, 0
+    o = dict(szu=szu, mq=new(zd), vq=new(zd), mean=new(zd), raw=new(w_out.shape[0]), s1=new(sd),
+             s2=new(0 if cfg.concrete else sd), ptz=new(zd), cz=new(zd),
+             pts=empty if cfg.concrete else new(sd), cs=empty if cfg.concrete else new(sd), alpha=new(m),
+             xf=z0.new_empty(n_keep, b, hidden), each=z0.new_empty(n_keep, b, m * zd),
+             xin=z0.new_empty(nb, n_keep, b, hidden), h1=z0.new_empty(nb, n_keep, b, hidden))
+    ins = [t.detach().contiguous() for t in (g_u, zpm, zp, sa, sb, ns, nz)]
+    bw = [x for w1, b1, w2, b2 in (blocks[4 * i : 4 * i + 4] for i in range(nb)) for x in (w1.t(), b1, w2.t(), b2)]
+    w = [torch.cat([wg_s, wg_z]), w_out.t(), b_out, empty if w_mix is None else w_mix.t(),
+         empty if b_mix is None else b_mix, w_sys, q_inf.contiguous(), *bw]
+    forward_loop, _ = _loops(cfg.native and z0.is_cpu)
+    forward_loop(cfg, ins, [x.detach() for x in w], [o[k] for k in FWD_OUT])
+    return o, szu[1:, :, sd : sd + zd].contiguous(), szu[1:, :, :sd].contiguous()
+
+
+def fused_filter(cfg: FusedConfig, *args) -> tuple[Tensor, ...]:
+    """``FusedRecursion`` without gradients (same arguments and outputs): keeps one step of
+    the values only the backward needs."""
+    with torch.no_grad():
+        o, z, s = _run_forward(cfg, *args, keep=False)
+    return z, s, o["mq"], o["vq"], o["mean"], o["alpha"], o["raw"], o["s1"], o["s2"]
+
+
 class FusedRecursion(torch.autograd.Function):
     """``apply(cfg, z0, s0, g_u, u_prev, z_meas_a, z_meas_b, s_meas_a, s_meas_b, s_noise,
     z_noise, wg_z, wg_s, w_out, b_out, w_mix, b_mix, w_sys, q_inf, *blocks)``: per-step
@@ -200,31 +240,9 @@ class FusedRecursion(torch.autograd.Function):
     matmul over all steps after it."""
 
     @staticmethod
-    def forward(ctx, cfg: FusedConfig, z0, s0, g_u, u_prev, zpm, zp, sa, sb, ns, nz,
-                wg_z, wg_s, w_out, b_out, w_mix, b_mix, w_sys, q_inf, *blocks):
-        n_t, b = g_u.shape[:2]
-        zd, sd, m, nb = cfg.z_dim, cfg.s_dim, cfg.m, cfg.blocks
-        hidden = g_u.shape[-1]
-
-        def new(*shape):
-            return z0.new_empty(n_t, b, *shape)
-
-        empty = z0.new_empty(0)
-        szu = z0.new_empty(n_t + 1, b, sd + zd + u_prev.shape[-1])
-        szu[0, :, :sd], szu[0, :, sd : sd + zd] = s0, z0
-        szu[:n_t, :, sd + zd :], szu[n_t, :, sd + zd :] = u_prev, 0
-        o = dict(szu=szu, mq=new(zd), vq=new(zd), mean=new(zd), raw=new(w_out.shape[0]), s1=new(sd),
-                 s2=new(0 if cfg.concrete else sd), ptz=new(zd), cz=new(zd),
-                 pts=empty if cfg.concrete else new(sd), cs=empty if cfg.concrete else new(sd), alpha=new(m),
-                 xf=new(hidden), each=new(m * zd), xin=z0.new_empty(nb, n_t, b, hidden),
-                 h1=z0.new_empty(nb, n_t, b, hidden))
-        ins = [t.detach().contiguous() for t in (g_u, zpm, zp, sa, sb, ns, nz)]
-        bw = [x for w1, b1, w2, b2 in (blocks[4 * i : 4 * i + 4] for i in range(nb)) for x in (w1.t(), b1, w2.t(), b2)]
-        w = [torch.cat([wg_s, wg_z]), w_out.t(), b_out, empty if w_mix is None else w_mix.t(),
-             empty if b_mix is None else b_mix, w_sys, q_inf.contiguous(), *bw]
-        forward_loop, _ = _loops(cfg.native and z0.is_cpu)
-        forward_loop(cfg, ins, [x.detach() for x in w], [o[k] for k in FWD_OUT])
-        z, s = szu[1:, :, sd : sd + zd].contiguous(), szu[1:, :, :sd].contiguous()
+    def forward(ctx, cfg: FusedConfig, *args):
+        o, z, s = _run_forward(cfg, *args, keep=True)
+        z0, s0, g_u, u_prev, zpm, zp, sa, sb, ns, nz, wg_z, wg_s, w_out, b_out, w_mix, b_mix, w_sys, q_inf, *blocks = args
         # everything goes through save_for_backward: outputs kept as ctx attributes would form a
         # reference cycle (output -> grad_fn -> ctx -> output) that is never freed
         inputs = (u_prev, sa, sb, ns, nz, wg_z, wg_s, w_out, w_sys, q_inf, *(() if w_mix is None else (w_mix,)), *blocks)

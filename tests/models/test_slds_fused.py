@@ -12,7 +12,7 @@ import torch
 from lssm_cli.models.base import Batch
 from lssm_cli.models.slds import SLDSDVBF, SLDSParams
 from lssm_cli.models import native, slds_fused
-from lssm_cli.models.slds_fused import FusedConfig, FusedRecursion
+from lssm_cli.models.slds_fused import FusedConfig, FusedRecursion, fused_filter
 
 torch.set_num_threads(1)
 D = torch.float64
@@ -79,6 +79,32 @@ def test_fused_training_loss_and_gradients_equal_autograd(over):
         assert torch.allclose(g_f[name], g_p[name], rtol=1e-9, atol=1e-12), name
     # the switching network and the base systems are trained through the fused node
     assert g_f["A"].abs().sum() > 0 and g_f["s_trans.out.weight"].abs().sum() > 0
+
+
+@pytest.mark.parametrize("concrete,sigmoid,blocks", CONFIGS)
+@pytest.mark.parametrize("use_native", [False, pytest.param(True, marks=needs_compiler)])
+def test_filtering_without_gradients_keeps_one_step_and_gives_the_same_outputs(concrete, sigmoid, blocks, use_native):
+    cfg, inputs = _inputs(concrete, sigmoid, blocks, b=4)
+    cfg = cfg._replace(native=use_native)
+    with_grad = FusedRecursion.apply(cfg, *inputs)
+    without = fused_filter(cfg, *inputs)
+    assert len(with_grad) == len(without)
+    for a, b in zip(with_grad, without):
+        assert not b.requires_grad
+        torch.testing.assert_close(b, a.detach(), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("over", [dict(), dict(switching="concrete"), dict(blocks=2, mixing="sigmoid")])
+def test_batched_filter_without_gradients_equals_the_step_by_step_recursion(over):
+    p = SLDSParams(**{**SLDSDVBF.presets["small"], **over})
+    torch.manual_seed(0)
+    fused = SLDSDVBF(p, 5, 2, 3).double().eval()
+    plain = SLDSDVBF(p.model_copy(update=dict(fused=False)), 5, 2, 3).double().eval()
+    plain.load_state_dict(fused.state_dict())
+    g = torch.Generator().manual_seed(2)
+    x, u = torch.randn(6, 11, 5, generator=g, dtype=D), torch.randn(6, 11, 2, generator=g, dtype=D)
+    with torch.no_grad():
+        torch.testing.assert_close(fused.filter(x, u), plain.filter(x, u), rtol=1e-12, atol=1e-12)
 
 
 def test_outputs_are_freed_after_backward():
