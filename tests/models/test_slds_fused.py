@@ -2,6 +2,7 @@
 (slds_fused.cpp) against the Python ones."""
 
 import gc
+import os
 import shutil
 import warnings
 import weakref
@@ -39,8 +40,9 @@ def _inputs(concrete: bool, sigmoid: bool, blocks: int, seed: int = 0, b: int = 
 
 
 CONFIGS = [(False, False, 1), (False, True, 0), (False, False, 2), (True, False, 1)]
-needs_compiler = pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
-                                    reason="no C++ compiler: the native loops cannot be built")
+needs_compiler = pytest.mark.skipif(
+    (shutil.which("c++") is None and shutil.which("g++") is None) or os.environ.get("LSSM_NATIVE") == "0",
+    reason="the native loops are off (LSSM_NATIVE=0) or cannot be built (no C++ compiler)")
 
 
 @pytest.mark.parametrize("concrete,sigmoid,blocks", CONFIGS)
@@ -148,6 +150,7 @@ def test_native_loops_equal_the_python_loops_with_rows_split_over_threads(concre
 
 def test_native_build_failure_falls_back_to_python_with_one_warning(monkeypatch, tmp_path):
     monkeypatch.setattr(native, "_loaded", {})
+    monkeypatch.delenv("LSSM_NATIVE", raising=False)
     monkeypatch.setenv("LSSM_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
     with pytest.warns(UserWarning, match="native SLDS-DVBF loops unavailable"):
