@@ -13,7 +13,6 @@ import tempfile
 import time
 from pathlib import Path
 
-
 from lssm_cli.data.collect import CollectSpec, collect, run_episode, episode_seeds
 from lssm_cli.control.scripted import make_policy
 from lssm_cli.data.store import DatasetWriter

@@ -1,11 +1,11 @@
 """Build and load the C++ loops of the fused SLDS-DVBF recursion (``slds_fused.cpp``).
 
-Built on first use with the system C++ compiler against the installed torch (about 12 s
-on 2 cores, once per source, compiler and torch), cached as ``~/.cache/lssm/native/<hash>.so``
-(``LSSM_CACHE_DIR`` moves it); written to a temporary file and renamed, so a killed build leaves nothing
-half-written and concurrent builds are harmless. Where no compiler is found or the build
-fails, training falls back to the Python loops (same values, slower) with one warning.
-``LSSM_NATIVE=0`` turns the native loops off.
+Built on first use with the system C++ compiler against the installed torch (about 12 s on
+2 cores, once per source, compiler and torch), cached as ``~/.cache/lssm/native/<hash>.so``
+(``LSSM_CACHE_DIR`` moves it); written to a temporary file and renamed, so a killed build
+leaves nothing half-written and concurrent builds are harmless. Where no compiler is found
+or the build fails, the fused recursion falls back to its Python loops (same values,
+slower) with one warning. ``LSSM_NATIVE=0`` turns the native loops off.
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def fused_ops():
             torch.ops.load_library(str(build()))
             ops = torch.ops.lssm_fused
         except (RuntimeError, OSError) as e:
-            warnings.warn(f"lssm: native SLDS-DVBF loops unavailable ({e}); training uses the Python loops "
-                          "(same results, slower). LSSM_NATIVE=0 silences this.", stacklevel=2)
+            warnings.warn(f"lssm: native SLDS-DVBF loops unavailable ({e}); the SLDS-DVBF uses its Python "
+                          "loops (same results, slower). LSSM_NATIVE=0 silences this.", stacklevel=2)
     _loaded["ops"] = ops
     return ops
