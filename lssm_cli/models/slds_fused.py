@@ -114,16 +114,20 @@ def _backward_loop(cfg: FusedConfig, ins: list[Tensor], w: list[Tensor], out: li
     d = dict(zip(BWD_OUT, out))
     b, zd, sd, m = d["dsz0"].shape[0], cfg.z_dim, cfg.s_dim, cfg.m
     dsz, dz_sys = torch.zeros_like(d["dsz0"]), torch.zeros_like(d["dsz0"][:, sd:])
+    # local derivatives, all steps at once (the C++ loop forms them per element)
+    hz, nvq2, nptz2 = 0.5 * p["nz"] * p["vq"].rsqrt(), -p["vq"].square(), -p["ptz"].square()
+    if not cfg.concrete:
+        hs, ns2, npts2 = 0.5 * p["ns"] * p["s2"].rsqrt(), -p["s2"].square(), -p["pts"].square()
+        sig = torch.sigmoid(p["raw"][..., sd:])  # softplus'
     for t in reversed(range(p["gz"].shape[0])):
         # z_t = m_q + sqrt(v_q) eps, m_q = v_q c_z, c_z = pm_meas + mean / v_trans, v_q = 1 / (p_meas + 1 / v_trans)
-        vq, cz, ptz = p["vq"][t], p["cz"][t], p["ptz"][t]
         dzt = p["gz"][t] + dsz[:, sd:] + dz_sys
         dmq = p["gmq"][t] + dzt
-        dvq = p["gvq"][t] + dzt * (0.5 * p["nz"][t] / vq.sqrt()) + dmq * cz
-        dcz = torch.mul(dmq, vq, out=d["d_zpm"][t])
-        dden = torch.mul(-dvq, vq.square(), out=d["d_zp"][t])
-        dv = torch.mul(-(dden + dcz * p["mean"][t]), ptz.square(), out=d["d_vt"][t])
-        dmean = torch.addcmul(p["gmean"][t], dcz, ptz, out=d["d_mean"][t])
+        dvq = torch.addcmul(p["gvq"][t], dzt, hz[t]).addcmul_(dmq, p["cz"][t])
+        dcz = torch.mul(dmq, p["vq"][t], out=d["d_zpm"][t])
+        dden = torch.mul(dvq, nvq2[t], out=d["d_zp"][t])
+        dv = torch.mul(torch.addcmul(dden, dcz, p["mean"][t]), nptz2[t], out=d["d_vt"][t])
+        dmean = torch.addcmul(p["gmean"][t], dcz, p["ptz"][t], out=d["d_mean"][t])
         # v_trans = alpha Q_inf, mean = sum_i alpha_i each_i
         alpha = p["alpha"][t]
         dalpha = p["galpha"][t] + dv @ q_inf.t() + torch.bmm(p["each"][t].view(b, m, zd), dmean.unsqueeze(2)).squeeze(2)
@@ -142,15 +146,14 @@ def _backward_loop(cfg: FusedConfig, ins: list[Tensor], w: list[Tensor], out: li
                 dl = torch.mul(dalpha * alpha, 1 - alpha, out=d["d_la"][t])
             else:
                 dl = torch.mul(dalpha - (dalpha * alpha).sum(-1, keepdim=True), alpha, out=d["d_la"][t])
-            dst = p["gs"][t] + torch.addmm(ds, dl, w_mix)
-            s2, pts = p["s2"][t], p["pts"][t]
+            dst = torch.addmm(ds, dl, w_mix).add_(p["gs"][t])
             dmqs = p["gs1"][t] + dst
-            dvqs = p["gs2"][t] + dst * (0.5 * p["ns"][t] / s2.sqrt()) + dmqs * p["cs"][t]
-            dcs = torch.mul(dmqs, s2, out=d["d_sa"][t])
-            dden_s = torch.mul(-dvqs, s2.square(), out=d["d_sb"][t])
-            dvp = -(dden_s + dcs * raw[:, :sd]) * pts.square()
-            torch.addcmul(p["graw"][t][:, :sd], dcs, pts, out=draw[:, :sd])
-            torch.addcmul(p["graw"][t][:, sd:], dvp, torch.sigmoid(raw[:, sd:]), out=draw[:, sd:])  # softplus'
+            dvqs = torch.addcmul(p["gs2"][t], dst, hs[t]).addcmul_(dmqs, p["cs"][t])
+            dcs = torch.mul(dmqs, p["s2"][t], out=d["d_sa"][t])
+            dden_s = torch.mul(dvqs, ns2[t], out=d["d_sb"][t])
+            dvp = torch.addcmul(dden_s, dcs, raw[:, :sd]).mul_(npts2[t])
+            torch.addcmul(p["graw"][t][:, :sd], dcs, p["pts"][t], out=draw[:, :sd])
+            torch.addcmul(p["graw"][t][:, sd:], dvp, sig[t], out=draw[:, sd:])
         # raw = W_out relu(blocks(pre)) + b_out
         dx = _relu_grad(draw @ w_out, p["xf"][t], 0)
         for i in reversed(range(cfg.blocks)):
