@@ -167,11 +167,11 @@ def _backward_loop(cfg: FusedConfig, ins: list[Tensor], w: list[Tensor], out: li
     d["dsz0"][:, sd:] += dz_sys
 
 
-def _loops(native: bool):
-    """(forward, backward) loop functions: the C++ ones (CPU tensors of float or double;
-    rows split over the intra-op threads) where ``native`` and they could be built, else the
-    Python ones."""
-    ops = fused_ops() if native else None
+def _loops(cfg: FusedConfig, like: Tensor):
+    """(forward, backward) loop functions: the C++ ones (rows split over the intra-op
+    threads) where ``cfg.native``, ``like`` is a CPU tensor (float or double) and they could
+    be built, else the Python ones."""
+    ops = fused_ops() if cfg.native and like.is_cpu else None
     if ops is None:
         return _forward_loop, _backward_loop
 
@@ -213,7 +213,7 @@ def _run_forward(cfg: FusedConfig, z0, s0, g_u, u_prev, zpm, zp, sa, sb, ns, nz,
     bw = [x for w1, b1, w2, b2 in (blocks[4 * i : 4 * i + 4] for i in range(nb)) for x in (w1.t(), b1, w2.t(), b2)]
     w = [torch.cat([wg_s, wg_z]), w_out.t(), b_out, empty if w_mix is None else w_mix.t(),
          empty if b_mix is None else b_mix, w_sys, q_inf.contiguous(), *bw]
-    forward_loop, _ = _loops(cfg.native and z0.is_cpu)
+    forward_loop, _ = _loops(cfg, z0)
     forward_loop(cfg, ins, [x.detach() for x in w], [o[k] for k in FWD_OUT])
     return o, szu[1:, :, sd : sd + zd].contiguous(), szu[1:, :, :sd].contiguous()
 
@@ -251,7 +251,7 @@ class FusedRecursion(torch.autograd.Function):
         inputs = (u_prev, sa, sb, ns, nz, wg_z, wg_s, w_out, w_sys, q_inf, *(() if w_mix is None else (w_mix,)), *blocks)
         keys = ("szu", "vq", "cz", "mean", "ptz", "alpha", "each", "raw", "s2", "cs", "pts", "xf", "xin", "h1")
         ctx.cfg, ctx.keys, ctx.n_inputs = cfg, keys, len(inputs)
-        ctx.save_for_backward(*inputs, *(o[k] for k in keys), s)
+        ctx.save_for_backward(*inputs, *(o[k] for k in keys))
         alpha_out = o["alpha"].clone() if cfg.concrete else o["alpha"]  # not the same tensor as s
         return z, s, o["mq"], o["vq"], o["mean"], alpha_out, o["raw"], o["s1"], o["s2"]
 
@@ -261,8 +261,7 @@ class FusedRecursion(torch.autograd.Function):
         n_in = ctx.n_inputs
         u_prev, sa, sb, ns, nz, wg_z, wg_s, w_out, w_sys, q_inf, *rest = saved[:n_in]
         w_mix, blocks = (None, rest) if cfg.concrete else (rest[0], rest[1:])
-        o = dict(zip(ctx.keys, saved[n_in:-1]), sa=sa, sb=sb, ns=ns, nz=nz)
-        s_out = saved[-1]
+        o = dict(zip(ctx.keys, saved[n_in:]), sa=sa, sb=sb, ns=ns, nz=nz)
         n_t, b = u_prev.shape[:2]
         zd, sd, m, nb = cfg.z_dim, cfg.s_dim, cfg.m, cfg.blocks
         empty = u_prev.new_empty(0)
@@ -275,16 +274,16 @@ class FusedRecursion(torch.autograd.Function):
         d = dict(d_pre=like(o["xf"]), d_raw=like(o["raw"]), d_mean=like(mean), d_vt=like(mean), d_zpm=like(mean),
                  d_zp=like(mean), d_sa=like(sa), d_sb=like(sb), d_la=empty if cfg.concrete else like(o["alpha"]),
                  dxo=like(o["xin"]), dh1=like(o["h1"]), d_each=like(o["each"]), dsz0=u_prev.new_empty(b, sd + zd))
-        _, backward_loop = _loops(cfg.native and u_prev.is_cpu)
+        _, backward_loop = _loops(cfg, u_prev)
         backward_loop(cfg, ins, [x.detach() for x in w], [d[k] for k in BWD_OUT])
         # parameter gradients (and that of u_{t-1}): one matmul over all steps each
-        prev = o["szu"][:-1]  # [s_{t-1}, z_{t-1}, u_{t-1}]
+        prev, s_t = o["szu"][:-1], o["szu"][1:, :, :sd]  # [s_{t-1}, z_{t-1}, u_{t-1}]; s_t
         d_sz = _mm_sum(prev[..., : sd + zd], d["d_pre"])
         d_blocks = []
         for i in range(nb):
             dh1, dxo = d["dh1"][i], d["dxo"][i]
             d_blocks += [_mm_sum(dh1, o["xin"][i]), dh1.sum((0, 1)), _mm_sum(dxo, o["h1"][i]), dxo.sum((0, 1))]
-        d_mix = (None, None) if cfg.concrete else (_mm_sum(d["d_la"], s_out), d["d_la"].sum((0, 1)))
+        d_mix = (None, None) if cfg.concrete else (_mm_sum(d["d_la"], s_t), d["d_la"].sum((0, 1)))
         d_each = d["d_each"]
         return (None, d["dsz0"][:, sd:], d["dsz0"][:, :sd], d["d_pre"], d_each @ w_sys[zd:].t(), d["d_zpm"],
                 d["d_zp"], d["d_sa"], d["d_sb"], None, None, d_sz[sd:], d_sz[:sd], _mm_sum(d["d_raw"], o["xf"]),

@@ -57,13 +57,19 @@ def test_hand_written_backward_passes_gradcheck(concrete, sigmoid, blocks, use_n
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5)
 
 
-@pytest.mark.parametrize("over", CASES)
-def test_fused_training_loss_and_gradients_equal_autograd(over):
+def _fused_and_plain(over: dict) -> tuple[SLDSDVBF, SLDSDVBF]:
+    """The same small SLDS-DVBF (float64) with ``fused`` on and off."""
     p = SLDSParams(**{**SLDSDVBF.presets["small"], **over})
     torch.manual_seed(0)
     fused = SLDSDVBF(p, 5, 2, 3).double()
     plain = SLDSDVBF(p.model_copy(update=dict(fused=False)), 5, 2, 3).double()
     plain.load_state_dict(fused.state_dict())
+    return fused, plain
+
+
+@pytest.mark.parametrize("over", CASES)
+def test_fused_training_loss_and_gradients_equal_autograd(over):
+    fused, plain = _fused_and_plain(over)
     g = torch.Generator().manual_seed(1)
     batch = Batch(*(torch.randn(4, 9, *d, generator=g, dtype=D) for d in ((5,), (2,), (), (3,))))
     results = []
@@ -98,11 +104,7 @@ def test_filtering_without_gradients_keeps_one_step_and_gives_the_same_outputs(c
 
 @pytest.mark.parametrize("over", [dict(), dict(switching="concrete"), dict(blocks=2, mixing="sigmoid")])
 def test_batched_filter_without_gradients_equals_the_step_by_step_recursion(over):
-    p = SLDSParams(**{**SLDSDVBF.presets["small"], **over})
-    torch.manual_seed(0)
-    fused = SLDSDVBF(p, 5, 2, 3).double().eval()
-    plain = SLDSDVBF(p.model_copy(update=dict(fused=False)), 5, 2, 3).double().eval()
-    plain.load_state_dict(fused.state_dict())
+    fused, plain = (m.eval() for m in _fused_and_plain(over))
     g = torch.Generator().manual_seed(2)
     x, u = torch.randn(6, 11, 5, generator=g, dtype=D), torch.randn(6, 11, 2, generator=g, dtype=D)
     with torch.no_grad():
@@ -158,7 +160,7 @@ def test_native_build_failure_falls_back_to_python_with_one_warning(monkeypatch,
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert native.fused_ops() is None  # decided once per process
-        forward, backward = slds_fused._loops(True)
+        forward, backward = slds_fused._loops(FusedConfig(False, False, 1.0, 1, 1, 1, 0, 1e-4), torch.zeros(1))
     assert (forward, backward) == (slds_fused._forward_loop, slds_fused._backward_loop)
     assert not list(tmp_path.glob("native/*.so"))  # nothing half-built left behind
     monkeypatch.setattr(native, "_loaded", {})
