@@ -27,3 +27,11 @@ class DatasetError(LssmError):
 
 class DatasetExistsError(UsageError):
     """``--out`` names an existing file and neither append nor overwrite was asked for."""
+
+
+class NonFiniteDataError(DatasetError):
+    """A dataset episode holding NaN or infinite values; ``episode`` is its index."""
+
+    def __init__(self, message: str, episode: int):
+        super().__init__(message)
+        self.episode = episode

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import os
 import signal
 import sys
 from collections.abc import Callable
+from enum import Enum
 from typing import Any, TypeVar
 
 import typer
@@ -77,19 +79,52 @@ def handle_errors(fn: F) -> F:
 
 
 def print_json(data: Any) -> None:
-    """Machine output: one JSON document on stdout."""
-    sys.stdout.write(json.dumps(data, indent=2, sort_keys=False, default=_json_default) + "\n")
+    """Machine output: one JSON document on stdout; NaN and infinities become ``null`` (JSON
+    has no such numbers)."""
+    text = json.dumps(_finite(data), indent=2, sort_keys=False, default=_json_default, allow_nan=False)
+    sys.stdout.write(text + "\n")
     sys.stdout.flush()
 
 
-def _json_default(o: Any) -> Any:
+def _finite(o: Any) -> Any:
+    """``o`` with numpy values as Python ones and non-finite floats as None, recursively."""
     import numpy as np
 
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
+    if isinstance(o, (np.generic, np.ndarray)):
+        o = o.tolist()
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    return o
+
+
+def _json_default(o: Any) -> Any:
     return str(o)
+
+
+class BadSample(str, Enum):
+    """What to do with dataset episodes holding NaN or infinite values."""
+
+    error = "error"
+    drop = "drop"
+
+
+def on_bad_sample_option() -> Any:
+    """``--on-bad-sample`` for commands that read datasets to train or evaluate on."""
+    return typer.Option(
+        BadSample.error, "--on-bad-sample", case_sensitive=False,
+        help="Episodes holding NaN or infinite values: error (stop, naming episode, field and step) "
+             "or drop (leave them out; the count goes to stderr and the --json output).",
+    )
+
+
+def report_dropped(dropped: int) -> None:
+    """Say on stderr how many episodes ``--on-bad-sample drop`` left out."""
+    if dropped:
+        stderr.print(f"dropped {dropped} episode{'s' if dropped != 1 else ''} holding NaN or infinite values")
 
 
 def progress(quiet: bool = False) -> Progress:

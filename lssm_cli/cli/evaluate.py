@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from lssm_cli.cli.common import handle_errors, print_json, stderr
+from lssm_cli.cli.common import BadSample, handle_errors, on_bad_sample_option, print_json, report_dropped, stderr
 from lssm_cli.envs import DRONE_SIM_ID as DRONE_ID
 from lssm_cli.errors import UsageError
 
@@ -39,6 +39,7 @@ def evaluate(
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the sampled rollouts."),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write prediction plots (PNG) into this directory."),
     protocol: str = typer.Option("auto", "--protocol", help="Policy: episodes (fixed seeds), fly-to-marker (thesis 3.5.2, the drone's nine start/goal pairs), or auto (fly-to-marker on drone-sim)."),
+    on_bad_sample: BadSample = on_bad_sample_option(),
     json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Evaluate a model (filter K steps, predict open loop under the recorded actions: MSE/RMSE
@@ -67,9 +68,11 @@ def evaluate(
     model, meta = load_model(checkpoint)
     from lssm_cli.config.robot import RobotConfig
 
-    seqs = Sequences.from_datasets(data, robot=RobotConfig.model_validate(meta["robot_config"]))
+    seqs = Sequences.from_datasets(data, robot=RobotConfig.model_validate(meta["robot_config"]), on_bad_sample=on_bad_sample.value)
+    report_dropped(seqs.dropped)
     metrics = evaluate_model(model, seqs, filter_steps=filter_steps, horizons=hs, samples=samples, seed=seed, max_windows=max_windows)
-    metrics.update(checkpoint=str(checkpoint), model_kind=meta["model"], step=meta["step"], data=[str(p) for p in data])
+    metrics.update(checkpoint=str(checkpoint), model_kind=meta["model"], step=meta["step"], data=[str(p) for p in data],
+                   dropped_episodes=seqs.dropped)
     if plots is not None:
         from lssm_cli.evaluate.plots import plot_predictions
 

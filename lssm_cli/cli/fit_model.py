@@ -8,7 +8,16 @@ from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import handle_errors, parse_assignments, print_json, progress, stderr
+from lssm_cli.cli.common import (
+    BadSample,
+    handle_errors,
+    on_bad_sample_option,
+    parse_assignments,
+    print_json,
+    progress,
+    report_dropped,
+    stderr,
+)
 from lssm_cli.errors import UsageError
 
 
@@ -27,6 +36,7 @@ def fit_model(
     resume: bool = typer.Option(False, "--resume", help="Continue the checkpoint at --out with its own config."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing checkpoint at --out."),
     tensorboard: Optional[Path] = typer.Option(None, "--tensorboard", help="Also log to TensorBoard in this directory."),
+    on_bad_sample: BadSample = on_bad_sample_option(),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -83,7 +93,8 @@ def fit_model(
         if resume:
             bar.update(task, completed=int(read_checkpoint(out).meta["step"]))
         result = fit(data, out, fit_config or FitConfig(), steps, seed=seed, resume=resume, tensorboard=tensorboard,
-                     on_step=on_step, robot=robot_config)
+                     on_step=on_step, robot=robot_config, on_bad_sample=on_bad_sample.value)
+    report_dropped(result.dropped_episodes)
     if json_out:
         print_json(result.as_dict())
     elif not quiet:

@@ -9,7 +9,16 @@ from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import handle_errors, parse_values, print_json, progress, stderr
+from lssm_cli.cli.common import (
+    BadSample,
+    handle_errors,
+    on_bad_sample_option,
+    parse_values,
+    print_json,
+    progress,
+    report_dropped,
+    stderr,
+)
 from lssm_cli.errors import UsageError
 
 
@@ -29,6 +38,7 @@ def fit_policy(
     seed: int = typer.Option(0, "--seed", min=0, help="Seed."),
     resume: bool = typer.Option(False, "--resume", help="MBAC: continue the checkpoint at --out."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing checkpoint at --out."),
+    on_bad_sample: BadSample = on_bad_sample_option(),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -76,7 +86,8 @@ def fit_policy(
                 bar.update(task, completed=step, rate=f"imagined return {m['imagined_return']:.3g} value loss {m['value_loss']:.3g} {rate:.1f} steps/s")
 
         result = fit(model, data, out, steps, preset=preset or "small", overrides=overrides, seed=seed, resume=resume,
-                     on_step=on_step, refresh_model=resume and model is not None)
+                     on_step=on_step, refresh_model=resume and model is not None, on_bad_sample=on_bad_sample.value)
+    report_dropped(result.dropped_episodes)
     if json_out:
         print_json(result.as_dict())
     elif not quiet:

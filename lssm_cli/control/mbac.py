@@ -293,11 +293,13 @@ class PolicyFitResult:
     start_step: int
     seconds: float
     metrics: dict[str, float]
+    dropped_episodes: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         rate = (self.steps - self.start_step) / self.seconds if self.seconds > 0 else float("nan")
         return {"checkpoint": self.checkpoint, "algo": "mbac", "steps": self.steps, "resumed_from": self.start_step,
-                "seconds": round(self.seconds, 2), "steps_per_s": round(rate, 2), **self.metrics}
+                "seconds": round(self.seconds, 2), "steps_per_s": round(rate, 2),
+                "dropped_episodes": self.dropped_episodes, **self.metrics}
 
 
 def _achieved_goal_fn(env_id: str, data: Sequences):
@@ -347,11 +349,14 @@ def fit_policy(
     on_step: Callable[[int, dict[str, float]], None] | None = None,
     refresh_model: bool = False,
     data: Sequences | None = None,
+    on_bad_sample: str = "error",
 ) -> PolicyFitResult:
     """Train an MBAC policy offline on a fixed model and dataset (Algorithm 1's inner loop).
     With ``resume`` the policy continues from ``out``; ``refresh_model`` then also swaps in
     the current weights of the model checkpoint (the learn-to-control loop refits both).
-    ``data``: the datasets' sequences already in memory, used instead of reading them."""
+    ``data``: the datasets' sequences already in memory, used instead of reading them;
+    ``on_bad_sample``: episodes with NaN or Inf values raise (``error``) or are left out
+    (``drop``, counted in the result)."""
     out = Path(out)
     start_step, opt_state = 0, None
     if resume:
@@ -390,7 +395,7 @@ def fit_policy(
         torch.set_num_threads(params.threads)
     if data is None:  # read through the model's robot config (it may use a subset of the streams)
         data = Sequences.from_datasets(datasets, robot=RobotConfig.model_validate(meta["robot_config"]),
-                                       keep_raw=params.hindsight_goals > 0)
+                                       keep_raw=params.hindsight_goals > 0, on_bad_sample=on_bad_sample)
     if json.loads(data.robot.to_json()) != meta["robot_config"]:
         raise UsageError(f"{datasets[0]}: recorded with another robot config than the model was trained on")
     meta.update(datasets=[str(p) for p in datasets], env_id=read_header(datasets[0]).env_id)
@@ -422,6 +427,7 @@ def fit_policy(
     metrics_path = out.parent / "metrics.jsonl"
     t0 = time.perf_counter()
     last: dict[str, float] = {}
+    saved = start_step if resume else None  # the step of this fit's checkpoint at ``out``
     for step in range(start_step, steps):
         idx = torch.from_numpy(rng.integers(0, len(pool_states), params.batch_size))
         z0, goal = pool_states[idx], pool_goals[idx]
@@ -434,7 +440,9 @@ def fit_policy(
         ret = discounted_return(rewards, last_v, params.gamma)
         policy_loss = -ret.mean()
         if not math.isfinite(policy_loss.item()):
-            raise LssmError(f"policy objective became {policy_loss.item()} at step {step}; the last good checkpoint stays at {out}")
+            kept = f"the checkpoint at {out} keeps step {saved}" if saved is not None else "no checkpoint was written"
+            raise LssmError(f"policy objective became {policy_loss.item()} at step {step}: the optimisation diverged "
+                            f"(the data is finite); {kept}")
         opt_pi.zero_grad(set_to_none=True)
         policy_loss.backward()
         opt_pi.step()
@@ -459,13 +467,14 @@ def fit_policy(
                 f.write(json.dumps({"time": time.time(), "checkpoint": out.name, "algo": "mbac", "step": done, **last}) + "\n")
         if done % params.checkpoint_every == 0 or done == steps:
             save_checkpoint(out, {**meta, "step": done, "metrics": last}, agent, _Opts())
+            saved = done
     if steps <= start_step:
         if not resume:
             save_checkpoint(out, {**meta, "step": start_step, "metrics": {}}, agent, _Opts())
         elif refresh_model:  # new model weights, no policy steps: save the refreshed agent
             save_checkpoint(out, {**meta, "step": start_step}, agent, _Opts())
         last = dict(meta.get("metrics") or {})
-    return PolicyFitResult(str(out), max(steps, start_step), start_step, time.perf_counter() - t0, last)
+    return PolicyFitResult(str(out), max(steps, start_step), start_step, time.perf_counter() - t0, last, data.dropped)
 
 
 class MBACRuntime:

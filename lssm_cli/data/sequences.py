@@ -18,8 +18,10 @@ from lssm_cli.config.normalise import Normaliser
 from lssm_cli.config.robot import RobotConfig
 from lssm_cli.data.multirate import assemble
 from lssm_cli.data.store import DatasetReader, Episode
-from lssm_cli.errors import DatasetError, UsageError
+from lssm_cli.errors import DatasetError, NonFiniteDataError, UsageError
 from lssm_cli.models.base import Batch
+
+BAD_SAMPLE_CHOICES = ("error", "drop")
 
 
 def step_observations(robot: RobotConfig, ep: Episode) -> dict[str, np.ndarray]:
@@ -46,7 +48,8 @@ class Sequences:
     """Normalised episodes: per episode x (T+1, obs_dim), u (T, act_dim), r (T,),
     g (T+1, goal_dim); ``ids`` numbers them in their dataset (0, 1, ... unless a subset);
     ``raw``, when kept, the recorded episodes themselves, indexed by those ids (goal
-    relabelling recomputes rewards from them)."""
+    relabelling recomputes rewards from them); ``dropped``, the episodes left out for
+    holding NaN or infinite values (``from_datasets(on_bad_sample="drop")``)."""
 
     robot: RobotConfig
     x: list[np.ndarray]
@@ -55,6 +58,7 @@ class Sequences:
     g: list[np.ndarray]
     ids: list[int] | None = None
     raw: list[Episode] | None = None
+    dropped: int = 0
 
     def __post_init__(self) -> None:
         if self.ids is None:
@@ -106,25 +110,38 @@ class Sequences:
         return cls(robot, xs, us, rs, gs)
 
     @classmethod
-    def from_datasets(cls, paths: Sequence[str | Path], robot: RobotConfig | None = None, keep_raw: bool = False) -> "Sequences":
+    def from_datasets(cls, paths: Sequence[str | Path], robot: RobotConfig | None = None, keep_raw: bool = False,
+                      on_bad_sample: str = "error") -> "Sequences":
         """Read and normalise the episodes of one or more datasets of the same robot; with
         ``robot``, read them through that config instead (e.g. a subset of their streams,
         as the thesis learns the Mocap and LiDARVel drones from MocapVel's data);
-        ``keep_raw`` keeps the recorded episodes too (``raw``)."""
+        ``keep_raw`` keeps the recorded episodes too (``raw``). Episodes holding NaN or
+        infinite values raise a ``NonFiniteDataError`` (``on_bad_sample="error"``) or are
+        left out and counted in ``dropped`` (``"drop"``; the others are numbered 0, 1, ...)."""
+        if on_bad_sample not in BAD_SAMPLE_CHOICES:
+            raise UsageError(f"on_bad_sample must be one of {', '.join(BAD_SAMPLE_CHOICES)}, got {on_bad_sample!r}")
         if not paths:
             raise UsageError("no dataset given")
-        through, episodes = robot, []
+        through, episodes, dropped = robot, [], 0
         for p in paths:
             with DatasetReader(p) as r:
                 if robot is None:
                     robot = r.header.robot_config
                 elif through is None and r.header.robot_config != robot:
                     raise UsageError(f"{p}: robot config differs from {paths[0]}; fit one robot at a time")
-                episodes.extend(r.episodes())
+                for i in range(len(r)):
+                    try:
+                        episodes.append(r.episode(i))
+                    except NonFiniteDataError:
+                        if on_bad_sample == "error":
+                            raise
+                        dropped += 1
         if not episodes:
-            raise DatasetError(f"{paths[0]}: dataset holds no episodes")
+            held = f" ({dropped} dropped for NaN or infinite values)" if dropped else ""
+            raise DatasetError(f"{paths[0]}: dataset holds no episodes{held}")
         seqs = cls.from_episodes(robot, episodes)
         seqs.raw = episodes if keep_raw else None
+        seqs.dropped = dropped
         return seqs
 
     def subset(self, idx: Sequence[int]) -> "Sequences":
@@ -134,6 +151,8 @@ class Sequences:
     def extend_from(self, path: str | Path) -> int:
         """Append the episodes a dataset gained since these sequences were read from it (the
         learn-to-control loop's growing buffer, without rereading it); returns how many."""
+        if self.dropped:
+            raise UsageError("cannot extend sequences read with episodes dropped: their ids are renumbered")
         with DatasetReader(path) as r:  # read through self.robot (missing streams raise)
             first = self.ids[-1] + 1 if self.ids else 0
             episodes = [r.episode(i) for i in range(first, len(r))]

@@ -27,12 +27,13 @@ a file change under them.
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import fcntl
 import glob
 import json
 import os
 import shutil
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional
@@ -41,7 +42,7 @@ import h5py
 import numpy as np
 
 from lssm_cli.config.robot import RobotConfig
-from lssm_cli.errors import DatasetError, DatasetExistsError, UsageError
+from lssm_cli.errors import DatasetError, DatasetExistsError, NonFiniteDataError, UsageError
 
 FORMAT_NAME = "lssm-dataset"
 FORMAT_VERSION = 1
@@ -154,7 +155,7 @@ def _header(path: Path, f: h5py.File) -> DatasetHeader:
     try:
         robot = RobotConfig.from_json(_decode(a["robot_config"]))
         seed = int(a["seed"]) if "seed" in a and int(a["seed"]) >= 0 else None
-        return DatasetHeader(
+        header = DatasetHeader(
             path=path,
             format_version=int(a["format_version"]),
             robot_config=robot,
@@ -168,28 +169,88 @@ def _header(path: Path, f: h5py.File) -> DatasetHeader:
             total_episodes=int(a["total_episodes"]),
             total_steps=int(a["total_steps"]),
         )
-    except (KeyError, ValueError) as e:
+    except (KeyError, ValueError, TypeError) as e:
         raise DatasetError(f"{path}: damaged dataset header: {e}") from None
+    if header.total_episodes < 0 or header.total_steps < 0:
+        raise DatasetError(f"{path}: damaged dataset header: total_episodes {header.total_episodes}, "
+                           f"total_steps {header.total_steps}")
+    held = sum(1 for k in f if k.startswith("episode_"))
+    if held != header.total_episodes:
+        raise DatasetError(f"{path}: damaged dataset: the header counts {header.total_episodes} episodes, "
+                           f"the file holds {held}")
+    return header
 
 
-def _read_episode(g: h5py.Group) -> Episode:
-    infos = {k: g["infos"][k][()] for k in g["infos"]} if "infos" in g else {}
-    meas = g.get("measurements")
-    measurements = {k: (meas[k]["time"][()], meas[k]["value"][()]) for k in meas} if meas is not None else {}
+_NUMBERS, _FLAGS = "fiu", "biu"  # numpy dtype kinds accepted for values and for flags
+
+
+def _array(g: h5py.Group, name: str, kinds: str, where: str) -> np.ndarray:
+    """The dataset ``name`` of ``g`` read into memory, refused unless its dtype kind is in ``kinds``."""
+    d = g.get(name)
+    if not isinstance(d, h5py.Dataset):
+        raise DatasetError(f"{where}: {'no' if d is None else 'a group, not a'} '{name}' dataset")
+    a = np.asarray(d[()])
+    if a.dtype.kind not in kinds:
+        expected = "booleans or integers" if kinds == _FLAGS else "numbers"
+        raise DatasetError(f"{where}: '{name}' has dtype {d.dtype}, expected {expected}")
+    return a
+
+
+def _group(g: h5py.Group, name: str, where: str) -> h5py.Group:
+    sub = g.get(name)
+    if not isinstance(sub, h5py.Group):
+        raise DatasetError(f"{where}: {'no' if sub is None else 'a dataset, not a'} '{name}' group")
+    return sub
+
+
+def _read_episode(g: h5py.Group, where: str) -> Episode:
+    """The episode in group ``g``, its members and dtypes checked against the format (shapes
+    are ``_validate_episode``'s)."""
+    obs = _group(g, "observations", where)
+    infos = {}
+    if "infos" in g:
+        inf = _group(g, "infos", where)
+        infos = {k: _array(inf, k, "b" + _NUMBERS, where + "/infos") for k in inf}
+    measurements = {}
+    if "measurements" in g:
+        meas = _group(g, "measurements", where)
+        for k in meas:
+            m = _group(meas, k, where + "/measurements")
+            measurements[k] = tuple(_array(m, n, _NUMBERS, f"{where}/measurements/{k}") for n in ("time", "value"))
     seed = g.attrs.get("seed", -1)
+    try:
+        ident, collection = int(g.attrs["id"]), int(g.attrs.get("collection", 0))
+    except (KeyError, TypeError, ValueError):
+        raise DatasetError(f"{where}: no integer 'id' attribute") from None
     return Episode(
-        observations={k: g["observations"][k][()] for k in g["observations"]},
-        actions=g["actions"][()],
-        rewards=g["rewards"][()],
-        terminations=g["terminations"][()],
-        truncations=g["truncations"][()],
+        observations={k: _array(obs, k, _NUMBERS, where + "/observations") for k in obs},
+        actions=_array(g, "actions", _NUMBERS, where),
+        rewards=_array(g, "rewards", _NUMBERS, where),
+        terminations=_array(g, "terminations", _FLAGS, where),
+        truncations=_array(g, "truncations", _FLAGS, where),
         infos=infos,
         measurements=measurements,
-        step_times=g["step_times"][()] if "step_times" in g else None,
+        step_times=_array(g, "step_times", _NUMBERS, where) if "step_times" in g else None,
         seed=int(seed) if int(seed) >= 0 else None,
-        id=int(g.attrs["id"]),
-        collection=int(g.attrs.get("collection", 0)),
+        id=ident,
+        collection=collection,
     )
+
+
+def _check_finite(ep: Episode, where: str) -> None:
+    """Refuse NaN or infinite values in the episode's observations, actions, rewards and
+    measurements (one vectorised ``np.isfinite`` per array), naming field and step."""
+    fields = [(f"observations/{k}", v) for k, v in ep.observations.items()]
+    fields += [("actions", ep.actions), ("rewards", ep.rewards)]
+    fields += [(f"measurements/{k}/{n}", a) for k, tv in ep.measurements.items() for n, a in zip(("time", "value"), tv)]
+    if ep.step_times is not None:
+        fields.append(("step_times", ep.step_times))
+    for name, v in fields:
+        ok = np.isfinite(v)
+        if not ok.all():
+            at = tuple(np.argwhere(~ok)[0])
+            step = "measurement" if name.startswith("measurements") else "step"
+            raise NonFiniteDataError(f"{where}: {name} holds {v[at]} at {step} {at[0]}", episode=int(ep.id or 0))
 
 
 class DatasetReader:
@@ -213,14 +274,34 @@ class DatasetReader:
         return self.header.total_episodes
 
     def episode(self, i: int) -> Episode:
-        name = f"episode_{i}"
-        if name not in self._f:
+        """Episode ``i``, validated against the format and the dataset's robot config
+        (members, dtypes, lengths, shapes; finite values): a ``DatasetError`` naming the
+        episode and field otherwise (``NonFiniteDataError`` for NaN or infinite values)."""
+        name, where = f"episode_{i}", f"{self.path}: episode {i}"
+        g = self._f.get(name)
+        if not isinstance(g, h5py.Group):
             raise DatasetError(f"{self.path}: no episode {i} (it has {len(self)})")
-        return _read_episode(self._f[name])
+        ep = _read_episode(g, where)
+        if ep.id != i:
+            raise DatasetError(f"{where}: its 'id' attribute says {ep.id}")
+        steps = g.attrs.get("total_steps")
+        try:
+            _validate_episode(ep, self.header.robot_config, steps=None if steps is None else int(steps))
+        except DatasetError as e:
+            raise DatasetError(f"{where}: {e}") from None
+        _check_finite(ep, where)
+        return ep
 
     def episodes(self) -> Iterator[Episode]:
+        """Every episode in order (see ``episode``); the steps must add up to the header's."""
+        total = 0
         for i in range(len(self)):
-            yield self.episode(i)
+            ep = self.episode(i)
+            total += ep.num_steps
+            yield ep
+        if total != self.header.total_steps:
+            raise DatasetError(f"{self.path}: damaged dataset: the header counts {self.header.total_steps} steps, "
+                               f"the episodes hold {total}")
 
 
 def read_header(path: str | Path) -> DatasetHeader:
@@ -235,16 +316,18 @@ def load_episodes(path: str | Path) -> list[Episode]:
         return list(r.episodes())
 
 
-def _validate_episode(ep: Episode, robot: RobotConfig) -> None:
-    t = ep.num_steps
+def _validate_episode(ep: Episode, robot: RobotConfig, steps: Optional[int] = None) -> None:
+    """Shapes of ``ep`` against the format and ``robot``; ``steps``: its T when recorded
+    (a group's ``total_steps``), else the length of its actions."""
+    t = ep.num_steps if steps is None else steps
     if t < 1:
-        raise DatasetError("episode has no steps")
+        raise DatasetError(f"{t} steps; an episode needs at least one")
     for s in robot.streams:
         if s.name not in ep.observations:
-            raise DatasetError(f"episode lacks stream '{s.name}'")
+            raise DatasetError(f"observations lack stream '{s.name}'")
         shape = np.shape(ep.observations[s.name])
         if shape != (t + 1, *robot.obs_shape(s)):
-            raise DatasetError(f"stream '{s.name}' has shape {shape}, expected {(t + 1, *robot.obs_shape(s))}")
+            raise DatasetError(f"observations/{s.name} have shape {shape}, expected {(t + 1, *robot.obs_shape(s))}")
         if s.name in ep.measurements:
             times, values = ep.measurements[s.name]
             if np.ndim(times) != 1 or np.shape(values) != (len(times), s.dim):
@@ -301,6 +384,69 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+SEED_LIMIT = 2**63  # seeds are int64 attributes, -1 meaning none
+
+
+def _check_seed(seed: Optional[int], what: str) -> None:
+    if seed is not None and not 0 <= int(seed) < SEED_LIMIT:
+        raise UsageError(f"{what} {seed} is out of range: seeds are 0 to 2**63-1")
+
+
+def _bytes_bound(episodes: Iterable[Episode], attrs_bytes: int) -> int:
+    """An upper bound on the bytes HDF5 allocates writing ``episodes`` and rewriting file
+    attributes of ``attrs_bytes``: values at 8 bytes (the widest stored dtype) twice over,
+    4 KiB per HDF5 object, the attributes twice and 64 KiB (at least 2.5 times what HDF5
+    takes; ``test_space_reserved_bounds_what_hdf5_writes``)."""
+    values, objects = 0, 0
+    for ep in episodes:
+        arrays = [*ep.observations.values(), ep.actions, ep.rewards, ep.terminations, ep.truncations,
+                  *ep.infos.values(), *(a for tv in ep.measurements.values() for a in tv)]
+        if ep.step_times is not None:
+            arrays.append(ep.step_times)
+        values += sum(int(np.size(a)) for a in arrays)
+        objects += len(arrays) + 4 + len(ep.measurements)
+    return 16 * values + 4096 * objects + 2 * attrs_bytes + (64 << 10)
+
+
+def _reserve(path: Path, nbytes: int) -> None:
+    """Allocate ``nbytes`` of disk past the end of ``path`` before HDF5 writes there.
+
+    HDF5 cannot recover from a failed write (closing such a file crashes h5py; h5py issue
+    914), so a full disk or a file-size limit has to show here, as an ``OSError``, while
+    nothing is open. HDF5 writes new objects into the reserved space and truncates the file
+    to its end when it closes.
+    """
+    fd = os.open(path, os.O_RDWR)
+    try:
+        os.posix_fallocate(fd, os.fstat(fd).st_size, nbytes)
+    except OSError as e:
+        if e.errno not in (errno.EOPNOTSUPP, errno.ENOSYS):
+            raise
+    finally:
+        os.close(fd)
+
+
+def _held_open(path: Path) -> bool:
+    """Whether an HDF5 reader holds ``path`` open (its file lock, an flock)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)  # releases the probe's lock
+    return False
+
+
+def _new_file_image(attrs: Mapping[str, Any]) -> bytes:
+    """An empty dataset file with ``attrs``, built in memory (so a full disk fails in
+    Python's own write, not inside HDF5)."""
+    with h5py.File(f"lssm-new-dataset-{id(attrs)}", "w", driver="core", backing_store=False) as f:
+        f.attrs.update(attrs)
+        f.flush()
+        return f.id.get_file_image()
+
+
 Mode = Literal["create", "append", "overwrite"]
 
 
@@ -308,15 +454,18 @@ class DatasetWriter:
     """Adds episodes to a dataset file, committing each one atomically (see module doc).
 
     Args:
-        path: the dataset file.
+        path: the dataset file; a symbolic link is followed, the link itself left alone.
         robot_config: the robot the episodes come from (stored as JSON).
         env_id: the environment or robot the data was recorded on.
         policy: name of the collection policy; ``policy_params`` its parameters.
-        seed: base seed of this collection run (None when not seeded).
+        seed: base seed of this collection run (None when not seeded; 0 to 2**63-1).
         mode: ``create`` refuses an existing file; ``append`` adds to it after checking
             that robot config and env match (and creates it when missing); ``overwrite``
             replaces it, the old file staying in place until the first episode commits.
         durable: fsync every commit, so a power loss (not only a killed process) keeps it.
+
+    A full disk (or a file-size limit) stops the writer with a ``DatasetError`` naming the
+    errno; the dataset keeps its committed episodes and no shadow copy is left.
     """
 
     def __init__(
@@ -331,7 +480,9 @@ class DatasetWriter:
         mode: Mode = "create",
         durable: bool = True,
     ):
-        self.path = Path(path)
+        _check_seed(seed, "seed")
+        path = Path(path)
+        self.path = Path(os.path.realpath(path)) if path.is_symlink() else path
         self.robot_config = robot_config
         self.durable = durable
         d = self.path.parent
@@ -340,11 +491,18 @@ class DatasetWriter:
         self._lockfile = d / f".{self.path.name}.lock"
         self._pending: list[tuple[int, Episode, int]] = []
         self._closed = False
+        self._failed = False
+        self._committed = 0  # episodes in the file at ``path``, as far as this writer knows
         check_writable(self.path, mode)
         self._lock_fd = self._acquire_lock()
         try:
             self._start(robot_config, env_id, policy, dict(policy_params or {}), seed, mode)
+        except OSError as e:
+            self._discard()
+            self._release_lock()
+            raise self._write_error(e) from None
         except BaseException:
+            self._discard()
             self._release_lock()
             raise
 
@@ -398,24 +556,24 @@ class DatasetWriter:
                     f"(compare with 'lssm info {self.path}')"
                 )
             shutil.copyfile(self.path, self._shadow)
-            self._next_id = header.total_episodes
+            self._next_id = self._committed = header.total_episodes
             self._total_steps = header.total_steps
             self._collections = header.collections + [dict(run, first_episode=self._next_id)]
         else:
             self._next_id = 0
             self._total_steps = 0
             self._collections = [dict(run, first_episode=0)]
-            with h5py.File(self._shadow, "w") as f:
-                a = f.attrs
-                a["format"] = FORMAT_NAME
-                a["format_version"] = FORMAT_VERSION
-                a["robot_config"] = robot.to_json()
-                a["env_id"] = env_id
-                a["collection_policy"] = policy
-                a["collection_policy_params"] = json.dumps(params, sort_keys=True)
-                a["seed"] = -1 if seed is None else int(seed)
-                a["created_at"] = run["started_at"]
-                a["lssm_version"] = run["lssm_version"]
+            self._shadow.write_bytes(_new_file_image({
+                "format": FORMAT_NAME,
+                "format_version": FORMAT_VERSION,
+                "robot_config": robot.to_json(),
+                "env_id": env_id,
+                "collection_policy": policy,
+                "collection_policy_params": json.dumps(params, sort_keys=True),
+                "seed": -1 if seed is None else int(seed),
+                "created_at": run["started_at"],
+                "lssm_version": run["lssm_version"],
+            }))
         # The file at `path` is this writer's last commit from here on only when appending;
         # an overwritten file must never become the shadow.
         self._path_is_ours = mode == "append" and self._next_id > 0
@@ -430,38 +588,57 @@ class DatasetWriter:
 
     def add(self, episode: Episode) -> int:
         """Validate, write and atomically commit one episode; returns its id."""
-        if self._closed:
-            raise DatasetError(f"{self.path}: writer is closed")
+        if self._closed or self._failed:
+            raise DatasetError(f"{self.path}: writer is {'closed' if self._closed else 'stopped by an error'}")
         _validate_episode(episode, self.robot_config)
+        _check_seed(episode.seed, "episode seed")
         i = self._next_id
         self._pending.append((i, episode, self._collection))
         self._collections[-1]["episodes"] += 1
         self._total_steps += episode.num_steps
         self._next_id += 1
-        self._commit()
+        try:
+            self._commit()
+        except OSError as e:  # a full disk, a file-size limit, an I/O error
+            self._discard()
+            raise self._write_error(e) from None
+        except BaseException:
+            self._discard()
+            raise
         return i
 
-    def _open_shadow(self) -> h5py.File:
-        try:
-            return h5py.File(self._shadow, "a")
-        except OSError:
+    def _write_error(self, e: OSError) -> DatasetError:
+        words = e.strerror or str(e)
+        kept = f"it keeps its {self._committed} committed episodes" if self._committed else "nothing was committed"
+        return DatasetError(f"{self.path}: {words[:1].lower() + words[1:]}; {kept}")
+
+    def _discard(self) -> None:
+        """After a failed write: drop the shadow copy (never flushed), stop the writer."""
+        self._failed = True
+        for p in (self._shadow, self._spare):
+            p.unlink(missing_ok=True)
+
+    def _write_shadow(self) -> None:
+        if _held_open(self._shadow):
             # A reader still holds the previous commit open (HDF5 file lock): leave it
             # to the reader and start the shadow afresh from the committed file.
             self._shadow.unlink(missing_ok=True)
             shutil.copyfile(self.path, self._shadow)
             self._pending = self._pending[-1:]
-            return h5py.File(self._shadow, "a")
-
-    def _commit(self) -> None:
-        with self._open_shadow() as f:
+        collections = json.dumps(self._collections, sort_keys=True)
+        _reserve(self._shadow, _bytes_bound((ep for _, ep, _ in self._pending), len(collections)))
+        with h5py.File(self._shadow, "a") as f:
             for i, ep, c in self._pending:
                 _write_episode(f, i, ep, c)
             f.attrs["total_episodes"] = self._next_id
             f.attrs["total_steps"] = self._total_steps
-            f.attrs["collections"] = json.dumps(self._collections, sort_keys=True)
+            f.attrs["collections"] = collections
         if self.durable:
             with open(self._shadow, "rb+") as fh:
                 os.fsync(fh.fileno())
+
+    def _commit(self) -> None:
+        self._write_shadow()
         linked = False
         if self._path_is_ours:
             try:
@@ -470,14 +647,20 @@ class DatasetWriter:
             except OSError:
                 linked = False
         os.replace(self._shadow, self.path)
+        self._committed = self._next_id
         if self.durable:
             _fsync_dir(self.path.parent)
         self._path_is_ours = True
         last = self._pending[-1]
-        if linked:
+        # The previous commit becomes the next shadow only if no other name holds its inode
+        # (`ln d.h5 backup.h5`): with the commit renamed over `path`, the spare must be its
+        # only link. No name can be added to it afterwards but through the spare.
+        if linked and os.stat(self._spare).st_nlink == 1:
             os.replace(self._spare, self._shadow)
             self._pending = [last]
         else:
+            if linked:
+                self._spare.unlink()
             shutil.copyfile(self.path, self._shadow)
             self._pending = []
 

@@ -140,6 +140,7 @@ class FitResult:
     val: dict[str, float]
     train_episodes: int
     val_episodes: int
+    dropped_episodes: int = 0
 
     @property
     def steps_per_second(self) -> float:
@@ -157,6 +158,7 @@ class FitResult:
             "val": self.val,
             "train_episodes": self.train_episodes,
             "val_episodes": self.val_episodes,
+            "dropped_episodes": self.dropped_episodes,
         }
 
 
@@ -187,12 +189,14 @@ def fit(
     on_step: Callable[[int, dict[str, float]], None] | None = None,
     data: Sequences | None = None,
     robot: RobotConfig | None = None,
+    on_bad_sample: str = "error",
 ) -> FitResult:
     """Train ``config.model`` on ``datasets`` up to ``steps`` total steps, checkpointing to
     ``out``; with ``resume`` continue from the checkpoint at ``out`` (same config). ``data``:
     the datasets' sequences already in memory (or a buffer of them), used instead of
     reading ``datasets`` again. ``robot``: read the datasets through this robot config (a
-    resumed fit reads them through its checkpoint's)."""
+    resumed fit reads them through its checkpoint's). ``on_bad_sample``: episodes with NaN or
+    Inf values raise (``error``) or are left out (``drop``, counted in the result)."""
     out = Path(out)
     start_step, optimizer_state, rng_state, np_state = 0, None, None, None
     if resume:
@@ -207,7 +211,7 @@ def fit(
         robot = RobotConfig.model_validate(ck.meta["robot_config"])
     params, train = config.resolve()
     if data is None:  # the raw episodes too when relabelling recomputes rewards from them
-        data = Sequences.from_datasets(datasets, robot=robot, keep_raw=train.relabel_goals > 0)
+        data = Sequences.from_datasets(datasets, robot=robot, keep_raw=train.relabel_goals > 0, on_bad_sample=on_bad_sample)
     if resume and data.robot != robot:
         raise UsageError(f"{out}: cannot resume: datasets come from another robot config")
     train_data, val_data = data.split(train.val_fraction, seed)
@@ -236,8 +240,11 @@ def fit(
     def lr_at(step: int) -> float:
         return train.lr * train.lr_decay_rate ** (step / train.lr_decay_steps)
 
+    saved = [start_step if resume else None]  # the step of this fit's checkpoint at ``out``
+
     def checkpoint(step: int, val: dict[str, float]) -> None:
         save_checkpoint(out, {**meta, "step": step, "val": val, "numpy_rng": rng.bit_generator.state}, model, opt)
+        saved[0] = step
 
     relabeller, reward_env = _relabeller(datasets, data, train.relabel_goals, train.relabel_hindsight) if train.relabel_goals > 0 else (None, None)
     model.train()
@@ -255,7 +262,7 @@ def fit(
             batch = relabeller(batch, [train_data.ids[e] for e in eps], starts, rng)
         loss, metrics = model.loss(batch, step)
         if not math.isfinite(loss.item()):
-            raise LssmError(f"loss became {loss.item()} at step {step}; the last good checkpoint stays at {out}")
+            raise LssmError(_divergence(loss.item(), step, batch, out, saved[0]))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), train.grad_clip)
@@ -289,7 +296,18 @@ def fit(
         writer.close()
     if reward_env is not None:
         reward_env.close()
-    return FitResult(str(out), config.model, steps, start_step, time.perf_counter() - t0, last, val, len(train_data), len(val_data))
+    return FitResult(str(out), config.model, steps, start_step, time.perf_counter() - t0, last, val, len(train_data), len(val_data),
+                     data.dropped)
+
+
+def _divergence(loss: float, step: int, batch, out: Path, saved: int | None) -> str:
+    """Why the loss went non-finite: the batch (the data, as normalised) or the optimisation
+    (the datasets were read as finite), and what checkpoint of this fit is left."""
+    kept = f"the checkpoint at {out} keeps step {saved}" if saved is not None else "no checkpoint was written"
+    if not all(bool(torch.isfinite(t).all()) for t in (batch.x, batch.u, batch.r, batch.g)):
+        return f"loss became {loss} at step {step}: the training batch holds non-finite values (the data as normalised); {kept}"
+    return (f"loss became {loss} at step {step}: the optimisation diverged (the data is finite); {kept}; "
+            "try a lower train.lr or train.grad_clip")
 
 
 def _relabeller(datasets, data: Sequences, share: float, hindsight: float = 0.0):
