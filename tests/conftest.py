@@ -54,3 +54,18 @@ def write_dataset(panda_config):
         return path
 
     return write
+
+
+@pytest.fixture
+def poison():
+    """Set values of a dataset file in place: ``poison(path, {"episode_1/rewards": (3, nan)})``."""
+
+    def set_values(path, values):
+        import h5py
+
+        with h5py.File(path, "a") as f:
+            for name, (index, value) in values.items():
+                f[name][index] = value
+        return path
+
+    return set_values

@@ -19,9 +19,14 @@ closed HDF5 file, never modified in place. The writer keeps a shadow copy that l
 commit behind (the previous committed file, kept through a hard link), appends the missing
 episodes to it and renames it over ``path``; each episode is written twice and no copy of
 the whole file is made. A process killed at any moment leaves ``path`` holding exactly the
-episodes committed before the kill. If a reader still holds the previous file open, HDF5's
-file lock refuses the writer and it falls back to a fresh copy, so open readers never see
-a file change under them.
+episodes committed before the kill. The previous file is reused only if no other name holds
+it (link count 1 after the rename) and no reader holds it open (HDF5's file lock); else the
+writer starts the shadow from a fresh copy, so neither another hard link nor an open reader
+ever sees a file change. A symbolic link is followed: its target is written.
+
+A full disk: HDF5 cannot recover from a failed write, so disk for each commit is allocated
+before HDF5 writes (``_reserve``); a failure there drops the shadow and stops the writer
+with one ``DatasetError``. Reading validates every episode (``DatasetReader.episode``).
 """
 
 from __future__ import annotations

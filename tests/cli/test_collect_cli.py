@@ -80,6 +80,7 @@ def test_append_and_overwrite(tmp_path):
         (["--policy", "ou", "-p", "damping"], 2, "KEY=VALUE"),
         (["--policy", "ou", "-p", "temperature=3"], 2, "no parameter 'temperature'"),
         (["--append", "--overwrite"], 2, "exclude each other"),
+        (["--seed", str(2**64)], 2, "out of range"),
     ],
 )
 def test_usage_errors_are_one_line_and_write_nothing(tmp_path, args, code, message):
@@ -222,3 +223,26 @@ def test_export_minari_to_a_relative_directory(tmp_path, monkeypatch):
     r = invoke("export-minari", "d.h5", "sub_mx")
     assert r.exit_code == 0, r.output
     assert minari.MinariDataset(str(tmp_path / "sub_mx")).total_episodes == 1
+
+
+@pytest.mark.slow
+def test_a_file_size_limit_ends_collect_with_one_line(tmp_path):
+    """`lssm collect` under RLIMIT_FSIZE (SIGXFSZ ignored), fresh and --append: one error
+    line, exit 1, the committed episodes kept, no shadow, spare or lock left (it segfaulted)."""
+    import resource
+
+    out = tmp_path / "d.h5"
+    committed = 0
+    for limit, extra in ((300_000, []), (600_000, ["--append"])):
+        def limited(limit=limit):
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+            resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+        r = subprocess.run([sys.executable, "-m", "lssm_cli", "collect", "-n", "100", "--out", str(out), "--seed", "0",
+                            "-q", *extra], env=_cli_env(), capture_output=True, text=True, preexec_fn=limited, timeout=120)
+        assert r.returncode == 1, r.stderr[-2000:]
+        n = read_header(out).total_episodes
+        assert r.stderr.splitlines() == [f"error: {out}: file too large; it keeps its {n} committed episodes"]
+        assert n > committed and len(load_episodes(out)) == n
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["d.h5"]
+        committed = n

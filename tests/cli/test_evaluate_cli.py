@@ -58,3 +58,17 @@ def test_evaluate_refuses_a_dataset_file_as_checkpoint(trained):
     data, _ = trained
     r = invoke("evaluate", data, "--data", data)
     assert r.exit_code == 1 and "not an lssm checkpoint" in r.output
+
+
+def test_evaluate_on_bad_samples(trained, poison):
+    import math
+
+    data, ckpt = trained
+    poison(data, {"episode_3/observations/joint_angles": ((4, 0), math.inf)})
+    args = ("evaluate", ckpt, "--data", data, "--filter-steps", 5, "--horizons", "1", "--samples", 2, "--json")
+    r = invoke(*args)
+    assert r.exit_code == 1 and "episode 3: observations/joint_angles holds inf at step 4" in r.stderr
+    assert r.stdout == ""
+    r = invoke(*args, "--on-bad-sample", "drop")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["dropped_episodes"] == 1 and "dropped 1 episode" in r.stderr

@@ -114,3 +114,20 @@ def test_resume_after_sigkill(tmp_path, dataset):
     assert not [q for q in tmp_path.iterdir() if q.name.endswith(".tmp")], "stale temp file left"
     for line in (tmp_path / "metrics.jsonl").read_text().splitlines()[:-1]:
         json.loads(line)
+
+
+def test_bad_samples_stop_the_fit_or_are_dropped(tmp_path, dataset, poison):
+    import math
+
+    poison(dataset, {"episode_2/actions": ((1, 3), math.nan)})
+    out = tmp_path / "m.ckpt"
+    r = invoke("fit-model", dataset, "--out", out, "--steps", 2)
+    assert r.exit_code == 1 and r.stderr.strip().splitlines() == [f"error: {dataset}: episode 2: actions holds nan at step 1"]
+    assert not out.exists()
+    r = invoke("fit-model", dataset, "--out", out, "--steps", 2, "--on-bad-sample", "drop", "--json")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["dropped_episodes"] == 1 and s["train_episodes"] + s["val_episodes"] == 4
+    assert "dropped 1 episode holding NaN or infinite values" in r.stderr
+    r = invoke("fit-model", dataset, "--out", out, "--steps", 2, "--on-bad-sample", "skip")
+    assert r.exit_code == 2 and "--on-bad-sample" in r.stderr

@@ -110,3 +110,18 @@ def test_info_text_on_policy_checkpoints_and_wrong_kinds(pipeline, tmp_path):
     assert r.exit_code == 2 and "existing directory" in r.output
     r = invoke("train", "--env", "point-mass", "--out", d / "d.h5")
     assert r.exit_code == 2 and "is a file" in r.output
+
+
+def test_fit_policy_on_bad_samples(pipeline, tmp_path, poison):
+    import math
+    import shutil
+
+    d, _ = pipeline
+    data = shutil.copy(d / "d.h5", tmp_path / "d.h5")
+    poison(data, {"episode_5/rewards": (0, math.nan)})
+    args = ("fit-policy", d / "m.ckpt", "--data", data, "--out", tmp_path / "p.ckpt", "--steps", 2)
+    r = invoke(*args)
+    assert r.exit_code == 1 and "episode 5: rewards holds nan at step 0" in r.stderr
+    r = invoke(*args, "--on-bad-sample", "drop", "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["dropped_episodes"] == 1 and "dropped 1 episode" in r.stderr
