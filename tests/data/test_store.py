@@ -200,6 +200,15 @@ while True:
 """
 
 
+def _kill_at_random(code, rng, low, high):
+    """Run the writer ``code`` and SIGKILL it between ``low`` and ``high`` seconds after it is ready."""
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, env=_env())
+    assert p.stdout.readline().strip() == b"ready"
+    time.sleep(float(rng.uniform(low, high)))
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+
+
 def test_sigkill_at_random_moments_leaves_a_readable_file(tmp_path):
     """Kill a writer at 10 random moments; every time the file opens with whole episodes."""
     path = tmp_path / "d.h5"
@@ -207,11 +216,7 @@ def test_sigkill_at_random_moments_leaves_a_readable_file(tmp_path):
     rng = np.random.default_rng(0)
     last = 0
     for trial in range(10):
-        p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, env=_env())
-        assert p.stdout.readline().strip() == b"ready"
-        time.sleep(float(rng.uniform(0.0, 0.1)))
-        p.send_signal(signal.SIGKILL)
-        p.wait()
+        _kill_at_random(code, rng, 0.0, 0.1)
         if not path.exists():
             continue
         with DatasetReader(path) as r:
@@ -261,11 +266,7 @@ def test_sigkill_mid_append_leaves_a_hard_link_alone(tmp_path):
     rng = np.random.default_rng(1)
     before = None
     for trial in range(5):
-        p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, env=_env())
-        assert p.stdout.readline().strip() == b"ready"
-        time.sleep(float(rng.uniform(0.05, 0.2)))
-        p.send_signal(signal.SIGKILL)
-        p.wait()
+        _kill_at_random(code, rng, 0.05, 0.2)
         if before is None and path.exists():  # the first run made the dataset: link it
             os.link(path, backup)
             before, episodes = _digest(backup), read_header(backup).total_episodes
@@ -415,18 +416,24 @@ CORRUPTIONS = {
 }
 
 
+def _changed_dataset(tmp_path, robot, make_episode, change):
+    """A dataset of 3 episodes of 5 steps, then ``change(file)`` made to it in place."""
+    path = tmp_path / "d.h5"
+    rng = np.random.default_rng(8)
+    with _writer(path, robot) as w:
+        for _ in range(3):
+            w.add(make_episode(robot, 5, rng))
+    with h5py.File(path, "a") as f:
+        change(f)
+    return path
+
+
 @pytest.mark.parametrize("case", list(CORRUPTIONS))
 def test_reading_refuses_an_episode_off_the_format(tmp_path, panda_config, make_episode, case):
     from lssm_cli.errors import NonFiniteDataError
 
     change, message = CORRUPTIONS[case]
-    path = tmp_path / "d.h5"
-    rng = np.random.default_rng(8)
-    with _writer(path, panda_config) as w:
-        for _ in range(3):
-            w.add(make_episode(panda_config, 5, rng))
-    with h5py.File(path, "a") as f:
-        change(f["episode_1"])
+    path = _changed_dataset(tmp_path, panda_config, make_episode, lambda f: change(f["episode_1"]))
     read_header(path)  # the header alone stays readable
     with DatasetReader(path) as r:
         r.episode(0)
@@ -448,13 +455,7 @@ def test_reading_refuses_an_episode_off_the_format(tmp_path, panda_config, make_
     ],
 )
 def test_reading_refuses_a_header_that_does_not_match(tmp_path, panda_config, make_episode, change, message):
-    path = tmp_path / "d.h5"
-    rng = np.random.default_rng(9)
-    with _writer(path, panda_config) as w:
-        for _ in range(3):
-            w.add(make_episode(panda_config, 5, rng))
-    with h5py.File(path, "a") as f:
-        change(f)
+    path = _changed_dataset(tmp_path, panda_config, make_episode, change)
     if message is None:
         assert read_header(path).total_steps == 14
         with pytest.raises(DatasetError, match="the header counts 14 steps, the episodes hold 15"):
