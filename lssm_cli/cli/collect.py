@@ -30,7 +30,7 @@ def collect(
         None, "--policy-param", "-p", help="Policy parameter KEY=VALUE, repeatable (ou: damping=0.05, std=0.2; pid: land_prob=0.2, ceiling_prob=0.1, mean_interval=1; checkpoints: deterministic=1)."
     ),
     seed: Optional[int] = typer.Option(
-        None, "--seed", min=0, help="Base seed; episode i is seeded from (seed, i). Drawn at random and recorded when omitted."
+        None, "--seed", min=0, help="Base seed (0 to 2**63-1); episode i is seeded from (seed, i). Drawn at random and recorded when omitted."
     ),
     workers: int = typer.Option(1, "--workers", "-w", min=1, help="Environment processes; the data does not depend on it."),
     append: bool = typer.Option(False, "--append", help="Add episodes to an existing dataset (robot config and env must match)."),
