@@ -27,3 +27,13 @@ class DatasetError(LssmError):
 
 class DatasetExistsError(UsageError):
     """``--out`` names an existing file and neither append nor overwrite was asked for."""
+
+
+class MissingExtraError(LssmError):
+    """An optional dependency is not installed (exit code 1, like every other problem of the
+    environment rather than of the input); the message names the extra that provides it."""
+
+    def __init__(self, what: str, extra: str, detail: str = "") -> None:
+        more = f" ({detail})" if detail else ""
+        super().__init__(f"{what} needs the '{extra}' extra: pip install 'lssm[{extra}]'{more}")
+        self.extra = extra

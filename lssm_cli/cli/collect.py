@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import handle_errors, parse_assignments, print_json, progress, stderr
+from lssm_cli.cli.common import COUNT_MAX, SEED_MAX, handle_errors, parse_assignments, print_json, progress, stderr
 from lssm_cli.config import load_robot_config
 from lssm_cli.control.runtime import make_collection_policy
 from lssm_cli.data.collect import CollectSpec, collect as collect_episodes
@@ -24,15 +24,15 @@ def collect(
     env: str = typer.Option(
         "panda-sim", "--env", help=f"Environment: {', '.join(ENV_ALIASES)} or a registered lssm/ id."
     ),
-    episodes: int = typer.Option(10, "--episodes", "-n", min=1, help="Number of episodes to collect."),
+    episodes: int = typer.Option(10, "--episodes", "-n", min=1, max=COUNT_MAX, help="Number of episodes to collect."),
     policy: str = typer.Option("random", "--policy", help="Collection policy: random (uniform in the limits), ou (Ornstein-Uhlenbeck), pid or pid-goal (drone-sim) or a policy checkpoint (MBAC or SAC)."),
     policy_param: Optional[list[str]] = typer.Option(
         None, "--policy-param", "-p", help="Policy parameter KEY=VALUE, repeatable (ou: damping=0.05, std=0.2; pid: land_prob=0.2, ceiling_prob=0.1, mean_interval=1; checkpoints: deterministic=1)."
     ),
     seed: Optional[int] = typer.Option(
-        None, "--seed", min=0, help="Base seed; episode i is seeded from (seed, i). Drawn at random and recorded when omitted."
+        None, "--seed", min=0, max=SEED_MAX, help="Base seed; episode i is seeded from (seed, i). Drawn at random and recorded when omitted."
     ),
-    workers: int = typer.Option(1, "--workers", "-w", min=1, help="Environment processes; the data does not depend on it."),
+    workers: int = typer.Option(1, "--workers", "-w", min=1, max=256, help="Environment processes; the data does not depend on it."),
     append: bool = typer.Option(False, "--append", help="Add episodes to an existing dataset (robot config and env must match)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset (the old one stays until the first episode is committed)."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="Robot config file (YAML, TOML or JSON); defaults to the env's own."),

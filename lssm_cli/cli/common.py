@@ -8,10 +8,11 @@ import os
 import signal
 import sys
 from collections.abc import Callable
-from typing import Any, TypeVar
+from pathlib import Path
+from typing import Any, Optional, TypeVar
 
 import typer
-from rich.console import Console
+from rich.console import Console, ConsoleDimensions
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -25,7 +26,37 @@ from lssm_cli.errors import LssmError, UsageError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
-stderr = Console(stderr=True, highlight=False)
+UNWRAPPED_WIDTH = 100_000
+
+SEED_MAX = 2**63 - 1
+"""Largest --seed: numpy, torch and HDF5 attributes all take it (a larger one overflows)."""
+
+COUNT_MAX = 10**9
+"""Largest --episodes / --steps / --env-steps: far beyond any budget, short of overflows."""
+
+
+class PlainWhenPiped(Console):
+    """A rich Console that wraps and truncates only on a terminal: written to a pipe or a
+    file, every line comes out whole (text soft-wrapped, tables at their natural width)."""
+
+    @property
+    def size(self) -> ConsoleDimensions:
+        if self.is_terminal:
+            return super().size
+        return ConsoleDimensions(UNWRAPPED_WIDTH, super().size.height)
+
+    def print(self, *objects: Any, **kwargs: Any) -> None:
+        if not self.is_terminal:
+            kwargs.setdefault("soft_wrap", True)
+        super().print(*objects, **kwargs)
+
+
+def console(stderr: bool = False) -> Console:
+    """The Console for stdout (data) or stderr (messages); see ``PlainWhenPiped``."""
+    return PlainWhenPiped(stderr=stderr, highlight=not stderr)
+
+
+stderr = console(stderr=True)
 
 
 def fail(message: str, code: int) -> None:
@@ -105,6 +136,20 @@ def progress(quiet: bool = False) -> Progress:
         disable=quiet or not sys.stderr.isatty(),
         transient=False,
     )
+
+
+def check_plots_dir(path: Optional[Path]) -> None:
+    """``--plots DIR`` must name a directory (or nothing yet); checked before any work."""
+    if path is not None and path.exists() and not path.is_dir():
+        raise UsageError(f"--plots {path}: exists and is not a directory")
+
+
+def report_plots(paths: list[str]) -> None:
+    """Say on stderr which plot files were written, one per line."""
+    if not paths:
+        stderr.print("wrote no plots (nothing to draw)")
+        return
+    stderr.print(f"wrote {len(paths)} plot{'s' if len(paths) != 1 else ''}:" + "".join(f"\n  {p}" for p in paths))
 
 
 def parse_values(items: list[str] | None, what: str) -> dict[str, Any]:

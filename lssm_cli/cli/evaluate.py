@@ -6,10 +6,9 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from lssm_cli.cli.common import handle_errors, print_json, stderr
+from lssm_cli.cli.common import COUNT_MAX, SEED_MAX, check_plots_dir, console, handle_errors, print_json, progress, report_plots, stderr
 from lssm_cli.envs import DRONE_SIM_ID as DRONE_ID
 from lssm_cli.errors import UsageError
 
@@ -29,15 +28,16 @@ def evaluate(
     checkpoint: Path = typer.Argument(..., help="A model checkpoint (with --data), a policy checkpoint (with --env), or random / ou for a scripted baseline."),
     data: Optional[list[Path]] = typer.Option(None, "--data", "-d", help="Model: dataset(s) to evaluate on (repeatable). Drone MBAC policy with --plots: the flights the quiver plot averages over (default: the policy's training data)."),
     env: Optional[str] = typer.Option(None, "--env", help="Policy: environment (default: the one the policy was trained for)."),
-    episodes: int = typer.Option(100, "--episodes", min=1, help="Policy: evaluation episodes (fly-to-marker always flies its nine pairs)."),
+    episodes: int = typer.Option(100, "--episodes", min=1, max=COUNT_MAX, help="Policy: evaluation episodes (fly-to-marker always flies its nine pairs)."),
     success_cm: float = typer.Option(5.0, "--success-cm", min=0, help="Policy: success when the final position error is within this (cm)..."),
     success_deg: float = typer.Option(15.0, "--success-deg", min=0, help="...and the final orientation error within this (degrees)."),
     filter_steps: int = typer.Option(10, "--filter-steps", "-k", min=1, help="Observations filtered before predicting open loop."),
     horizons: str = typer.Option("1,5,10", "--horizons", help="Prediction horizons, comma-separated."),
-    samples: int = typer.Option(20, "--samples", min=1, help="Sampled rollouts per window."),
+    samples: int = typer.Option(20, "--samples", min=1, max=10_000, help="Sampled rollouts per window."),
     max_windows: int = typer.Option(256, "--max-windows", min=0, help="Evaluation windows at most (0: all)."),
-    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the sampled rollouts."),
-    plots: Optional[Path] = typer.Option(None, "--plots", help="Write prediction plots (PNG) into this directory."),
+    seed: int = typer.Option(0, "--seed", min=0, max=SEED_MAX, help="Seed of the sampled rollouts."),
+    split: Optional[str] = typer.Option(None, "--split", help="Model: which episodes of --data: val (those the model did not train on), train or all. Default: val when --data holds the model's training data, else all.", show_default=False),
+    plots: Optional[Path] = typer.Option(None, "--plots", help="Write plots (PNG) into this directory; the files written are listed on stderr (and under plots in --json)."),
     protocol: str = typer.Option("auto", "--protocol", help="Policy: episodes (fixed seeds), fly-to-marker (thesis 3.5.2, the drone's nine start/goal pairs), or auto (fly-to-marker on drone-sim)."),
     json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
@@ -53,33 +53,42 @@ def evaluate(
     if kind != "model":
         if data and kind != "mbac-policy":
             raise UsageError("--data is for models (and drone MBAC policies' quiver plots); a policy is evaluated in --env")
+        if split is not None:
+            raise UsageError("--split is for models evaluated on --data")
+        check_plots_dir(plots)
         _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol, data)
         return
     if not data:
         raise UsageError("evaluating a model needs --data")
     if env is not None:
         raise UsageError("--env is for policies; a model is evaluated on --data")
+    from lssm_cli.config.robot import RobotConfig
     from lssm_cli.data.sequences import Sequences
     from lssm_cli.evaluate.model_eval import evaluate_model, prediction_examples
+    from lssm_cli.evaluate.split import evaluation_split
     from lssm_cli.models.train import load_model
 
     hs = _horizons(horizons)
+    check_plots_dir(plots)
     model, meta = load_model(checkpoint)
-    from lssm_cli.config.robot import RobotConfig
-
-    seqs = Sequences.from_datasets(data, robot=RobotConfig.model_validate(meta["robot_config"]))
+    chosen = evaluation_split(Sequences.from_datasets(data, robot=RobotConfig.model_validate(meta["robot_config"])), meta, split)
+    seqs = chosen.data
     metrics = evaluate_model(model, seqs, filter_steps=filter_steps, horizons=hs, samples=samples, seed=seed, max_windows=max_windows)
-    metrics.update(checkpoint=str(checkpoint), model_kind=meta["model"], step=meta["step"], data=[str(p) for p in data])
+    for warning in chosen.warnings:  # after the checks, so that an error stays one line
+        stderr.print(f"warning: {warning}")
+    stderr.print(chosen.describe())
+    metrics.update(checkpoint=str(checkpoint), model_kind=meta["model"], step=meta["step"], data=[str(p) for p in data],
+                   split=chosen.as_dict())
     if plots is not None:
         from lssm_cli.evaluate.plots import plot_predictions
 
-        plots.mkdir(parents=True, exist_ok=True)
         examples = prediction_examples(model, seqs, filter_steps=filter_steps, horizon=max(hs), samples=samples, seed=seed)
         metrics["plots"] = [str(p) for p in plot_predictions(examples, plots, control_period=seqs.robot.control_period)]
+        report_plots(metrics["plots"])
     if json_out:
         print_json(metrics)
         return
-    out = Console()
+    out = console()
     out.print(f"{checkpoint}: {meta['model']} at step {meta['step']}, {metrics['windows']} windows, filter {filter_steps} steps")
     t = Table(title="open-loop prediction error (normalised observations)", title_justify="left")
     for col in ("horizon", "model MSE", "static MSE", "model RMSE", "within 1 std", "within 2 std"):
@@ -90,8 +99,6 @@ def evaluate(
                   f"{cal['within_1std'][h]:.2f}", f"{cal['within_2std'][h]:.2f}")
     out.print(t)
     out.print(f"filter reconstruction MSE {metrics['filter']['mse']:.4g}; calibration ideal 0.68 / 0.95")
-    if plots is not None:
-        stderr.print(f"wrote {len(metrics['plots'])} plots to {plots}")
 
 
 def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol="auto", data=None) -> None:
@@ -121,19 +128,23 @@ def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, succ
         raise UsageError("--data with a policy is for the fly-to-marker quiver plot (--env drone-sim --plots DIR)")
     e = make_env(env_id, robot_config=robot)
     try:
-        summary, eps = evaluate_policy(policy, e, episodes=episodes, seed=seed, success_cm=success_cm, success_deg=success_deg)
+        with progress() as bar:
+            task = bar.add_task("evaluate", total=episodes, rate="")
+            summary, eps = evaluate_policy(policy, e, episodes=episodes, seed=seed, success_cm=success_cm, success_deg=success_deg,
+                                           on_episode=lambda done, ep: bar.update(task, completed=done))
     finally:
         e.close()
     summary.update(policy=str(checkpoint), env=env_id)
     if plots is not None:
         from lssm_cli.evaluate.policy_plots import plot_returns, plot_trajectories
 
-        paths = plot_trajectories(eps, plots)
+        paths = plot_trajectories(eps, plots, robot=robot or default_robot_config(env_id))
         metrics = Path(checkpoint).parent / "metrics.jsonl"
         if not scripted and metrics.exists():
             r = plot_returns(metrics, Path(plots) / "return_vs_env_steps.png")
             paths += [r] if r else []
         summary["plots"] = [str(p) for p in paths]
+        report_plots(summary["plots"])
     if json_out:
         print_json(summary)
         return
@@ -144,7 +155,7 @@ def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, succ
         line += f", orientation {summary['final_orientation_error_deg']['mean']:.1f} deg"
     if "success" in summary:
         line += f"; success {100 * summary['success']['rate']:.0f}%"
-    Console().print(line)
+    console().print(line)
 
 
 def _quiver(policy, robot, data, out: Path):
@@ -172,9 +183,13 @@ def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out, dat
     from lssm_cli.envs import make_env
     from lssm_cli.evaluate.fly_to_marker import evaluate_fly_to_marker, format_stat as fmt
 
+    from lssm_cli.evaluate.fly_to_marker import PAIRS
+
     e = make_env(env_id, robot_config=robot)
     try:
-        summary, flights = evaluate_fly_to_marker(policy, e, seed=seed)
+        with progress() as bar:
+            task = bar.add_task("fly to marker", total=len(PAIRS), rate="")
+            summary, flights = evaluate_fly_to_marker(policy, e, seed=seed, on_flight=lambda done, f: bar.update(task, completed=done))
     finally:
         e.close()
     summary.update(policy=str(checkpoint), env=env_id)
@@ -185,6 +200,7 @@ def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out, dat
         quiver = _quiver(policy, robot, data, Path(plots) / "policy_quiver.png")
         if quiver is not None:
             summary["plots"].append(str(quiver))
+        report_plots(summary["plots"])
     if json_out:
         print_json(summary)
         return
@@ -194,4 +210,4 @@ def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out, dat
         t.add_column(col)
     t.add_row(str(checkpoint), f"{100 * summary['success_rate']:.0f}%", fmt(summary["time_to_success_s"]),
               fmt(summary["final_position_error_cm"]), fmt(summary["final_yaw_error_deg"]), fmt(summary["closest_approach_cm"]))
-    Console().print(t)
+    console().print(t)

@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import handle_errors, print_json, progress, stderr
+from lssm_cli.cli.common import SEED_MAX, handle_errors, print_json, progress, stderr
 from lssm_cli.errors import UsageError
 from lssm_cli.explore.grid import load_grid
 from lssm_cli.explore.run import (
@@ -29,14 +29,14 @@ def explore(
         "eg", "--criterion", help="eg (empowerment gain), ig (information gain), novelty or surprise."
     ),
     horizon: int = typer.Option(1, "--horizon", "-T", min=1, help="Empowerment horizon T (eg only)."),
-    steps: int = typer.Option(50_000, "--steps", "-n", min=1, help="Steps of the single rollout (thesis: 50,000; chain 10,000)."),
+    steps: int = typer.Option(50_000, "--steps", "-n", min=1, max=10_000_000, help="Steps of the single rollout (thesis: 50,000; chain 10,000)."),
     seed: Optional[int] = typer.Option(
-        None, "--seed", min=0, help="Seed of every random draw. Drawn at random and recorded when omitted (resume: the file's)."
+        None, "--seed", min=0, max=SEED_MAX, help="Seed of every random draw. Drawn at random and recorded when omitted (resume: the file's)."
     ),
     out: Path = typer.Option(..., "--out", "-o", help="Run file to write (HDF5)."),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Directory for visitation heatmaps and action counts (PNG)."),
     samples: Optional[int] = typer.Option(
-        None, "--samples", min=1, help="Outcomes sampled per tried action. Default: 10 in stochastic layouts, 1 in deterministic ones."
+        None, "--samples", min=1, max=10_000, help="Outcomes sampled per tried action. Default: 10 in stochastic layouts, 1 in deterministic ones."
     ),
     sequences: bool = typer.Option(
         False, "--sequences", help="EG over whole action sequences of length T (appendix A.3.4); costs A^T models per decision."

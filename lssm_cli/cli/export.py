@@ -18,11 +18,12 @@ def export_minari(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing non-empty directory."),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
 ) -> None:
-    """Export a dataset to a directory that minari.MinariDataset(DIR) loads (needs the minari extra)."""
-    from lssm_cli.data.minari_export import export_minari as export
+    """Export a dataset to a directory that minari.MinariDataset(DIR) loads (needs the minari extra);
+    --json gives the directory, the dataset id, episodes and steps."""
+    from lssm_cli.data.minari_export import export_minari as export, exported_summary
 
-    out = export(dataset, out_dir, dataset_id=dataset_id, overwrite=overwrite)
+    summary = exported_summary(export(dataset, out_dir, dataset_id=dataset_id, overwrite=overwrite))
     if json_out:
-        print_json({"dir": str(out)})
+        print_json(summary)
     else:
-        stderr.print(f"exported {dataset} to {out}")
+        stderr.print(f"exported {dataset} to {summary['dir']}: {summary['id']}, {summary['episodes']} episodes, {summary['steps']} steps")

@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import handle_errors, parse_assignments, print_json, progress, stderr
+from lssm_cli.cli.common import COUNT_MAX, SEED_MAX, handle_errors, parse_assignments, print_json, progress, stderr
 from lssm_cli.errors import UsageError
 
 
@@ -20,10 +20,10 @@ def fit_model(
     preset: Optional[str] = typer.Option(None, "--preset", help="Sizes: small (default; CPU demo) or thesis (Table A.4)."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="Model config file (YAML, TOML or JSON): model, preset, params, train."),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="Override KEY=VALUE, repeatable: z_dim=32, switching=concrete, train.batch_size=64."),
-    steps: Optional[int] = typer.Option(None, "--steps", "-n", min=0, help="Total training steps [default: 1000] (with --resume: the total to reach)."),
-    extra_steps: Optional[int] = typer.Option(None, "--extra-steps", min=1, help="With --resume: train this many steps beyond the checkpoint."),
+    steps: Optional[int] = typer.Option(None, "--steps", "-n", min=0, max=COUNT_MAX, show_default="1000", help="Total training steps (with --resume: the total to reach)."),
+    extra_steps: Optional[int] = typer.Option(None, "--extra-steps", min=1, max=COUNT_MAX, help="With --resume: train this many steps beyond the checkpoint."),
     robot: Optional[Path] = typer.Option(None, "--robot", "-r", help="Robot config file to read the datasets through (e.g. a subset of their streams: examples/robots/drone-mocap.yaml); default: the datasets' own."),
-    seed: int = typer.Option(0, "--seed", min=0, help="Seed of initialisation, windows and noise."),
+    seed: int = typer.Option(0, "--seed", min=0, max=SEED_MAX, help="Seed of initialisation, windows and noise."),
     resume: bool = typer.Option(False, "--resume", help="Continue the checkpoint at --out with its own config."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing checkpoint at --out."),
     tensorboard: Optional[Path] = typer.Option(None, "--tensorboard", help="Also log to TensorBoard in this directory."),
@@ -31,9 +31,8 @@ def fit_model(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Fit an SLDS-DVBF (or an RSSM / LSTM baseline) on the ELBO; checkpoints are atomic."""
-    from lssm_cli.config.loader import load_model
     from lssm_cli.models.checkpoint import read_checkpoint
-    from lssm_cli.models.train import FitConfig, apply_overrides, fit
+    from lssm_cli.models.train import FitConfig, apply_overrides, fit, load_fit_config
 
     if resume and overwrite:
         raise UsageError("--resume and --overwrite exclude each other")
@@ -57,10 +56,10 @@ def fit_model(
             raise UsageError(f"{out}: already exists; pass --resume or --overwrite")
         if out.is_dir() or not out.parent.is_dir():
             raise UsageError(f"{out}: not a file path in an existing directory")
-        fit_config = load_model(FitConfig, config) if config else FitConfig()
+        fit_config = load_fit_config(config) if config else FitConfig()
         top = {k: v for k, v in (("model", model), ("preset", preset)) if v is not None}
         fit_config = apply_overrides(fit_config, {**{k: f'"{v}"' for k, v in top.items()}, **parse_assignments(set_, "--set")})
-        fit_config.resolve()  # validate before reading data
+        fit_config.resolve(source="--model/--preset/--set")  # validate before reading data
     for p in data:
         if not p.exists():
             raise UsageError(f"{p}: no such dataset")

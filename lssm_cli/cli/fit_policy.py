@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import handle_errors, parse_values, print_json, progress, stderr
+from lssm_cli.cli.common import COUNT_MAX, SEED_MAX, handle_errors, parse_values, print_json, progress, stderr
 from lssm_cli.errors import UsageError
 
 
@@ -23,10 +23,10 @@ def fit_policy(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="MBAC parameter file (YAML, TOML or JSON), overriding the preset."),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="Parameter override KEY=VALUE, repeatable: horizon=5, gamma=0.95."),
     critic: Optional[str] = typer.Option(None, "--critic", help="value (eq. 3.13 with the learned critic) or mc (Monte Carlo sum, the ablation)."),
-    steps: int = typer.Option(1000, "--steps", "-n", min=0, help="MBAC: total policy updates."),
+    steps: int = typer.Option(1000, "--steps", "-n", min=0, max=COUNT_MAX, help="MBAC: total policy updates."),
     env: Optional[str] = typer.Option(None, "--env", help="SAC: environment to train in."),
-    env_steps: int = typer.Option(60000, "--env-steps", min=1, help="SAC: environment steps (thesis: 60,000)."),
-    seed: int = typer.Option(0, "--seed", min=0, help="Seed."),
+    env_steps: int = typer.Option(60000, "--env-steps", min=1, max=COUNT_MAX, help="SAC: environment steps (thesis: 60,000)."),
+    seed: int = typer.Option(0, "--seed", min=0, max=SEED_MAX, help="Seed."),
     resume: bool = typer.Option(False, "--resume", help="MBAC: continue the checkpoint at --out."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing checkpoint at --out."),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
@@ -60,8 +60,10 @@ def fit_policy(
         raise UsageError(f"{out}: not a file path in an existing directory")
     from lssm_cli.control.mbac import fit_policy as fit, resolve_params
 
-    if not resume:
-        resolve_params(preset or "small", overrides)  # validate before loading anything
+    if not resume:  # validate before loading anything
+        if config:
+            resolve_params(preset or "small", read_mapping(config), source=str(config))
+        resolve_params(preset or "small", overrides, source="--set/--critic")
     elif overrides or preset:
         raise UsageError("--resume continues with the checkpoint's own parameters; drop --preset/--config/--set/--critic")
     with progress(quiet) as bar:
@@ -89,10 +91,9 @@ def _fit_sac(env, env_steps, out, seed, overrides, json_out, quiet):
     from lssm_cli.envs import resolve_env_id
 
     resolve_env_id(env)
-    try:
-        from lssm_cli.control.sac import train_sac
-    except ImportError:
-        raise UsageError("--algo sac needs stable-baselines3: pip install 'lssm[sac]'") from None
+    from lssm_cli.control.sac import require_sb3, train_sac
+
+    require_sb3()  # before creating --out
     if out.is_dir() or out.suffix == "":
         out.mkdir(parents=True, exist_ok=True)
         out = out / "policy.ckpt"

@@ -8,7 +8,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from lssm_cli.cli.common import handle_errors, print_json
+from lssm_cli.cli.common import console, handle_errors, print_json
 from lssm_cli.data.describe import describe_checkpoint, describe_dataset
 
 
@@ -33,7 +33,7 @@ def info(
     if json_out:
         print_json(d)
         return
-    out = Console()
+    out = console()
     if d["kind"] != "dataset":
         _print_checkpoint(out, d)
         return

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import sys
-from typing import Optional
+from pathlib import Path
+from typing import Optional, get_args
 
 import typer
-from typer.core import TyperGroup
+from typer.core import TyperCommand, TyperGroup
 
 from lssm_cli import __version__
 
@@ -40,6 +41,41 @@ class _OneLineErrors(TyperGroup):
             typer.echo("error: aborted", err=True)
             sys.exit(130)
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+_METAVARS = {int: "INTEGER", float: "FLOAT", str: "TEXT", Path: "PATH", bool: "BOOLEAN"}
+
+
+def plain_metavar(param) -> Optional[str]:
+    """click's names for a parameter's values in --help (INTEGER, PATH, TEXT, ``...`` when
+    repeatable; nothing for flags) where typer would print Python type names (``<int
+    range>``, ``<list[str]>``, ``<bool>``); None where the parameter says it itself."""
+    desc = getattr(param, "type_descriptor", None)  # typer >= 0.2x; older typer prints click's names
+    if desc is None:
+        return None
+    if getattr(param, "is_bool_flag", False):
+        return ""
+    element = get_args(desc.annotation)[0] if desc.is_list else desc.annotation
+    name = _METAVARS.get(element)
+    if name is None:
+        return None
+    return name + ("..." if desc.is_list else "")
+
+
+class _PlainMetavars(TyperCommand):
+    """A command whose --help names value types as click does (see ``plain_metavar``)."""
+
+    def get_params(self, ctx):
+        params = super().get_params(ctx)  # with --help, which self.params lacks
+        for param in params:
+            label = plain_metavar(param)
+            if label is None or param.metavar is not None:
+                continue
+            if param.param_type_name == "option":
+                param.metavar = label
+            else:  # an argument's metavar is its name in the usage line: keep it, set the type
+                param.display_type_rich = lambda ctx, label=label: label
+        return params
 
 
 app = typer.Typer(
@@ -80,14 +116,14 @@ from lssm_cli.cli import fit_policy as _fit_policy  # noqa: E402
 from lssm_cli.cli import info as _info  # noqa: E402
 from lssm_cli.cli import train as _train  # noqa: E402
 
-app.command("collect")(_collect.collect)
-app.command("fit-model")(_fit_model.fit_model)
-app.command("fit-policy")(_fit_policy.fit_policy)
-app.command("evaluate")(_evaluate.evaluate)
-app.command("explore")(_explore.explore)
-app.command("train")(_train.train)
-app.command("info")(_info.info)
-app.command("export-minari")(_export.export_minari)
+app.command("collect", cls=_PlainMetavars)(_collect.collect)
+app.command("fit-model", cls=_PlainMetavars)(_fit_model.fit_model)
+app.command("fit-policy", cls=_PlainMetavars)(_fit_policy.fit_policy)
+app.command("evaluate", cls=_PlainMetavars)(_evaluate.evaluate)
+app.command("explore", cls=_PlainMetavars)(_explore.explore)
+app.command("train", cls=_PlainMetavars)(_train.train)
+app.command("info", cls=_PlainMetavars)(_info.info)
+app.command("export-minari", cls=_PlainMetavars)(_export.export_minari)
 
 
 def run() -> None:

@@ -7,16 +7,16 @@ from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import handle_errors, parse_values, print_json, stderr
+from lssm_cli.cli.common import COUNT_MAX, SEED_MAX, handle_errors, parse_values, print_json, stderr
 
 
 @handle_errors
 def train(
     out: Path = typer.Option(..., "--out", "-o", help="Run folder (data.h5, model.ckpt, policy.ckpt, metrics.jsonl); rerun to resume."),
     env: str = typer.Option("panda-sim", "--env", help="Environment."),
-    env_steps: Optional[int] = typer.Option(None, "--env-steps", min=1, help="Environment steps in total (thesis: 60,000)."),
+    env_steps: Optional[int] = typer.Option(None, "--env-steps", min=1, max=COUNT_MAX, show_default="60000; a resumed run: its own", help="Environment steps in total (thesis: 60,000); a resumed run may raise its budget."),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="Loop setting KEY=VALUE, repeatable: collect_steps=200, iterations=100, eval_every=5000, buffer_capacity=60000, policy={\"horizon\": 10} (MBAC overrides), initial_policy=\"pid\", robot=\"config.yaml\", model_params={...}, model_train={...}."),
-    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Seed [default: 0]."),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=SEED_MAX, show_default="0", help="Seed of every random draw (a resumed run keeps its own)."),
     json_out: bool = typer.Option(False, "--json", help="Print the last metrics line as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No per-cycle messages."),
 ) -> None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 import sys
 from pathlib import Path
 from typing import TypeVar
@@ -21,6 +23,35 @@ M = TypeVar("M", bound=BaseModel)
 
 SUFFIXES = {".yaml": "yaml", ".yml": "yaml", ".toml": "toml", ".json": "json"}
 
+MAX_CONFIG_BYTES = 1 << 20
+"""Config files larger than this (1 MiB) are refused before they are read."""
+
+
+def read_text(path: Path, max_bytes: int = MAX_CONFIG_BYTES) -> str:
+    """The UTF-8 text of the regular file ``path`` (not a FIFO, device or directory) of at
+    most ``max_bytes``; anything else is a ConfigError naming the file."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))  # a FIFO must not block the open
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read config: {e.strerror or e}") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise ConfigError(f"{path}: not a regular file, so not a config file")
+    with os.fdopen(fd, "rb") as f:
+        if st.st_size > max_bytes:
+            raise ConfigError(f"{path}: {st.st_size:,} bytes, larger than a config file can be ({max_bytes:,})")
+        try:
+            raw = f.read(max_bytes + 1)
+        except OSError as e:
+            raise ConfigError(f"{path}: cannot read config: {e.strerror or e}") from None
+    if len(raw) > max_bytes:  # grew while being read
+        raise ConfigError(f"{path}: larger than a config file can be ({max_bytes:,} bytes)")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a text file (not UTF-8 at byte {e.start})") from None
+
 
 def read_mapping(path: str | Path) -> dict:
     """Parse a YAML, TOML or JSON file (chosen by suffix) into a dict."""
@@ -30,10 +61,7 @@ def read_mapping(path: str | Path) -> dict:
         raise ConfigError(
             f"{path}: unknown config format {path.suffix!r} (use .yaml, .yml, .toml or .json)"
         )
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read config: {e.strerror or e}") from None
+    text = read_text(path)
     try:
         if kind == "yaml":
             data = yaml.safe_load(text)

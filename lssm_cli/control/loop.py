@@ -35,7 +35,7 @@ from lssm_cli.errors import LssmError, UsageError
 class LoopParams(BaseModel):
     """Settings of the learn-to-control loop (Table A.4, Panda column by default)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     env_steps: int = Field(60000, ge=1, description="Environment steps in total (thesis: 60,000).")
     initial_steps: int = Field(1000, ge=1, description="Env steps of the initial random-policy dataset.")

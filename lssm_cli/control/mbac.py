@@ -40,6 +40,7 @@ from lssm_cli.data.store import read_header
 from lssm_cli.errors import ConfigError, LssmError, UsageError
 from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import read_checkpoint, save_checkpoint
+from lssm_cli.models.nn import check_fits_in_memory
 from lssm_cli.models.train import FitConfig, build_model, load_model
 
 FILTER_BATCH = 256  # episodes per batched filter pass of ``filtered_start_states``
@@ -48,7 +49,7 @@ FILTER_BATCH = 256  # episodes per batched filter pass of ``filtered_start_state
 class MBACParams(BaseModel):
     """Hyperparameters of the actor-critic (Table A.4, Panda column by default)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     hidden: int = Field(256, ge=1, description="Width of the policy and value networks.")
     layers: int = Field(2, ge=1, description="Hidden layers of the policy and value networks (tanh).")
@@ -79,13 +80,15 @@ MBAC_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def resolve_params(preset: str, overrides: dict[str, Any]) -> MBACParams:
+def resolve_params(preset: str, overrides: dict[str, Any], source: str = "policy config") -> MBACParams:
+    """The preset's parameters updated by ``overrides``, validated; errors start with
+    ``source`` (what the overrides came from)."""
     if preset not in MBAC_PRESETS:
         raise UsageError(f"unknown preset {preset!r}; known: {', '.join(MBAC_PRESETS)}")
     try:
         return MBACParams(**{**MBAC_PRESETS[preset], **overrides})
     except ValidationError as e:
-        raise ConfigError(f"policy config: {format_validation_error(e)}") from None
+        raise ConfigError(f"{source}: {format_validation_error(e)}") from None
 
 
 def mlp(inp: int, out: int, hidden: int, layers: int) -> nn.Sequential:
@@ -397,6 +400,7 @@ def fit_policy(
     if agent is None:
         if params.action_range == "data":
             meta["command_range"] = data_command_range(data.u, params.ramp)
+        check_fits_in_memory(lambda: MBACAgent(model, params, meta.get("command_range")), "the MBAC policy and value networks")
         agent = MBACAgent(model, params, meta.get("command_range"))
     agent.model.eval()
     pool_states, pool_goals, pool_prev, pool_last = filtered_start_states(agent.model, data, params.prev_actions)

@@ -33,7 +33,7 @@ import torch
 from gymnasium import spaces
 
 from lssm_cli.config import Normaliser, RobotConfig
-from lssm_cli.errors import LssmError, UsageError
+from lssm_cli.errors import LssmError, MissingExtraError, UsageError
 
 KIND = "sac-policy"
 FRAME_STACK = 3
@@ -58,14 +58,12 @@ is in env steps; ``activation`` is SB3's default (the thesis does not state one)
 ACTIVATIONS = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
 
 
-def _sb3():
+def require_sb3():
+    """stable_baselines3, or MissingExtraError naming the extra that installs it."""
     try:
         import stable_baselines3  # noqa: F401
     except ImportError:
-        raise LssmError(
-            "SAC needs stable-baselines3: pip install 'lssm[sac]' "
-            "(or pip install 'stable-baselines3>=2.3')"
-        ) from None
+        raise MissingExtraError("SAC", "sac", "stable-baselines3>=2.3") from None
     return stable_baselines3
 
 
@@ -181,6 +179,8 @@ def resolve_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
         (out["train_freq"] >= 1, "train_freq must be >= 1"),
         (out["gradient_steps"] >= 0, "gradient_steps must be >= 0"),
         (out["frame_stack"] >= 1, "frame_stack must be >= 1"),
+        (all(math.isfinite(out[k]) for k in ("gamma", "ent_coef", "learning_rate", "tau")),
+         "gamma, ent_coef, learning_rate and tau must be finite numbers"),
         (0.0 <= out["gamma"] <= 1.0, "gamma must be in [0, 1]"),
         (out["ent_coef"] >= 0.0, "ent_coef must be >= 0"),
         (out["learning_rate"] > 0.0, "learning_rate must be > 0"),
@@ -284,7 +284,7 @@ def learn_sac(
 ):
     """``train_sac`` that also returns the trained SB3 ``SAC`` model (its env closed):
     ``(model, summary)``."""
-    _sb3()
+    require_sb3()
     import stable_baselines3
     from stable_baselines3 import SAC
 
@@ -402,7 +402,7 @@ def learn_sac(
 def build_policy(meta: Mapping[str, Any]):
     """An SB3 ``SACPolicy`` (eval mode, random weights) with the spaces and architecture
     of a ``sac-policy`` checkpoint's meta."""
-    _sb3()
+    require_sb3()
     from stable_baselines3.sac.policies import SACPolicy
 
     a = meta["actor"]

@@ -33,9 +33,8 @@ from typing import Any, Optional
 import numpy as np
 
 from lssm_cli.data.store import DatasetHeader, DatasetReader
-from lssm_cli.errors import UsageError
+from lssm_cli.errors import MissingExtraError, UsageError
 
-MINARI_MISSING = "lssm export-minari needs the 'minari' extra: pip install 'lssm[minari]'"
 
 
 def export_minari(
@@ -61,11 +60,11 @@ def export_minari(
         from minari.dataset.minari_dataset import parse_dataset_id
         from minari.dataset.minari_storage import METADATA_FILE_NAME, MinariStorage
     except ImportError:
-        raise UsageError(MINARI_MISSING) from None
+        raise MissingExtraError("lssm export-minari", "minari") from None
     try:  # minari's hdf5 backend needs h5py and (undeclared in minari 0.5.4) Pillow
         import minari.dataset._storages.hdf5_storage  # noqa: F401
     except ImportError as e:
-        raise UsageError(f"{MINARI_MISSING} (minari's hdf5 storage cannot load: {e})") from None
+        raise MissingExtraError("lssm export-minari", "minari", f"minari's hdf5 storage cannot load: {e}") from None
 
     import gymnasium as gym
 
@@ -122,6 +121,15 @@ def export_minari(
             shutil.rmtree(tmp, ignore_errors=True)
             raise
     return out
+
+
+def exported_summary(out_dir: str | Path) -> dict[str, Any]:
+    """What an exported directory holds, from its ``metadata.json``: ``dir``, ``id``,
+    ``episodes``, ``steps``."""
+    out = Path(out_dir)
+    meta = json.loads((out / "metadata.json").read_text())
+    return {"dir": str(out), "id": meta["dataset_id"], "episodes": int(meta["total_episodes"]),
+            "steps": int(meta["total_steps"])}
 
 
 def default_dataset_id(env_id: str, source: str | Path) -> str:

@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -17,7 +18,7 @@ import torch
 from lssm_cli.config.normalise import Normaliser
 from lssm_cli.config.robot import RobotConfig
 from lssm_cli.data.multirate import assemble
-from lssm_cli.data.store import DatasetReader, Episode
+from lssm_cli.data.store import DatasetHeader, DatasetReader, Episode
 from lssm_cli.errors import DatasetError, UsageError
 from lssm_cli.models.base import Batch
 
@@ -41,12 +42,31 @@ def step_observations(robot: RobotConfig, ep: Episode) -> dict[str, np.ndarray]:
     return out
 
 
+def dataset_fingerprint(header: DatasetHeader) -> str:
+    """What tells one dataset from another whatever its path (a copy has the same): env,
+    creation time and the first collection run's start, policy and seed."""
+    first = header.collections[0] if header.collections else {}
+    return "|".join(str(v) for v in (header.env_id, header.created_at, first.get("started_at"),
+                                      first.get("policy"), first.get("seed")))
+
+
+@dataclass
+class Source:
+    """A dataset file episodes were read from: its path (resolved), fingerprint
+    (``dataset_fingerprint``) and how many episodes it gave."""
+
+    path: str
+    fingerprint: str
+    episodes: int
+
+
 @dataclass
 class Sequences:
     """Normalised episodes: per episode x (T+1, obs_dim), u (T, act_dim), r (T,),
-    g (T+1, goal_dim); ``ids`` numbers them in their dataset (0, 1, ... unless a subset);
-    ``raw``, when kept, the recorded episodes themselves, indexed by those ids (goal
-    relabelling recomputes rewards from them)."""
+    g (T+1, goal_dim); ``ids`` numbers them in their datasets (0, 1, ... unless a subset;
+    on through the files in ``sources`` order); ``raw``, when kept, the recorded episodes
+    themselves, indexed by those ids (goal relabelling recomputes rewards from them);
+    ``sources`` the files read (``from_datasets``), None for episodes from elsewhere."""
 
     robot: RobotConfig
     x: list[np.ndarray]
@@ -55,10 +75,19 @@ class Sequences:
     g: list[np.ndarray]
     ids: list[int] | None = None
     raw: list[Episode] | None = None
+    sources: list[Source] | None = None
 
     def __post_init__(self) -> None:
         if self.ids is None:
             self.ids = list(range(len(self.u)))
+
+    def ids_by_source(self) -> list[tuple[Source, list[int]]]:
+        """The episodes held, as each source file's own episode numbers (in the file)."""
+        out, first = [], 0
+        for src in self.sources or []:
+            out.append((src, [i - first for i in self.ids if first <= i < first + src.episodes]))
+            first += src.episodes
+        return out
 
     @property
     def obs_dim(self) -> int:
@@ -113,23 +142,26 @@ class Sequences:
         ``keep_raw`` keeps the recorded episodes too (``raw``)."""
         if not paths:
             raise UsageError("no dataset given")
-        through, episodes = robot, []
+        through, episodes, sources = robot, [], []
         for p in paths:
             with DatasetReader(p) as r:
                 if robot is None:
                     robot = r.header.robot_config
                 elif through is None and r.header.robot_config != robot:
                     raise UsageError(f"{p}: robot config differs from {paths[0]}; fit one robot at a time")
-                episodes.extend(r.episodes())
+                mine = list(r.episodes())
+                episodes.extend(mine)
+                sources.append(Source(str(Path(p).resolve()), dataset_fingerprint(r.header), len(mine)))
         if not episodes:
             raise DatasetError(f"{paths[0]}: dataset holds no episodes")
         seqs = cls.from_episodes(robot, episodes)
         seqs.raw = episodes if keep_raw else None
+        seqs.sources = sources
         return seqs
 
     def subset(self, idx: Sequence[int]) -> "Sequences":
         return Sequences(self.robot, [self.x[i] for i in idx], [self.u[i] for i in idx], [self.r[i] for i in idx],
-                         [self.g[i] for i in idx], [self.ids[i] for i in idx], self.raw)
+                         [self.g[i] for i in idx], [self.ids[i] for i in idx], self.raw, self.sources)
 
     def extend_from(self, path: str | Path) -> int:
         """Append the episodes a dataset gained since these sequences were read from it (the
@@ -143,6 +175,10 @@ class Sequences:
         if self.raw is not None:
             self.raw.extend(episodes)
         self.ids.extend(first + i for i in new.ids)
+        if self.sources and self.sources[-1].path == str(Path(path).resolve()):
+            self.sources[-1].episodes += len(new)  # the ids continue in the last file
+        else:
+            self.sources = None
         return len(new)
 
     def latest(self, max_steps: int) -> "Sequences":
@@ -209,3 +245,14 @@ class Sequences:
             for e, s in zip(eps, starts)
         ]))
         return Batch(x=cut(self.x), u=cut(self.u), r=cut(self.r), g=cut(self.g), u_prev=u_prev)
+
+
+def split_record(train: Sequences, val: Sequences) -> dict[str, Any] | None:
+    """A train/validation split (``Sequences.split``) as plain JSON for a checkpoint: per
+    source file ``path``, ``fingerprint``, ``episodes`` and the file's episode numbers in
+    ``train`` and ``val``; None when the episodes did not come from files."""
+    if not train.sources:
+        return None
+    sides = zip(train.ids_by_source(), val.ids_by_source())
+    return {"files": [{"path": src.path, "fingerprint": src.fingerprint, "episodes": src.episodes, "train": t, "val": v}
+                      for (src, t), (_, v) in sides]}

@@ -15,6 +15,7 @@ degrees).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -78,11 +79,14 @@ def fly(policy, env, start, goal, max_s: float, rng: np.random.Generator, done=N
 
 
 def evaluate_fly_to_marker(policy, env, pairs=PAIRS, max_s: float = 30.0, radius_m: float = 0.3, max_deg: float = 15.0,
-                           hold_s: float = 3.0, seed: int = 0) -> tuple[dict[str, Any], list[dict[str, np.ndarray]]]:
+                           hold_s: float = 3.0, seed: int = 0,
+                           on_flight: Callable[[int, dict[str, np.ndarray]], None] | None = None,
+                           ) -> tuple[dict[str, Any], list[dict[str, np.ndarray]]]:
     """Tables 3.3 / 3.4 for ``policy`` (``CollectionPolicy`` protocol) over the fixed
     ``pairs``: success rate, time to success, final position (cm) and yaw (degrees) errors
     (mean and std over successful flights), and the closest approach to the goal of every
-    flight (cm; progress where none succeeds). Yaw counts when the env actuates it."""
+    flight (cm; progress where none succeeds). Yaw counts when the env actuates it.
+    ``on_flight(done, flight)`` after each flight."""
     yaw_on = bool(getattr(env.unwrapped, "yaw_enabled", False))
     dt = float(env.unwrapped.robot_config.control_period)
     rng = np.random.default_rng(seed)
@@ -106,6 +110,8 @@ def evaluate_fly_to_marker(policy, env, pairs=PAIRS, max_s: float = 30.0, radius
         f["success_index"] = -1 if i is None else i
         rows.append(row)
         flights.append(f)
+        if on_flight is not None:
+            on_flight(len(flights), f)
     ok = [r for r in rows if r["success"]]
 
     def stat(key, flights=ok):

@@ -9,6 +9,7 @@ ending within ``success_cm`` and ``success_deg`` of the goal.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -24,13 +25,17 @@ def evaluate_policy(
     seed: int = 0,
     success_cm: float = 5.0,
     success_deg: float = 15.0,
+    on_episode: Callable[[int, Episode], None] | None = None,
 ) -> tuple[dict[str, Any], list[Episode]]:
     """Run ``policy`` (``CollectionPolicy`` protocol) for ``episodes`` episodes in ``env``;
-    returns the summary and the episodes (for plots)."""
+    returns the summary and the episodes (for plots). ``on_episode(done, episode)`` after
+    each."""
     eps = []
     for i in range(episodes):
         env_seed, rng = episode_seeds(seed, i)
         eps.append(run_episode(env, policy, env_seed, rng))
+        if on_episode is not None:
+            on_episode(i + 1, eps[-1])
     returns = np.array([e.rewards.sum() for e in eps])
     out: dict[str, Any] = {
         "episodes": episodes,

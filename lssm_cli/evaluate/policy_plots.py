@@ -7,29 +7,57 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
+from lssm_cli.config.robot import RobotConfig
 from lssm_cli.data.store import Episode
 from lssm_cli.evaluate.plots import _pyplot
 
+POSITION_STREAMS = (("ee_position", "goal_position"), ("position", "goal_position"))
+"""(position, goal) stream pairs ``plot_trajectories`` looks for, first found drawn."""
 
-def plot_trajectories(episodes: Sequence[Episode], out_dir: str | Path, position: str = "ee_position", goal: str = "goal_position", count: int = 4) -> list[Path]:
-    """Per episode, each coordinate of ``position`` over time against ``goal``."""
+AXES = ("x", "y", "z")
+
+
+def trajectory_streams(episode: Episode) -> tuple[str, str] | None:
+    """The first of ``POSITION_STREAMS`` the episode records, None without one."""
+    return next(((p, g) for p, g in POSITION_STREAMS if p in episode.observations and g in episode.observations), None)
+
+
+def trajectory_figure(episode: Episode, index: int, position: str, goal: str, robot: RobotConfig | None = None):
+    """The matplotlib figure of one episode: a panel per coordinate of ``position`` (named
+    by the robot config's labels, else x / y / z, with its unit) over time against ``goal``."""
+    plt = _pyplot()
+    p, g = episode.observations[position], episode.observations[goal]
+    stream = next((s for s in robot.streams if s.name == position), None) if robot is not None else None
+    unit = f" [{stream.unit}]" if stream is not None and stream.unit else ""
+    labels = stream.labels if stream is not None and stream.labels and len(stream.labels) == p.shape[1] else None
+    labels = labels or (list(AXES[: p.shape[1]]) if p.shape[1] <= len(AXES) else [str(j) for j in range(p.shape[1])])
+    dt = robot.control_period if robot is not None else None
+    t = [k * dt for k in range(len(p))] if dt else list(range(len(p)))
+    fig, axes = plt.subplots(1, p.shape[1], figsize=(4 * p.shape[1], 3), squeeze=False)
+    for j, ax in enumerate(axes[0]):
+        ax.plot(t, p[:, j], color="black", label=position)
+        ax.plot(t, g[:, j], color="red", linestyle="--", label=goal)
+        ax.set_title(labels[j])
+        ax.set_ylabel(f"{labels[j]}{unit}")
+        ax.set_xlabel("time [s]" if dt else "step")
+    axes[0][0].legend()
+    fig.suptitle(f"episode {index}: return {episode.rewards.sum():.1f}")
+    fig.tight_layout()
+    return fig
+
+
+def plot_trajectories(episodes: Sequence[Episode], out_dir: str | Path, robot: RobotConfig | None = None, count: int = 4) -> list[Path]:
+    """``trajectory_figure`` of the first ``count`` episodes as ``trajectory_{i}.png`` in
+    ``out_dir``; none when the episodes hold no ``POSITION_STREAMS``."""
     plt = _pyplot()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for i, ep in enumerate(episodes[:count]):
-        if position not in ep.observations or goal not in ep.observations:
+        streams = trajectory_streams(ep)
+        if streams is None:
             break
-        p, g = ep.observations[position], ep.observations[goal]
-        fig, axes = plt.subplots(1, p.shape[1], figsize=(4 * p.shape[1], 3), squeeze=False)
-        for j, ax in enumerate(axes[0]):
-            ax.plot(p[:, j], color="black", label=position)
-            ax.plot(g[:, j], color="red", linestyle="--", label=goal)
-            ax.set_title(f"{position}[{j}]")
-            ax.set_xlabel("step")
-        axes[0][0].legend()
-        fig.suptitle(f"episode {i}: return {ep.rewards.sum():.1f}")
-        fig.tight_layout()
+        fig = trajectory_figure(ep, i, *streams, robot=robot)
         path = out_dir / f"trajectory_{i}.png"
         fig.savefig(path, dpi=80)
         plt.close(fig)
@@ -74,32 +102,41 @@ def _cage_from_above(ax, title: str) -> None:
     ax.set_title(title)
 
 
-def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float = 0.3) -> list[Path]:
-    """Fly-to-marker figures: position error over time of every flight with the mean and
-    one standard deviation of the successful ones (thesis figures 3.6 and 3.7), and the
-    flights seen from above against their goals."""
+def flight_error_figure(flights: Sequence[dict], radius_m: float = 0.3):
+    """Position error over time of every flight (thin grey lines) with the mean and one
+    standard deviation (grey band) of the successful ones and the success radius (thesis
+    figures 3.6 and 3.7), each named in the legend."""
     import numpy as np
 
-    from lssm_cli.evaluate.fly_to_marker import PAIRS
-
     plt = _pyplot()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ok = [f for f in flights if f["success_index"] >= 0]
-    for f in flights:
-        ax.plot(f["time"], 100 * f["position_error"], color="grey", alpha=0.4, lw=0.8)
+    for i, f in enumerate(flights):
+        ax.plot(f["time"], 100 * f["position_error"], color="grey", alpha=0.4, lw=0.8, label="each flight" if i == 0 else None)
     if ok:
         n = min(len(f["time"]) for f in ok)
         errs = np.stack([100 * f["position_error"][:n] for f in ok])
         t = ok[0]["time"][:n]
         ax.plot(t, errs.mean(0), color="black", label=f"mean of {len(ok)} successful")
-        ax.fill_between(t, errs.mean(0) - errs.std(0), errs.mean(0) + errs.std(0), color="black", alpha=0.15)
-        ax.legend()
-    ax.axhline(100 * radius_m, color="red", ls="--", lw=0.8)
+        ax.fill_between(t, errs.mean(0) - errs.std(0), errs.mean(0) + errs.std(0), color="black", alpha=0.15,
+                        label="± 1 std of the successful")
+    ax.axhline(100 * radius_m, color="red", ls="--", lw=0.8, label=f"success radius ({100 * radius_m:.0f} cm)")
+    ax.legend(fontsize=8)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("position error [cm]")
     fig.tight_layout()
+    return fig
+
+
+def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float = 0.3) -> list[Path]:
+    """Fly-to-marker figures: ``flight_error_figure`` and the flights seen from above
+    against their goals."""
+    from lssm_cli.evaluate.fly_to_marker import PAIRS
+
+    plt = _pyplot()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig = flight_error_figure(flights, radius_m)
     error_path = out_dir / "position_error.png"
     fig.savefig(error_path, dpi=80)
     plt.close(fig)

@@ -1,7 +1,8 @@
 """Visitation heatmaps in the style of thesis figures 4.1-4.4 (dark blue: visited most,
 white: never; an absolute scale from 0, so a uniform explorer looks uniform; walls grey,
-lava outlined in orange, counts written in small maps), action frequencies, and the
-lava-visit ratio against information gain of figure 4.2f."""
+lava outlined in orange, the start marked S, counts written in small maps; a colorbar and a
+legend say so), action frequencies, and the lava-visit ratio against information gain of
+figure 4.2f."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from typing import Optional
 
 import numpy as np
 
-from lssm_cli.errors import UsageError
+from lssm_cli.errors import MissingExtraError, UsageError
 from lssm_cli.explore.grid import GridWorld
 
 LAVA_COLOR = "#ff8c00"
@@ -21,7 +22,7 @@ def _pyplot():
     try:
         import matplotlib
     except ImportError:
-        raise UsageError("--plots needs matplotlib: pip install 'lssm[plots]'") from None
+        raise MissingExtraError("--plots", "plots") from None
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
@@ -40,10 +41,17 @@ def _save(plt, fig, ax, path: str | Path, title: str = "") -> Path:
 
 
 def plot_visits(world: GridWorld, visits: np.ndarray, path: str | Path, title: str = "") -> Path:
-    """Heatmap of ``visits`` (S,) over the map; returns the path written."""
+    """Heatmap of ``visits`` (S,) over the map (``visits_figure``); returns the path written."""
+    fig, ax = visits_figure(world, visits)
+    return _save(_pyplot(), fig, ax, path, title)
+
+
+def visits_figure(world: GridWorld, visits: np.ndarray):
+    """The matplotlib figure and axes of the heatmap of ``visits`` (S,) over the map."""
     plt = _pyplot()
     from matplotlib.colors import ListedColormap
-    from matplotlib.patches import Rectangle
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch, Rectangle
 
     grid = np.full((world.height, world.width), np.nan)
     grid[world.cells[:, 1], world.cells[:, 0]] = visits
@@ -66,8 +74,16 @@ def plot_visits(world: GridWorld, visits: np.ndarray, path: str | Path, title: s
     ax.text(sx - 0.42, sy - 0.42, "S", ha="left", va="top", fontsize=5, color="red")
     ax.set_xticks([])
     ax.set_yticks([])
-    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).ax.tick_params(labelsize=7)
-    return _save(plt, fig, ax, path, title)
+    bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    bar.set_label("visits", fontsize=7)
+    bar.ax.tick_params(labelsize=7)
+    handles = [Line2D([], [], ls="", marker="$S$", color="red", label="start"),
+               Patch(facecolor=WALL_COLOR, label="wall")]
+    if world.has_lava:
+        handles.append(Patch(fill=False, edgecolor=LAVA_COLOR, lw=2.0, label="lava"))
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=len(handles), fontsize=6,
+              frameon=False, handlelength=1.2, columnspacing=1.0)
+    return fig, ax
 
 
 def plot_actions(world: GridWorld, action_counts: np.ndarray, path: str | Path, title: str = "") -> Path:

@@ -59,7 +59,7 @@ class Belief:
 class ModelParams(BaseModel):
     """Base of each model's hyperparameters (pydantic, every field described)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     reward_actions: bool = Field(True, description="The reward head sees u_t and u_{t-1}; false: r(state, g) only, which a policy cannot exploit through its actions (for rewards whose action terms are negligible, e.g. the drone's eq. 3.15).")
 

@@ -3,9 +3,43 @@
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
+
+from lssm_cli.errors import UsageError
+
+TRAINING_BYTES_PER_PARAMETER = 16
+"""float32 weight, gradient and Adam's two moments."""
+
+
+def physical_memory() -> int | None:
+    """Bytes of RAM on this machine, None where the OS does not say."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_fits_in_memory(build: Callable[[], nn.Module], what: str, memory: int | None = None) -> int:
+    """Build ``build()`` without allocating (on torch's meta device) and refuse, before any
+    real allocation, one whose training state (``TRAINING_BYTES_PER_PARAMETER`` per
+    parameter) exceeds ``memory`` (default: this machine's RAM). Returns the parameter
+    count (0 where the module cannot be built on the meta device: then nothing is checked)."""
+    try:
+        with torch.device("meta"):
+            module = build()
+    except (RuntimeError, NotImplementedError):
+        return 0
+    n = sum(p.numel() for p in module.parameters() if p.is_meta)
+    memory = physical_memory() if memory is None else memory
+    need = n * TRAINING_BYTES_PER_PARAMETER
+    if memory is not None and need > memory:
+        raise UsageError(f"{what} would need {need / 1e9:,.1f} GB to train ({n:,} parameters at "
+                         f"{TRAINING_BYTES_PER_PARAMETER} bytes each); this machine has {memory / 1e9:,.1f} GB")
+    return n
 
 
 class ResBlock(nn.Module):

@@ -18,21 +18,22 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from lssm_cli.config.loader import format_validation_error
+from lssm_cli.config.loader import format_validation_error, load_model as load_config
 from lssm_cli.config.robot import RobotConfig
-from lssm_cli.data.sequences import Sequences
-from lssm_cli.errors import ConfigError, LssmError, UsageError
+from lssm_cli.data.sequences import Sequences, split_record
+from lssm_cli.errors import ConfigError, LssmError, MissingExtraError, UsageError
 from lssm_cli.models import model_class
 from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import read_checkpoint, save_checkpoint
+from lssm_cli.models.nn import check_fits_in_memory
 
 
 class TrainParams(BaseModel):
     """Optimisation settings (Table A.4)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     batch_size: int = Field(256, ge=1, description="Windows per batch.")
     lr: float = Field(3e-4, gt=0, description="Adam learning rate.")
@@ -49,6 +50,12 @@ class TrainParams(BaseModel):
     relabel_goals: float = Field(0.0, ge=0, le=1, description="Share of training windows whose goal is replaced by one recorded elsewhere in the data, rewards recomputed by the env's compute_reward (thesis 3.5.1).")
     relabel_hindsight: float = Field(0.0, ge=0, le=1, description="Of the relabelled windows, the share whose goal is the one the robot achieves at a random step of the same window (the env's achieved_goal) instead of one recorded elsewhere: steps at and near the goal, which random goals rarely give.")
 
+    @model_validator(mode="after")
+    def _windows_in_order(self) -> "TrainParams":
+        if self.max_window < self.min_window:
+            raise ValueError(f"max_window ({self.max_window}) is below min_window ({self.min_window})")
+        return self
+
 
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "small": dict(batch_size=16, min_window=16, max_window=24, lr=1e-3, lr_decay_steps=500, log_every=25, checkpoint_every=100, val_windows=32, threads=1),
@@ -59,24 +66,36 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 class FitConfig(BaseModel):
     """What ``lssm fit-model`` fits: model kind, preset, overrides and training settings."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     model: str = Field("slds-dvbf", description="Model kind: slds-dvbf, rssm or lstm.")
     preset: str = Field("small", description="Named sizes: small (tests, CPU demo) or thesis (Table A.4).")
     params: dict[str, Any] = Field(default_factory=dict, description="Model hyperparameters overriding the preset.")
     train: dict[str, Any] = Field(default_factory=dict, description="Training settings overriding the preset.")
 
-    def resolve(self) -> tuple[Any, TrainParams]:
-        """Validated (model params, train params): preset, then overrides."""
-        cls = model_class(self.model)
+    def resolve(self, source: str = "model config") -> tuple[Any, TrainParams]:
+        """Validated (model params, train params): preset, then overrides; errors start
+        with ``source`` (what the settings came from)."""
+        try:
+            cls = model_class(self.model)
+        except UsageError as e:
+            raise ConfigError(f"{source}: {e}") from None
         if self.preset not in cls.presets or self.preset not in TRAIN_PRESETS:
-            raise UsageError(f"unknown preset {self.preset!r}; known: {', '.join(cls.presets)}")
+            raise ConfigError(f"{source}: unknown preset {self.preset!r}; known: {', '.join(cls.presets)}")
         try:
             params = cls.Params(**{**cls.presets[self.preset], **self.params})
             train = TrainParams(**{**TRAIN_PRESETS[self.preset], **self.train})
         except ValidationError as e:
-            raise ConfigError(f"model config: {format_validation_error(e)}") from None
+            raise ConfigError(f"{source}: {format_validation_error(e)}") from None
         return params, train
+
+
+def load_fit_config(path: str | Path) -> FitConfig:
+    """A model config file (``FitConfig``: model, preset, params, train), validated through
+    to the model's and the trainer's settings; every error names the file."""
+    config = load_config(FitConfig, path)
+    config.resolve(source=str(path))
+    return config
 
 
 def apply_overrides(config: FitConfig, items: dict[str, str]) -> FitConfig:
@@ -94,12 +113,19 @@ def apply_overrides(config: FitConfig, items: dict[str, str]) -> FitConfig:
             data["train"][key[6:]] = value
         else:
             data["params"][key.removeprefix("params.")] = value
-    return FitConfig(**data)
+    try:
+        return FitConfig(**data)
+    except ValidationError as e:
+        raise ConfigError(f"--set: {format_validation_error(e)}") from None
 
 
 def build_model(config: FitConfig, obs_dim: int, act_dim: int, goal_dim: int) -> LatentModel:
+    """The model ``config`` describes for these dimensions, refused (UsageError) before any
+    allocation when it would not fit in memory."""
     params, _ = config.resolve()
-    return model_class(config.model)(params, obs_dim, act_dim, goal_dim)
+    cls = model_class(config.model)
+    check_fits_in_memory(lambda: cls(params, obs_dim, act_dim, goal_dim), f"the {config.model} model")
+    return cls(params, obs_dim, act_dim, goal_dim)
 
 
 def model_meta(config: FitConfig, robot: RobotConfig, model: LatentModel) -> dict[str, Any]:
@@ -227,7 +253,8 @@ def fit(
         if np_state is not None:
             rng.bit_generator.state = np_state
     meta = model_meta(config, data.robot, model)
-    meta.update(seed=seed, datasets=[str(p) for p in datasets], train_episodes=len(train_data), val_episodes=len(val_data))
+    meta.update(seed=seed, datasets=[str(p) for p in datasets], train_episodes=len(train_data), val_episodes=len(val_data),
+                split=split_record(train_data, val_data))
     metrics_path = out.parent / "metrics.jsonl"
     writer = _tensorboard(tensorboard)
     if steps < start_step:
@@ -324,5 +351,5 @@ def _tensorboard(logdir):
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:
-        raise UsageError("--tensorboard needs the tensorboard package: pip install 'lssm[tensorboard]'") from None
+        raise MissingExtraError("--tensorboard", "tensorboard") from None
     return SummaryWriter(str(logdir))

@@ -150,6 +150,7 @@ def test_export_minari_loads_in_minari(tmp_path):
     assert r.exit_code == 0, r.output
     ds = minari.MinariDataset(str(tmp_path / "mx"))
     assert ds.total_episodes == 2
+    assert json.loads(r.stdout) == {"dir": str(tmp_path / "mx"), "id": ds.id, "episodes": 2, "steps": ds.total_steps}
     ours = load_episodes(out)
     for theirs, mine in zip(ds.iterate_episodes(), ours, strict=True):
         np.testing.assert_array_equal(theirs.actions, mine.actions)

@@ -14,7 +14,7 @@ minari = pytest.importorskip("minari")
 from lssm_cli.config import RobotConfig, builtin_robot_config  # noqa: E402
 from lssm_cli.data.minari_export import default_dataset_id, export_minari  # noqa: E402
 from lssm_cli.data.store import DatasetWriter, Episode, load_episodes  # noqa: E402
-from lssm_cli.errors import UsageError  # noqa: E402
+from lssm_cli.errors import MissingExtraError, UsageError  # noqa: E402
 
 ENV_ID = "lssm/PandaReach-v0"
 
@@ -206,6 +206,6 @@ def test_registered_env_spec_is_kept(tmp_path, robot):
 
 def test_minari_missing(tmp_path, source, monkeypatch):
     monkeypatch.setitem(sys.modules, "minari", None)
-    with pytest.raises(UsageError, match=r"pip install 'lssm\[minari\]'"):
+    with pytest.raises(MissingExtraError, match=r"pip install 'lssm\[minari\]'"):
         export_minari(source, tmp_path / "m")
     assert not (tmp_path / "m").exists()

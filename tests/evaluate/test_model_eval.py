@@ -343,9 +343,9 @@ def test_prediction_plots(linear_data, tmp_path):
 def test_plots_without_matplotlib(monkeypatch, tmp_path):
     import sys
 
-    from lssm_cli.errors import UsageError
+    from lssm_cli.errors import MissingExtraError
     from lssm_cli.evaluate import plots
 
     monkeypatch.setitem(sys.modules, "matplotlib", None)
-    with pytest.raises(UsageError, match="pip install 'lssm\\[plots\\]'"):
+    with pytest.raises(MissingExtraError, match="pip install 'lssm\\[plots\\]'"):
         plots.plot_predictions([], tmp_path)
