@@ -30,7 +30,11 @@ def fit_model(
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
-    """Fit an SLDS-DVBF (or an RSSM / LSTM baseline) on the ELBO; checkpoints are atomic."""
+    """Fit an SLDS-DVBF (or an RSSM / LSTM baseline) on the ELBO; checkpoints are atomic.
+
+    The progress line shows the ELBO per time step (higher is better) and its parts: the
+    reconstruction negative log-likelihood (recon NLL, lower is better; negative once the
+    decoder's density of the normalised observations exceeds 1) and the KL terms."""
     from lssm_cli.models.checkpoint import read_checkpoint
     from lssm_cli.models.train import FitConfig, apply_overrides, fit, load_fit_config
 
@@ -77,7 +81,7 @@ def fit_model(
             t0[1] += 1
             if step % 5 == 0 or step == steps:
                 rate = t0[1] / max(time.perf_counter() - t0[0], 1e-9)
-                bar.update(task, completed=step, rate=f"ELBO {m['elbo']:.3g} recon {m['recon']:.3g} KL z {m['kl_z']:.3g} s {m.get('kl_s', 0):.3g} {rate:.1f} steps/s")
+                bar.update(task, completed=step, rate=f"ELBO {m['elbo']:.3g} (recon NLL {m['recon']:.3g}, KL z {m['kl_z']:.3g}, KL s {m.get('kl_s', 0):.3g}) {rate:.1f} steps/s")
 
         if resume:
             bar.update(task, completed=int(read_checkpoint(out).meta["step"]))

@@ -4,8 +4,9 @@
    Table A.4: replay buffer initial size 1,000), a first model fit.
 2. Then, until ``env_steps``: ``iterations`` steps of model fitting and of policy fitting
    (Table A.4: collect every 100 iterations), then ``collect_steps`` env steps (Table A.4:
-   200) with the current policy, sampling its actions; every ``eval_every`` env steps an
-   evaluation on fixed seeds. Model and policy fit on the latest ``buffer_capacity`` env
+   200) with the current policy, sampling its actions, the last collection only what the
+   budget has left (whole episodes: the total exceeds ``env_steps`` by less than one); every
+   ``eval_every`` env steps an evaluation on fixed seeds. Model and policy fit on the latest ``buffer_capacity`` env
    steps (Table A.4: 60,000); the dataset keeps every episode.
 
 The dataset is read once and then extended in memory by each collection's new episodes.
@@ -73,9 +74,14 @@ def run_loop(
     seed: int = 0,
     on_event: Callable[[dict[str, Any]], None] | None = None,
     env_steps: int | None = None,
+    on_progress: Callable[[str, int, int], None] | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) Algorithm 1 in ``out_dir``; returns the last metrics line. A resumed
-    run keeps its saved settings; ``env_steps`` (when given) sets a new total budget."""
+    """Run (or resume) Algorithm 1 in ``out_dir``; returns a summary: the last metrics line
+    (``cycle``, ``env_steps``, ``model_step``, ``policy_step``, ``eval_return_mean``) with
+    ``run``, ``env``, ``budget``, ``seconds`` (of this call) and ``files``. A resumed run
+    keeps its saved settings; ``env_steps`` (when given) sets a new total budget.
+    ``on_event(line)`` after each cycle; ``on_progress(phase, done, total)`` while
+    collecting (episodes) and fitting (steps)."""
     from lssm_cli.control.mbac import MBACRuntime, fit_policy, resolve_params
     from lssm_cli.control.runtime import make_collection_policy
     from lssm_cli.config import load_robot_config
@@ -87,6 +93,7 @@ def run_loop(
     from lssm_cli.models.checkpoint import read_checkpoint
     from lssm_cli.models.train import fit
 
+    t0 = time.perf_counter()
     env_id = resolve_env_id(env)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -136,7 +143,10 @@ def run_loop(
     def episodes_in_data() -> int:
         return read_header(data).total_episodes if data.exists() else 0
 
-    def collect_until(policy: str, total_episodes: int) -> None:
+    def progress(phase: str, total: int):
+        return (lambda done, *_: on_progress(phase, done, total)) if on_progress is not None else None
+
+    def collect_until(policy: str, total_episodes: int, phase: str) -> None:
         """Collect until the dataset holds ``total_episodes`` (a killed collection resumes)."""
         missing = total_episodes - episodes_in_data()
         if missing <= 0:
@@ -145,12 +155,17 @@ def run_loop(
         pol = make_collection_policy(policy, robot)
         with DatasetWriter(data, robot_config=robot, env_id=env_id, policy=pol.name, policy_params=pol.params(), seed=seed, mode=mode) as w:
             spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params={}, seed=seed)
-            collect(w, spec, missing)
+            first = w.num_episodes
+            report = progress(phase, missing)
+            collect(w, spec, missing, on_episode=(lambda i, ep: report(i + 1 - first)) if report else None)
 
-    collect_until(params.initial_policy, _episodes_for(params.initial_steps, episode_steps))
+    if "initial_episodes" not in state:  # within the budget; kept, so a resumed run does not add to it
+        state["initial_episodes"] = _episodes_for(min(params.initial_steps, params.env_steps), episode_steps)
+        save_state()
+    collect_until(params.initial_policy, int(state["initial_episodes"]), f"collect ({params.initial_policy} policy)")
     per_collect = _episodes_for(params.collect_steps, episode_steps)
     if state.get("collect_until"):  # killed while collecting: finish that collection first
-        collect_until(str(policy_ckpt), int(state["collect_until"]))
+        collect_until(str(policy_ckpt), int(state["collect_until"]), "collect (policy)")
         state.update(cycle=int(state["cycle"]) + 1, collect_until=None)
         save_state()
     cycle = int(state["cycle"])
@@ -166,27 +181,32 @@ def run_loop(
             model_target = params.initial_model_steps + (cycle + 1) * params.iterations
             model_step = int(read_checkpoint(model_ckpt).meta["step"]) if model_ckpt.exists() else 0
             if model_step < model_target:
-                fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists(), data=buffer)
+                fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists(), data=buffer,
+                    on_step=progress(f"cycle {cycle}: fit model", model_target))
             policy_target = (cycle + 1) * params.iterations
             fit_policy(model_ckpt, [data], policy_ckpt, policy_target, preset=params.policy_preset,
                        overrides={**params.policy, "critic": params.critic}, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,
-                       data=buffer)
+                       data=buffer, on_step=progress(f"cycle {cycle}: fit policy", policy_target))
             line: dict[str, Any] = {"cycle": cycle, "env_steps": steps_now, "model_step": model_target, "policy_step": policy_target}
             due = cycle == 0 or steps_now // params.eval_every > (steps_now - params.collect_steps) // params.eval_every
             if due or steps_now >= params.env_steps:
-                summary, _ = evaluate_policy(MBACRuntime.from_checkpoint(policy_ckpt), eval_env, params.eval_episodes, seed=10_000 + seed)
+                summary, _ = evaluate_policy(MBACRuntime.from_checkpoint(policy_ckpt), eval_env, params.eval_episodes, seed=10_000 + seed,
+                                             on_episode=progress(f"cycle {cycle}: evaluate", params.eval_episodes))
                 line["eval_return_mean"] = summary["return_mean"]
             emit(line)
             last = line
             if steps_now >= params.env_steps:
                 break
-            state["collect_until"] = episodes_in_data() + per_collect
+            remaining = _episodes_for(params.env_steps - steps_now, episode_steps)  # the last collection: what is left
+            state["collect_until"] = episodes_in_data() + min(per_collect, remaining)
             save_state()
-            collect_until(str(policy_ckpt), state["collect_until"])
+            collect_until(str(policy_ckpt), state["collect_until"], f"cycle {cycle}: collect (policy)")
             seqs.extend_from(data)
             cycle += 1
             state.update(cycle=cycle, collect_until=None)
             save_state()
     finally:
         eval_env.close()
-    return last
+    files = {"data": data, "model": model_ckpt, "policy": policy_ckpt, "metrics": metrics, "state": state_file}
+    return {"run": str(out), "env": env_id, "budget": params.env_steps, **{k: v for k, v in last.items() if k != "time"},
+            "seconds": round(time.perf_counter() - t0, 2), "files": {k: str(v) for k, v in files.items()}}
