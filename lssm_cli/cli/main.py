@@ -17,7 +17,46 @@ _UsageError = typer.BadParameter.__mro__[1]
 _ClickException = _UsageError.__mro__[1]
 
 
-class _OneLineErrors(TyperGroup):
+_METAVARS = {int: "INTEGER", float: "FLOAT", str: "TEXT", Path: "PATH", bool: "BOOLEAN"}
+
+
+def plain_metavar(param) -> Optional[str]:
+    """click's names for a parameter's values in --help (INTEGER, PATH, TEXT, ``...`` when
+    repeatable; nothing for flags) where typer would print Python type names (``<int
+    range>``, ``<list[str]>``, ``<bool>``); None where the parameter says it itself."""
+    desc = getattr(param, "type_descriptor", None)  # typer >= 0.2x; older typer prints click's names
+    if desc is None:
+        return None
+    if getattr(param, "is_bool_flag", False):
+        return ""
+    element = get_args(desc.annotation)[0] if desc.is_list else desc.annotation
+    name = _METAVARS.get(element)
+    if name is None:
+        return None
+    return name + ("..." if desc.is_list else "")
+
+
+class _PlainMetavarsMixin:
+    """--help names value types as click does (see ``plain_metavar``)."""
+
+    def get_params(self, ctx):
+        params = super().get_params(ctx)  # with --help, which self.params lacks
+        for param in params:
+            label = plain_metavar(param)
+            if label is None or param.metavar is not None:
+                continue
+            if param.param_type_name == "option":
+                param.metavar = label
+            else:  # an argument's metavar is its name in the usage line: keep it, set the type
+                param.display_type_rich = lambda ctx, label=label: label
+        return params
+
+
+class _PlainMetavars(_PlainMetavarsMixin, TyperCommand):
+    """A subcommand with click's metavars."""
+
+
+class _OneLineErrors(_PlainMetavarsMixin, TyperGroup):
     """Usage errors print as a single ``error:`` line (exit code 2), never a usage dump."""
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
@@ -41,41 +80,6 @@ class _OneLineErrors(TyperGroup):
             typer.echo("error: aborted", err=True)
             sys.exit(130)
         sys.exit(rv if isinstance(rv, int) else 0)
-
-
-_METAVARS = {int: "INTEGER", float: "FLOAT", str: "TEXT", Path: "PATH", bool: "BOOLEAN"}
-
-
-def plain_metavar(param) -> Optional[str]:
-    """click's names for a parameter's values in --help (INTEGER, PATH, TEXT, ``...`` when
-    repeatable; nothing for flags) where typer would print Python type names (``<int
-    range>``, ``<list[str]>``, ``<bool>``); None where the parameter says it itself."""
-    desc = getattr(param, "type_descriptor", None)  # typer >= 0.2x; older typer prints click's names
-    if desc is None:
-        return None
-    if getattr(param, "is_bool_flag", False):
-        return ""
-    element = get_args(desc.annotation)[0] if desc.is_list else desc.annotation
-    name = _METAVARS.get(element)
-    if name is None:
-        return None
-    return name + ("..." if desc.is_list else "")
-
-
-class _PlainMetavars(TyperCommand):
-    """A command whose --help names value types as click does (see ``plain_metavar``)."""
-
-    def get_params(self, ctx):
-        params = super().get_params(ctx)  # with --help, which self.params lacks
-        for param in params:
-            label = plain_metavar(param)
-            if label is None or param.metavar is not None:
-                continue
-            if param.param_type_name == "option":
-                param.metavar = label
-            else:  # an argument's metavar is its name in the usage line: keep it, set the type
-                param.display_type_rich = lambda ctx, label=label: label
-        return params
 
 
 app = typer.Typer(

@@ -7,6 +7,7 @@ per batch from [min_len, max_len] (thesis: 40-80 steps), clipped to the episodes
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,12 +43,11 @@ def step_observations(robot: RobotConfig, ep: Episode) -> dict[str, np.ndarray]:
     return out
 
 
-def dataset_fingerprint(header: DatasetHeader) -> str:
-    """What tells one dataset from another whatever its path (a copy has the same): env,
-    creation time and the first collection run's start, policy and seed."""
-    first = header.collections[0] if header.collections else {}
-    return "|".join(str(v) for v in (header.env_id, header.created_at, first.get("started_at"),
-                                      first.get("policy"), first.get("seed")))
+def dataset_fingerprint(header: DatasetHeader, first: Episode | None) -> str:
+    """What tells one dataset from another whatever its path (a copy has the same, and an
+    append keeps it): env, creation time and a hash of the first episode's actions."""
+    digest = hashlib.sha256(np.ascontiguousarray(first.actions).tobytes()).hexdigest()[:16] if first is not None else "-"
+    return f"{header.env_id}|{header.created_at}|{digest}"
 
 
 @dataclass
@@ -151,7 +151,7 @@ class Sequences:
                     raise UsageError(f"{p}: robot config differs from {paths[0]}; fit one robot at a time")
                 mine = list(r.episodes())
                 episodes.extend(mine)
-                sources.append(Source(str(Path(p).resolve()), dataset_fingerprint(r.header), len(mine)))
+                sources.append(Source(str(Path(p).resolve()), dataset_fingerprint(r.header, mine[0] if mine else None), len(mine)))
         if not episodes:
             raise DatasetError(f"{paths[0]}: dataset holds no episodes")
         seqs = cls.from_episodes(robot, episodes)

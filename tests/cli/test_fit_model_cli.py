@@ -60,6 +60,13 @@ def test_config_file_and_overrides(tmp_path, dataset):
         (["--set", "nonsense"], "KEY=VALUE"),
         (["--preset", "huge"], "unknown preset 'huge'"),
         (["--extra-steps", "3"], "--extra-steps needs --resume"),
+        (["--set", "train.min_window=30", "--set", "train.max_window=5"], "max_window (5) is below min_window (30)"),
+        (["--set", "train.lr=Infinity"], "lr: Input should be a finite number"),
+        (["--set", "train.lr=NaN"], "lr: Input should be a finite number"),
+        (["--set", "temp_prior=-Infinity"], "temp_prior"),
+        (["--set", "model=3"], "--set: model"),
+        (["--set", "z_dim=10000000"], "the slds-dvbf model would need"),
+        (["--model", "rssm", "--set", "hidden=2000000"], "the rssm model would need"),
     ],
 )
 def test_usage_errors(tmp_path, dataset, args, message):
@@ -67,6 +74,34 @@ def test_usage_errors(tmp_path, dataset, args, message):
     assert r.exit_code == 2, r.output
     assert message in r.output and len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "m.ckpt").exists()
+
+
+@pytest.mark.parametrize("text, message", [
+    ("params: {z_dim: -1}\n", "z_dim"),
+    ("model: transformer\n", "unknown model 'transformer'"),
+    ("preset: huge\n", "unknown preset 'huge'"),
+    ("train: {lr: .inf}\n", "lr: Input should be a finite number"),
+    ("train: {min_window: 9, max_window: 3}\n", "max_window (3) is below min_window (9)"),
+])
+def test_model_config_file_errors_name_the_file(tmp_path, dataset, text, message):
+    cfg = tmp_path / "model.yaml"
+    cfg.write_text(text)
+    r = invoke("fit-model", dataset, "--out", tmp_path / "m.ckpt", "--config", cfg)
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"error: {cfg}: ") and message in r.output and len(r.output.strip().splitlines()) == 1
+
+
+def test_policy_config_file_errors_name_the_file(tmp_path, dataset):
+    model = tmp_path / "m.ckpt"
+    assert invoke("fit-model", dataset, "--out", model, "--steps", 1, "-q").exit_code == 0
+    cfg = tmp_path / "policy.yaml"
+    cfg.write_text("gamma: 7\n")
+    r = invoke("fit-policy", model, "--data", dataset, "--out", tmp_path / "p.ckpt", "--config", cfg)
+    assert r.exit_code == 2 and r.output.startswith(f"error: {cfg}: gamma") and len(r.output.strip().splitlines()) == 1
+    for bad in ("policy_lr=Infinity", "hidden=100000000"):
+        r = invoke("fit-policy", model, "--data", dataset, "--out", tmp_path / "p.ckpt", "--set", bad)
+        assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert not (tmp_path / "p.ckpt").exists()
 
 
 def test_existing_checkpoint_and_resume_rules(tmp_path, dataset):

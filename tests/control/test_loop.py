@@ -95,3 +95,34 @@ def test_train_on_drone_sim_starts_from_pid_flights_and_reads_through_a_config(t
     meta = read_checkpoint(out / "model.ckpt").meta
     assert meta["robot_config"]["name"] == "drone-mocap" and meta["fit_config"]["params"]["z_dim"] == 4
     assert read_checkpoint(out / "policy.ckpt").meta["params"]["prev_actions"] == 2
+
+
+def test_train_keeps_to_its_budget_and_ends_with_a_summary(tmp_path):
+    """The last collection takes only what the budget has left (whole 20-step episodes):
+    120 asked, 120 run (before: 140, a full 40-step collection); a budget below the initial
+    dataset caps that too."""
+    out = tmp_path / "run"
+    settings = [s.replace("collect_steps=20", "collect_steps=40") for s in SETTINGS]
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "120", *settings])
+    assert r.exit_code == 0, r.output
+    assert read_header(out / "data.h5").total_steps == 120
+    summary = r.stderr.strip().splitlines()[-1]
+    assert summary.startswith("train on lssm/PointMass-v0: 120 env steps of 120 after cycle 1") and str(out) in summary
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(tmp_path / "small"), "--env-steps", "60", "-q", "--json", *settings])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["env_steps"] == 60 and s["budget"] == 60 and s["cycle"] == 0 and "eval_return_mean" in s
+    assert s["files"]["model"] == str(tmp_path / "small" / "model.ckpt") and s["seconds"] > 0
+    assert read_header(tmp_path / "small" / "data.h5").total_steps == 60
+
+
+def test_run_loop_reports_progress_from_the_start(tmp_path):
+    from lssm_cli.control.loop import LoopParams, run_loop
+
+    seen = []
+    params = LoopParams(env_steps=100, initial_steps=100, collect_steps=20, iterations=5, initial_model_steps=10,
+                        eval_every=100, eval_episodes=2)
+    run_loop("point-mass", tmp_path / "run", params, on_progress=lambda phase, done, total: seen.append((phase, done, total)))
+    assert seen[0] == ("collect (random policy)", 1, 5) and ("collect (random policy)", 5, 5) in seen
+    assert ("cycle 0: fit model", 15, 15) in seen and ("cycle 0: fit policy", 5, 5) in seen
+    assert ("cycle 0: evaluate", 2, 2) in seen
