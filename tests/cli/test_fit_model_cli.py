@@ -63,7 +63,7 @@ def test_config_file_and_overrides(tmp_path, dataset):
         (["--set", "train.min_window=30", "--set", "train.max_window=5"], "max_window (5) is below min_window (30)"),
         (["--set", "train.lr=Infinity"], "lr: Input should be a finite number"),
         (["--set", "train.lr=NaN"], "lr: Input should be a finite number"),
-        (["--set", "temp_prior=-Infinity"], "temp_prior"),
+        (["--set", "temp_prior=Infinity"], "temp_prior: Input should be a finite number"),
         (["--set", "model=3"], "--set: model"),
         (["--set", "z_dim=10000000"], "the slds-dvbf model would need"),
         (["--model", "rssm", "--set", "hidden=2000000"], "the rssm model would need"),
