@@ -35,3 +35,13 @@ class NonFiniteDataError(DatasetError):
     def __init__(self, message: str, episode: int):
         super().__init__(message)
         self.episode = episode
+
+
+class MissingExtraError(LssmError):
+    """An optional dependency is not installed (exit code 1, like every other problem of the
+    environment rather than of the input); the message names the extra that provides it."""
+
+    def __init__(self, what: str, extra: str, detail: str = "") -> None:
+        more = f" ({detail})" if detail else ""
+        super().__init__(f"{what} needs the '{extra}' extra: pip install 'lssm[{extra}]'{more}")
+        self.extra = extra

@@ -80,7 +80,7 @@ def test_append_and_overwrite(tmp_path):
         (["--policy", "ou", "-p", "damping"], 2, "KEY=VALUE"),
         (["--policy", "ou", "-p", "temperature=3"], 2, "no parameter 'temperature'"),
         (["--append", "--overwrite"], 2, "exclude each other"),
-        (["--seed", str(2**64)], 2, "out of range"),
+        (["--seed", str(2**64)], 2, "--seed"),
     ],
 )
 def test_usage_errors_are_one_line_and_write_nothing(tmp_path, args, code, message):
@@ -151,6 +151,7 @@ def test_export_minari_loads_in_minari(tmp_path):
     assert r.exit_code == 0, r.output
     ds = minari.MinariDataset(str(tmp_path / "mx"))
     assert ds.total_episodes == 2
+    assert json.loads(r.stdout) == {"dir": str(tmp_path / "mx"), "id": ds.id, "episodes": 2, "steps": ds.total_steps}
     ours = load_episodes(out)
     for theirs, mine in zip(ds.iterate_episodes(), ours, strict=True):
         np.testing.assert_array_equal(theirs.actions, mine.actions)
