@@ -25,5 +25,8 @@ class DatasetError(LssmError):
     """A file that is not a readable lssm dataset, or a write that cannot proceed."""
 
 
-class DatasetExistsError(UsageError):
-    """``--out`` names an existing file and neither append nor overwrite was asked for."""
+class OutputExistsError(UsageError):
+    """``--out`` names an existing file and neither append, resume nor overwrite was asked for."""
+
+
+DatasetExistsError = OutputExistsError  # the name datasets raised it under first

@@ -16,6 +16,7 @@ from lssm_cli.data.collect import CollectSpec, collect as collect_episodes
 from lssm_cli.data.store import DatasetWriter
 from lssm_cli.envs import ENV_ALIASES, default_robot_config, make_env, resolve_env_id
 from lssm_cli.errors import UsageError
+from lssm_cli.outputs import check_output
 
 
 @handle_errors
@@ -42,13 +43,15 @@ def collect(
     """Collect episodes from an environment into a crash-safe HDF5 dataset."""
     if append and overwrite:
         raise UsageError("--append and --overwrite exclude each other")
+    mode = "append" if append else "overwrite" if overwrite else "create"
+    policy_file = Path(policy) if Path(policy).is_file() else None
+    check_output(out, [config, policy_file], "update" if append else mode, what="dataset", hint="pass --append or --overwrite")
     env_id = resolve_env_id(env)
     robot = load_robot_config(config) if config is not None else default_robot_config(env_id)
     params = parse_assignments(policy_param, "--policy-param")
     pol = make_collection_policy(policy, robot, params)
     make_env(env_id, robot_config=robot).close()  # validates the config against the env
     base_seed = seed if seed is not None else secrets.randbits(31)
-    mode = "append" if append else "overwrite" if overwrite else "create"
     spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params=params, seed=base_seed)
     with DatasetWriter(
         out, robot_config=robot, env_id=env_id, policy=getattr(pol, 'name', policy), policy_params=pol.params(), seed=base_seed, mode=mode

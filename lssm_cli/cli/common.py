@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import sys
+import time
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -105,6 +106,22 @@ def progress(quiet: bool = False) -> Progress:
         disable=quiet or not sys.stderr.isatty(),
         transient=False,
     )
+
+
+class StepRate:
+    """Steps per second since the first step reported, so setup (reading data, a first-use
+    build) stays out of it: ``rate(step)`` records ``step`` and gives e.g. ``"52.3 steps/s"``
+    ("" before a second step)."""
+
+    def __init__(self) -> None:
+        self.first: tuple[float, int] | None = None
+
+    def __call__(self, step: int) -> str:
+        now = time.perf_counter()
+        if self.first is None:
+            self.first = (now, step)
+        t, s = self.first
+        return f"{(step - s) / max(now - t, 1e-9):.1f} steps/s" if step > s else ""
 
 
 def parse_values(items: list[str] | None, what: str) -> dict[str, Any]:

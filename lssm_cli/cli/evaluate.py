@@ -12,6 +12,7 @@ from rich.table import Table
 from lssm_cli.cli.common import handle_errors, print_json, stderr
 from lssm_cli.envs import DRONE_SIM_ID as DRONE_ID
 from lssm_cli.errors import UsageError
+from lssm_cli.outputs import check_output
 
 
 def _horizons(text: str) -> list[int]:
@@ -49,6 +50,8 @@ def evaluate(
     from lssm_cli.models.checkpoint import read_checkpoint
 
     scripted = str(checkpoint) in (*POLICIES, *DRONE_POLICIES) and not checkpoint.exists()
+    if plots is not None:
+        check_output(plots, [None if scripted else checkpoint, *(data or [])], "update", directory=True, parents=True)
     kind = "policy" if scripted else read_checkpoint(checkpoint).meta.get("kind")
     if kind != "model":
         if data and kind != "mbac-policy":

@@ -12,9 +12,9 @@ import typer
 from lssm_cli.cli.common import handle_errors, print_json, progress, stderr
 from lssm_cli.errors import UsageError
 from lssm_cli.explore.grid import load_grid
+from lssm_cli.outputs import check_output, output_lock
 from lssm_cli.explore.run import (
     ExploreConfig,
-    check_out_path,
     read_config,
     run_to_file,
     start_or_resume,
@@ -60,32 +60,36 @@ def explore(
     the lava-visit ratio of thesis figure 4.2f.
     """
     world = load_grid(env)
-    check_out_path(out, overwrite, resume)
-    stored = read_config(out) if resume and out.exists() else None
-    if seed is None:
-        seed = stored.seed if stored is not None else secrets.randbits(31)
-    config = ExploreConfig(
-        criterion=criterion, horizon=horizon, steps=steps, seed=seed, samples=samples, sequences=sequences, warm_start=warm_start
-    )
-    config.validate()
-    if plots is not None and plots.exists() and not plots.is_dir():
-        raise UsageError(f"--plots {plots}: exists and is not a directory")
-    run = start_or_resume(world, config, out, resume, layout_path=str(env))
+    if overwrite and resume:
+        raise UsageError("--overwrite and --resume exclude each other")
+    mode = "update" if resume else "overwrite" if overwrite else "create"
+    check_output(out, [env], mode, what="run", hint="pass --overwrite or --resume")
+    if plots is not None:
+        check_output(plots, [env, out], "update", directory=True, parents=True)
+    with output_lock(out):
+        stored = read_config(out) if resume and out.exists() else None
+        if resume and stored is None and not quiet:
+            stderr.print(f"{out}: no run to resume yet; starting a fresh one")
+        if seed is None:
+            seed = stored.seed if stored is not None else secrets.randbits(31)
+        config = ExploreConfig(
+            criterion=criterion, horizon=horizon, steps=steps, seed=seed, samples=samples, sequences=sequences, warm_start=warm_start
+        )
+        run = start_or_resume(world, config, out, resume, layout_path=str(env))
+        with progress(quiet) as bar:
+            task = bar.add_task("explore", total=run.config.steps, completed=run.t, rate="")
+            ref_task = None
 
-    with progress(quiet) as bar:
-        task = bar.add_task("explore", total=run.config.steps, completed=run.t, rate="")
-        ref_task = None
+            def on_progress(done: int, total: int, rate: float) -> None:
+                bar.update(task, completed=done, rate=f"{rate:,.0f} steps/s")
 
-        def on_progress(done: int, total: int, rate: float) -> None:
-            bar.update(task, completed=done, rate=f"{rate:,.0f} steps/s")
+            def on_reference(done: int, total: int, rate: float) -> None:
+                nonlocal ref_task
+                if ref_task is None:
+                    ref_task = bar.add_task("ig reference", total=total, rate="")
+                bar.update(ref_task, completed=done, rate=f"{rate:,.0f} steps/s")
 
-        def on_reference(done: int, total: int, rate: float) -> None:
-            nonlocal ref_task
-            if ref_task is None:
-                ref_task = bar.add_task("ig reference", total=total, rate="")
-            bar.update(ref_task, completed=done, rate=f"{rate:,.0f} steps/s")
-
-        run_to_file(run, out, on_progress=on_progress, on_reference_progress=on_reference, checkpoint_every=checkpoint_every)
+            run_to_file(run, out, on_progress=on_progress, on_reference_progress=on_reference, checkpoint_every=checkpoint_every)
 
     summary = summarise(run, out)
     summary["plots"] = []

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import handle_errors, parse_assignments, print_json, progress, stderr
+from lssm_cli.cli.common import StepRate, handle_errors, parse_assignments, print_json, progress, stderr
 from lssm_cli.errors import UsageError
+from lssm_cli.outputs import check_output, output_lock
 
 
 @handle_errors
@@ -40,24 +40,15 @@ def fit_model(
     if resume:
         if model or preset or config or set_ or robot:
             raise UsageError("--resume continues with the checkpoint's own config; drop --model/--preset/--config/--set/--robot")
-        ck_meta = read_checkpoint(out).meta
-        if ck_meta.get("kind") != "model":
-            raise UsageError(f"{out}: holds a {ck_meta.get('kind')} checkpoint, not a model to resume")
-        start = int(ck_meta["step"])
         if (steps is None) == (extra_steps is None):
             raise UsageError("--resume needs exactly one of --steps (the total) or --extra-steps")
-        if extra_steps is not None:
-            steps = start + extra_steps
-        fit_config = None
-    else:
-        if extra_steps is not None:
-            raise UsageError("--extra-steps needs --resume")
-        steps = 1000 if steps is None else steps
-        if out.exists() and not overwrite:
-            raise UsageError(f"{out}: already exists; pass --resume or --overwrite")
-        if out.is_dir() or not out.parent.is_dir():
-            raise UsageError(f"{out}: not a file path in an existing directory")
-        fit_config = load_model(FitConfig, config) if config else FitConfig()
+    elif extra_steps is not None:
+        raise UsageError("--extra-steps needs --resume")
+    mode = "update" if resume else "overwrite" if overwrite else "create"
+    check_output(out, [*data, config, robot], mode, what="checkpoint", hint="pass --resume or --overwrite")
+    fit_config = FitConfig()
+    if not resume:
+        fit_config = load_model(FitConfig, config) if config else fit_config
         top = {k: v for k, v in (("model", model), ("preset", preset)) if v is not None}
         fit_config = apply_overrides(fit_config, {**{k: f'"{v}"' for k, v in top.items()}, **parse_assignments(set_, "--set")})
         fit_config.resolve()  # validate before reading data
@@ -70,20 +61,29 @@ def fit_model(
 
         robot_config = load_robot_config(robot)
 
-    with progress(quiet) as bar:
-        task = bar.add_task("fit-model", total=steps, rate="")
-        t0 = [time.perf_counter(), 0]
+    with output_lock(out):  # from the checkpoint's first read to its last write
+        start = 0
+        if resume and not out.exists():  # the first run of a cron job
+            if not quiet:
+                stderr.print(f"{out}: no checkpoint yet; starting a fresh fit")
+            resume = False
+        elif resume:
+            ck_meta = read_checkpoint(out).meta
+            if ck_meta.get("kind") != "model":
+                raise UsageError(f"{out}: holds a {ck_meta.get('kind')} checkpoint, not a model to resume")
+            start = int(ck_meta["step"])
+        steps = start + extra_steps if extra_steps is not None else 1000 if steps is None else steps
+        with progress(quiet) as bar:
+            task = bar.add_task("fit-model", total=steps, completed=start, rate="")
+            rate = StepRate()
 
-        def on_step(step: int, m: dict[str, float]) -> None:
-            t0[1] += 1
-            if step % 5 == 0 or step == steps:
-                rate = t0[1] / max(time.perf_counter() - t0[0], 1e-9)
-                bar.update(task, completed=step, rate=f"ELBO {m['elbo']:.3g} recon {m['recon']:.3g} KL z {m['kl_z']:.3g} s {m.get('kl_s', 0):.3g} {rate:.1f} steps/s")
+            def on_step(step: int, m: dict[str, float]) -> None:
+                per_s = rate(step)
+                if step % 5 == 0 or step == steps:
+                    bar.update(task, completed=step, rate=f"ELBO {m['elbo']:.3g} recon {m['recon']:.3g} KL z {m['kl_z']:.3g} s {m.get('kl_s', 0):.3g} {per_s}")
 
-        if resume:
-            bar.update(task, completed=int(read_checkpoint(out).meta["step"]))
-        result = fit(data, out, fit_config or FitConfig(), steps, seed=seed, resume=resume, tensorboard=tensorboard,
-                     on_step=on_step, robot=robot_config)
+            result = fit(data, out, fit_config, steps, seed=seed, resume=resume, tensorboard=tensorboard,
+                         on_step=on_step, robot=robot_config)
     if json_out:
         print_json(result.as_dict())
     elif not quiet:

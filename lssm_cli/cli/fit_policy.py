@@ -3,14 +3,14 @@ SAC baseline in the environment."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import handle_errors, parse_values, print_json, progress, stderr
+from lssm_cli.cli.common import StepRate, handle_errors, parse_values, print_json, progress, stderr
 from lssm_cli.errors import UsageError
+from lssm_cli.outputs import check_output, output_lock
 
 
 @handle_errors
@@ -42,12 +42,11 @@ def fit_policy(
         if critic not in ("value", "mc"):
             raise UsageError(f"--critic must be value or mc, got {critic!r}")
         overrides["critic"] = critic
-    if out.exists() and not (resume or overwrite):
-        raise UsageError(f"{out}: already exists; pass --resume or --overwrite")
     if resume and overwrite:
         raise UsageError("--resume and --overwrite exclude each other")
+    mode = "update" if resume else "overwrite" if overwrite else "create"
     if algo == "sac":
-        _fit_sac(env, env_steps, out, seed, overrides, json_out, quiet)
+        _fit_sac(env, env_steps, out, mode, config, seed, overrides, json_out, quiet)
         return
     if algo != "mbac":
         raise UsageError(f"unknown --algo {algo!r}; known: mbac, sac")
@@ -56,34 +55,38 @@ def fit_policy(
     for p in [*([model] if model else []), *data]:
         if not p.exists():
             raise UsageError(f"{p}: no such file")
-    if out.is_dir() or not out.parent.is_dir():
-        raise UsageError(f"{out}: not a file path in an existing directory")
+    check_output(out, [model, *data, config], mode, what="policy checkpoint", hint="pass --resume or --overwrite")
     from lssm_cli.control.mbac import fit_policy as fit, resolve_params
 
     if not resume:
         resolve_params(preset or "small", overrides)  # validate before loading anything
     elif overrides or preset:
         raise UsageError("--resume continues with the checkpoint's own parameters; drop --preset/--config/--set/--critic")
-    with progress(quiet) as bar:
-        task = bar.add_task("fit-policy", total=steps, rate="")
-        t0 = time.perf_counter()
-        first = [None]
+    with output_lock(out):  # from the checkpoint's first read to its last write
+        if resume and not out.exists():
+            if model is None:
+                raise UsageError(f"{out}: no policy checkpoint to resume yet; give the model checkpoint to start one")
+            if not quiet:
+                stderr.print(f"{out}: no policy checkpoint yet; starting a fresh fit")
+            resume = False
+        with progress(quiet) as bar:
+            task = bar.add_task("fit-policy", total=steps, rate="")
+            rate = StepRate()
 
-        def on_step(step, m):
-            first[0] = first[0] or step
-            if step % 5 == 0 or step == steps:
-                rate = (step - first[0] + 1) / max(time.perf_counter() - t0, 1e-9)
-                bar.update(task, completed=step, rate=f"imagined return {m['imagined_return']:.3g} value loss {m['value_loss']:.3g} {rate:.1f} steps/s")
+            def on_step(step, m):
+                per_s = rate(step)
+                if step % 5 == 0 or step == steps:
+                    bar.update(task, completed=step, rate=f"imagined return {m['imagined_return']:.3g} value loss {m['value_loss']:.3g} {per_s}")
 
-        result = fit(model, data, out, steps, preset=preset or "small", overrides=overrides, seed=seed, resume=resume,
-                     on_step=on_step, refresh_model=resume and model is not None)
+            result = fit(model, data, out, steps, preset=preset or "small", overrides=overrides, seed=seed, resume=resume,
+                         on_step=on_step, refresh_model=resume and model is not None)
     if json_out:
         print_json(result.as_dict())
     elif not quiet:
         stderr.print(f"mbac: {result.steps} steps -> {out}; imagined return {result.metrics.get('imagined_return', float('nan')):.3f}")
 
 
-def _fit_sac(env, env_steps, out, seed, overrides, json_out, quiet):
+def _fit_sac(env, env_steps, out, mode, config, seed, overrides, json_out, quiet):
     if env is None:
         raise UsageError("--algo sac needs --env")
     from lssm_cli.envs import resolve_env_id
@@ -93,10 +96,14 @@ def _fit_sac(env, env_steps, out, seed, overrides, json_out, quiet):
         from lssm_cli.control.sac import train_sac
     except ImportError:
         raise UsageError("--algo sac needs stable-baselines3: pip install 'lssm[sac]'") from None
+    if mode == "update":
+        raise UsageError("--resume is for MBAC; --algo sac trains afresh (--overwrite replaces the checkpoint)")
     if out.is_dir() or out.suffix == "":
-        out.mkdir(parents=True, exist_ok=True)
+        check_output(out, [config], "update", directory=True)
+        out.mkdir(exist_ok=True)
         out = out / "policy.ckpt"
-    with progress(quiet) as bar:
+    check_output(out, [config], mode, what="policy checkpoint", hint="pass --overwrite")
+    with output_lock(out), progress(quiet) as bar:
         task = bar.add_task("sac", total=env_steps, rate="")
 
         def on_progress(step, info):

@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.table import Table
 
 from lssm_cli.cli.common import handle_errors, print_json
-from lssm_cli.data.describe import describe_checkpoint, describe_dataset
+from lssm_cli.data.describe import describe
 
 
 def _fmt(values) -> str:
@@ -27,9 +27,7 @@ def info(
 ) -> None:
     """Describe a dataset (episodes, steps, streams with shapes and ranges, robot, policy,
     seeds) or a checkpoint (model, hyperparameters, training progress, data)."""
-    from lssm_cli.models.checkpoint import is_checkpoint
-
-    d = describe_checkpoint(path) if is_checkpoint(path) else describe_dataset(path)
+    d = describe(path)
     if json_out:
         print_json(d)
         return

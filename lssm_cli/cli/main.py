@@ -69,6 +69,15 @@ def _root(
     ),
 ) -> None:
     """Learn to control a robot from its own sensor logs."""
+    from lssm_cli.models import native
+
+    native.on_build(_say)  # a first-use build says so, terminal or not
+
+
+def _say(message: str) -> None:
+    from lssm_cli.cli.common import stderr
+
+    stderr.print(message)
 
 
 from lssm_cli.cli import collect as _collect  # noqa: E402

@@ -13,9 +13,11 @@ The dataset is read once and then extended in memory by each collection's new ep
 Everything lives in the run folder: ``data.h5`` (the growing dataset), ``model.ckpt``,
 ``policy.ckpt``, ``metrics.jsonl`` (one line per cycle with ``env_steps`` and, at
 evaluations, ``eval_return_mean``, beside the fits' own lines) and ``loop.json`` (the
-resolved settings and the completed cycles, replaced atomically). Episodes and checkpoints
-commit atomically too, so a killed run restarts where it stopped: an interrupted collection
-is completed, and fitting resumes each checkpoint to its cycle's target step.
+resolved settings, the completed cycles and the last cycle's record, replaced atomically).
+Episodes and checkpoints commit atomically too, so a killed run restarts where it stopped:
+an interrupted collection is completed, and fitting resumes each checkpoint to its cycle's
+target step. Whatever was resumed, ``metrics.jsonl`` keeps one record per cycle and per
+fit step; the run holds a lock on the folder (``lssm_cli.outputs.output_lock``).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from typing import Any, Literal, Optional
 from pydantic import BaseModel, ConfigDict, Field
 
 from lssm_cli.errors import LssmError, UsageError
+from lssm_cli.outputs import MetricsLog, output_lock
 
 
 class LoopParams(BaseModel):
@@ -75,17 +78,11 @@ def run_loop(
     env_steps: int | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) Algorithm 1 in ``out_dir``; returns the last metrics line. A resumed
-    run keeps its saved settings; ``env_steps`` (when given) sets a new total budget."""
-    from lssm_cli.control.mbac import MBACRuntime, fit_policy, resolve_params
-    from lssm_cli.control.runtime import make_collection_policy
+    run keeps its saved settings; ``env_steps`` (when given) sets a new total budget. Holds
+    ``output_lock(out_dir)`` from reading the saved state to the last write."""
+    from lssm_cli.control.mbac import resolve_params
     from lssm_cli.config import load_robot_config
-    from lssm_cli.data.collect import CollectSpec, collect
-    from lssm_cli.data.sequences import Sequences
-    from lssm_cli.data.store import DatasetWriter, read_header
-    from lssm_cli.envs import default_robot_config, make_env, policy_defaults, resolve_env_id
-    from lssm_cli.evaluate.policy_eval import evaluate_policy
-    from lssm_cli.models.checkpoint import read_checkpoint
-    from lssm_cli.models.train import fit
+    from lssm_cli.envs import resolve_env_id
 
     env_id = resolve_env_id(env)
     out = Path(out_dir)
@@ -97,6 +94,22 @@ def run_loop(
         params = params.model_copy(update={"robot": str(Path(params.robot).resolve())})
     resolve_params(params.policy_preset, {**params.policy, "critic": params.critic})
     out.mkdir(parents=True, exist_ok=True)
+    with output_lock(out):
+        return _run(env_id, out, params, seed, on_event, env_steps)
+
+
+def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_steps: int | None) -> dict[str, Any]:
+    from lssm_cli.control.mbac import MBACRuntime, fit_policy
+    from lssm_cli.control.runtime import make_collection_policy
+    from lssm_cli.config import load_robot_config
+    from lssm_cli.data.collect import CollectSpec, collect
+    from lssm_cli.data.sequences import Sequences
+    from lssm_cli.data.store import DatasetWriter, read_header
+    from lssm_cli.envs import default_robot_config, make_env, policy_defaults
+    from lssm_cli.evaluate.policy_eval import evaluate_policy
+    from lssm_cli.models.checkpoint import read_checkpoint
+    from lssm_cli.models.train import fit
+
     state_file = out / "loop.json"
     state: dict[str, Any] = {"env": env_id, "seed": seed, "params": params.model_dump(), "cycle": 0, "collect_until": None}
     if state_file.exists():
@@ -122,16 +135,18 @@ def run_loop(
     episode_steps = int(getattr(probe.unwrapped, "episode_steps", 50))
     probe.close()
     data, model_ckpt, policy_ckpt = out / "data.h5", out / "model.ckpt", out / "policy.ckpt"
-    metrics = out / "metrics.jsonl"
+    metrics = MetricsLog(out / "metrics.jsonl")
     model_robot = load_robot_config(params.robot) if params.robot else None
     fit_config = params.fit_config()
 
-    def emit(line: dict[str, Any]) -> None:
-        line = {"time": time.time(), **line}
-        with open(metrics, "a") as f:
-            f.write(json.dumps(line) + "\n")
+    def emit(line: dict[str, Any]) -> None:  # one record per cycle, whatever was resumed
+        record = {"time": time.time(), **line}
+        metrics.drop(lambda r: isinstance(r.get("cycle"), int) and "checkpoint" not in r and r["cycle"] >= line["cycle"])
+        metrics.append(record)
+        state["logged"] = line
+        save_state()
         if on_event is not None:
-            on_event(line)
+            on_event(record)
 
     def episodes_in_data() -> int:
         return read_header(data).total_episodes if data.exists() else 0
@@ -172,11 +187,15 @@ def run_loop(
                        overrides={**params.policy, "critic": params.critic}, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,
                        data=buffer)
             line: dict[str, Any] = {"cycle": cycle, "env_steps": steps_now, "model_step": model_target, "policy_step": policy_target}
-            due = cycle == 0 or steps_now // params.eval_every > (steps_now - params.collect_steps) // params.eval_every
-            if due or steps_now >= params.env_steps:
-                summary, _ = evaluate_policy(MBACRuntime.from_checkpoint(policy_ckpt), eval_env, params.eval_episodes, seed=10_000 + seed)
-                line["eval_return_mean"] = summary["return_mean"]
-            emit(line)
+            logged = state.get("logged") or {}
+            if logged.get("cycle") == cycle and logged.get("env_steps") == steps_now:
+                line = logged  # a rerun after this cycle's record: not evaluated or logged again
+            else:
+                due = cycle == 0 or steps_now // params.eval_every > (steps_now - params.collect_steps) // params.eval_every
+                if due or steps_now >= params.env_steps:
+                    summary, _ = evaluate_policy(MBACRuntime.from_checkpoint(policy_ckpt), eval_env, params.eval_episodes, seed=10_000 + seed)
+                    line["eval_return_mean"] = summary["return_mean"]
+                emit(line)
             last = line
             if steps_now >= params.env_steps:
                 break

@@ -39,8 +39,9 @@ from lssm_cli.data.sequences import Sequences
 from lssm_cli.data.store import read_header
 from lssm_cli.errors import ConfigError, LssmError, UsageError
 from lssm_cli.models.base import LatentModel
-from lssm_cli.models.checkpoint import read_checkpoint, save_checkpoint
-from lssm_cli.models.train import FitConfig, build_model, load_model
+from lssm_cli.models.checkpoint import CheckpointError, load_weights, read_checkpoint, save_checkpoint
+from lssm_cli.models.train import load_model, recorded_model
+from lssm_cli.outputs import MetricsLog, locks_output
 
 FILTER_BATCH = 256  # episodes per batched filter pass of ``filtered_start_states``
 
@@ -328,13 +329,18 @@ def data_command_range(actions: Sequence[np.ndarray], ramp: int = 0, tail: float
     return [low.tolist(), high.tolist()]
 
 
-def build_agent(meta: dict[str, Any]) -> MBACAgent:
-    """An agent with the architecture a policy checkpoint's metadata describes."""
-    d = meta["model_dims"]
-    model = build_model(FitConfig(**meta["model_fit_config"]), d["obs"], d["act"], d["goal"])
-    return MBACAgent(model, MBACParams(**meta["params"]), meta.get("command_range"))
+def build_agent(meta: dict[str, Any], path: str | Path) -> MBACAgent:
+    """An agent with the architecture the metadata of the policy checkpoint at ``path``
+    describes (random weights)."""
+    model = recorded_model(meta, path, "model_fit_config", "model_dims")
+    try:
+        params = MBACParams(**meta["params"])
+    except ValidationError as e:
+        raise CheckpointError(f"{path}: damaged checkpoint metadata: params: {format_validation_error(e)}") from None
+    return MBACAgent(model, params, meta.get("command_range"))
 
 
+@locks_output("out")
 def fit_policy(
     model_path: str | Path | None,
     datasets: Sequence[str | Path],
@@ -351,7 +357,9 @@ def fit_policy(
     """Train an MBAC policy offline on a fixed model and dataset (Algorithm 1's inner loop).
     With ``resume`` the policy continues from ``out``; ``refresh_model`` then also swaps in
     the current weights of the model checkpoint (the learn-to-control loop refits both).
-    ``data``: the datasets' sequences already in memory, used instead of reading them."""
+    ``data``: the datasets' sequences already in memory, used instead of reading them.
+    Holds ``output_lock(out)`` throughout; drops the records of ``out`` in ``metrics.jsonl``
+    logged after the step it starts from."""
     out = Path(out)
     start_step, opt_state = 0, None
     if resume:
@@ -359,12 +367,12 @@ def fit_policy(
         meta = ck.meta
         if meta.get("kind") != "mbac-policy":
             raise UsageError(f"{out}: holds a {meta.get('kind')} checkpoint, not an MBAC policy to resume")
+        agent = build_agent(meta, out)
         params = MBACParams(**meta["params"])
-        agent = build_agent(meta)
-        agent.load_state_dict(ck.model_state)
+        load_weights(agent, ck.model_state, out)
         if refresh_model:
             model, model_meta = load_model(model_path)
-            agent.model.load_state_dict(model.state_dict())
+            load_weights(agent.model, model.state_dict(), model_path, into=f"the model inside {out}")
             meta["model_step"] = model_meta["step"]
         start_step, seed = int(meta["step"]), int(meta["seed"])
         opt_state = ck.optimizer_state
@@ -419,7 +427,8 @@ def fit_policy(
         def state_dict(self):
             return {"policy": opt_pi.state_dict(), "value": opt_v.state_dict()}
 
-    metrics_path = out.parent / "metrics.jsonl"
+    metrics_log = MetricsLog(out.parent / "metrics.jsonl")
+    metrics_log.drop_steps_after(out.name, start_step)
     t0 = time.perf_counter()
     last: dict[str, float] = {}
     for step in range(start_step, steps):
@@ -455,8 +464,7 @@ def fit_policy(
         if on_step is not None:
             on_step(done, last)
         if done % params.log_every == 0 or done == steps:
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps({"time": time.time(), "checkpoint": out.name, "algo": "mbac", "step": done, **last}) + "\n")
+            metrics_log.append({"time": time.time(), "checkpoint": out.name, "algo": "mbac", "step": done, **last})
         if done % params.checkpoint_every == 0 or done == steps:
             save_checkpoint(out, {**meta, "step": done, "metrics": last}, agent, _Opts())
     if steps <= start_step:
@@ -489,8 +497,8 @@ class MBACRuntime:
         ck = read_checkpoint(path)
         if ck.meta.get("kind") != "mbac-policy":
             raise UsageError(f"{path}: not an MBAC policy checkpoint")
-        agent = build_agent(ck.meta)
-        agent.load_state_dict(ck.model_state)
+        agent = build_agent(ck.meta, path)
+        load_weights(agent, ck.model_state, path)
         return cls(agent, RobotConfig.model_validate(ck.meta["robot_config"]), deterministic, str(path))
 
     def params(self) -> dict[str, Any]:

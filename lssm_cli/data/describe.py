@@ -5,10 +5,33 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
 from lssm_cli.config.normalise import Normaliser
 from lssm_cli.data.store import DatasetReader
+from lssm_cli.errors import DatasetError, UsageError
+
+CHECKPOINT_SUFFIXES = (".ckpt", ".pt", ".pth")
+"""Files read as checkpoints when they are neither a torch archive nor HDF5."""
+
+
+def describe(path: str | Path) -> dict[str, Any]:
+    """``describe_checkpoint`` or ``describe_dataset``, by what the file holds (a torch
+    archive or HDF5), else by its suffix; a FIFO or device is refused before it is opened
+    (reading one could block for ever)."""
+    from lssm_cli.models.checkpoint import is_checkpoint
+
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"{path}: no such file")
+    if path.is_dir():
+        raise UsageError(f"{path}: is a directory, not a dataset or checkpoint file")
+    if not path.is_file():
+        raise UsageError(f"{path}: not a regular file (a FIFO, socket or device), so not a dataset or checkpoint")
+    if is_checkpoint(path) or (path.suffix in CHECKPOINT_SUFFIXES and not h5py.is_hdf5(path)):
+        return describe_checkpoint(path)
+    return describe_dataset(path)
 
 
 def _minmax(lo: np.ndarray | None, hi: np.ndarray | None, x: np.ndarray):

@@ -34,6 +34,7 @@ import numpy as np
 
 from lssm_cli.data.store import DatasetHeader, DatasetReader
 from lssm_cli.errors import UsageError
+from lssm_cli.outputs import check_output
 
 MINARI_MISSING = "lssm export-minari needs the 'minari' extra: pip install 'lssm[minari]'"
 
@@ -71,7 +72,7 @@ def export_minari(
 
     source = Path(dataset)
     out = Path(out_dir).absolute()  # minari joins a relative temp path twice
-    replace_existing = _check_out_dir(out, overwrite, METADATA_FILE_NAME)
+    replace_existing = _check_out_dir(out, source, overwrite, METADATA_FILE_NAME)
 
     with DatasetReader(source) as reader:
         header = reader.header
@@ -139,13 +140,10 @@ def _slug(text: str) -> str:
     return re.sub(r"[^\w-]+", "_", text).strip("_-")
 
 
-def _check_out_dir(out: Path, overwrite: bool, metadata_name: str) -> bool:
+def _check_out_dir(out: Path, source: Path, overwrite: bool, metadata_name: str) -> bool:
     """Refuse unusable targets; True when an existing directory is to be replaced."""
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise UsageError(f"{out}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UsageError(f"{out}: directory {parent} is not writable")
+    # "overwrite" whatever --overwrite says: refuses a directory holding the source too
+    check_output(out, [source], "overwrite", directory=True)
     if not (out.exists() or out.is_symlink()):
         return False
     if out.is_symlink() or not out.is_dir():

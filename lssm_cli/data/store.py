@@ -41,7 +41,8 @@ import h5py
 import numpy as np
 
 from lssm_cli.config.robot import RobotConfig
-from lssm_cli.errors import DatasetError, DatasetExistsError, UsageError
+from lssm_cli.errors import DatasetError, UsageError
+from lssm_cli.outputs import check_output
 
 FORMAT_NAME = "lssm-dataset"
 FORMAT_VERSION = 1
@@ -501,17 +502,6 @@ def check_writable(path: Path, mode: Mode) -> None:
     """Raise a usage error if ``mode`` cannot write ``path``; creates and changes nothing."""
     if mode not in ("create", "append", "overwrite"):
         raise UsageError(f"unknown write mode {mode!r}")
-    if path.is_dir():
-        raise UsageError(f"{path}: is a directory; give a file name for the dataset")
-    if path.exists() and mode == "create":
-        raise DatasetExistsError(f"{path}: already exists; pass --append or --overwrite")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise UsageError(f"{path}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UsageError(f"{path}: directory {parent} is not writable")
-    if path.exists() and mode in ("append", "overwrite"):
-        if mode == "append":
-            read_header(path)  # refuses files that are not (readable) lssm datasets
-        elif not os.access(path, os.W_OK):
-            raise UsageError(f"{path}: file is not writable")
+    check_output(path, (), "update" if mode == "append" else mode, what="dataset", hint="pass --append or --overwrite")
+    if mode == "append" and path.exists():
+        read_header(path)  # refuses files that are not (readable) lssm datasets

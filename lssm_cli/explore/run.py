@@ -41,6 +41,7 @@ from lssm_cli.explore.empowerment import BA_MAX_ITER, BA_TOL
 from lssm_cli.explore.explorers import CRITERIA, make_explorer
 from lssm_cli.explore.grid import GridEnv, GridWorld, parse_grid
 from lssm_cli.explore.model import DEFAULT_ALPHA, DirichletModel
+from lssm_cli.outputs import output_lock
 
 FORMAT_NAME = "lssm-explore"
 FORMAT_VERSION = 1
@@ -435,21 +436,6 @@ def summarise(run: ExplorationRun, path: str | Path | None = None) -> dict[str, 
     return out
 
 
-def check_out_path(path: Path, overwrite: bool, resume: bool) -> None:
-    """Usage errors for ``--out`` before any work is done; creates nothing."""
-    if overwrite and resume:
-        raise UsageError("--overwrite and --resume exclude each other")
-    if path.is_dir():
-        raise UsageError(f"{path}: is a directory; give a file name for the run")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise UsageError(f"{path}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UsageError(f"{path}: directory {parent} is not writable")
-    if path.exists() and not (overwrite or resume):
-        raise UsageError(f"{path}: already exists; pass --overwrite or --resume")
-
-
 def start_or_resume(
     world: GridWorld, config: ExploreConfig, out: Path, resume: bool, layout_path: str = ""
 ) -> ExplorationRun:
@@ -493,12 +479,13 @@ def run_to_file(
     seconds, at the end, and when interrupted (then re-raising); lava maps then get the
     information-gain reference of figure 4.2f, saved too."""
     out = Path(out)
-    try:
-        run.advance(on_progress=on_progress, checkpoint=lambda: run.save(out), checkpoint_every=checkpoint_every)
-    except BaseException:
+    with output_lock(out):
+        try:
+            run.advance(on_progress=on_progress, checkpoint=lambda: run.save(out), checkpoint_every=checkpoint_every)
+        except BaseException:
+            run.save(out)
+            raise
         run.save(out)
-        raise
-    run.save(out)
-    if run.world.has_lava and run.reference_ig_visits is None:
-        run.reference_information_gain(on_reference_progress)
-        run.save(out)
+        if run.world.has_lava and run.reference_ig_visits is None:
+            run.reference_information_gain(on_reference_progress)
+            run.save(out)

@@ -81,6 +81,10 @@ class LatentModel(nn.Module, ABC):
     def state_dim(self) -> int:
         """Width of the flat latent state."""
 
+    def warm_up(self) -> None:
+        """Build or load now what the first training step would (compiled loops), so
+        timings start after it. Nothing by default."""
+
     @abstractmethod
     def loss(self, batch: Batch, step: int = 0) -> tuple[Tensor, dict[str, float]]:
         """Scalar loss to minimise (negative ELBO plus reward NLL, per time step) and

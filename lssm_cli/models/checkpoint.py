@@ -30,6 +30,14 @@ class CheckpointError(LssmError):
     """A file that is not a loadable lssm checkpoint."""
 
 
+META_FIELDS: dict[str, dict[str, type]] = {
+    "model": {"model": str, "step": int, "seed": int, "fit_config": dict, "dims": dict, "robot_config": dict},
+    "mbac-policy": {"step": int, "seed": int, "params": dict, "model_fit_config": dict, "model_dims": dict, "robot_config": dict},
+    "sac-policy": {"robot_config": dict, "actor": dict, "frame_stack": int, "action": dict},
+}
+"""The metadata each checkpoint kind cannot be loaded without, and their JSON types."""
+
+
 @dataclass
 class Checkpoint:
     """What a checkpoint file holds, weights not yet put into a model."""
@@ -48,8 +56,9 @@ def save_checkpoint(
     optimizer: torch.optim.Optimizer | None = None,
 ) -> None:
     """Write atomically: a temporary file beside ``path``, fsync, then rename over it, so a
-    kill at any moment leaves the previous checkpoint or the new one."""
-    path = Path(path)
+    kill at any moment leaves the previous checkpoint or the new one. A symlink at ``path``
+    stays; its target is replaced."""
+    path = Path(os.path.realpath(path))
     from lssm_cli import __version__
 
     meta = dict(meta)
@@ -95,8 +104,10 @@ def _remove_stale_temps(path: Path) -> None:
 def read_checkpoint(path: str | Path) -> Checkpoint:
     """Load safely (``weights_only=True``) and check the format; errors are one line."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise CheckpointError(f"{path}: no such checkpoint file")
+    if not path.is_file():  # a FIFO would block the read below
+        raise CheckpointError(f"{path}: not a regular file, so not an lssm checkpoint")
     if not is_checkpoint(path):
         raise CheckpointError(f"{path}: not an lssm checkpoint")
     try:
@@ -120,7 +131,43 @@ def read_checkpoint(path: str | Path) -> Checkpoint:
         raise CheckpointError(
             f"{path}: checkpoint format version {meta['format_version']} is newer than this lssm reads ({FORMAT_VERSION}); upgrade lssm"
         )
+    _check_meta(path, meta)
+    if not isinstance(blob.get("model"), dict):
+        raise CheckpointError(f"{path}: damaged checkpoint: no weights")
     return Checkpoint(path, meta, blob["model"], blob.get("optimizer"), blob.get("rng"))
+
+
+def _check_meta(path: Path, meta: dict[str, Any]) -> None:
+    kind = meta.get("kind")
+    if not isinstance(kind, str):
+        raise CheckpointError(f"{path}: damaged checkpoint metadata: no 'kind'")
+    for key, typ in META_FIELDS.get(kind, {}).items():
+        value = meta.get(key)
+        if value is None:
+            raise CheckpointError(f"{path}: damaged checkpoint metadata: no {key!r} (a {kind} checkpoint needs it)")
+        if not isinstance(value, typ) or isinstance(value, bool):
+            raise CheckpointError(f"{path}: damaged checkpoint metadata: {key!r} is not a JSON {typ.__name__}")
+
+
+def load_weights(module: torch.nn.Module, state: dict[str, Any], path: str | Path,
+                 into: str = "the model its metadata describes") -> None:
+    """``module.load_state_dict(state)``, refusing weights (from ``path``) that do not fit
+    the module (``into``, for the message) with one line naming the first few mismatched
+    tensors and their count."""
+    own = module.state_dict()
+    bad = [f"{k} missing" for k in own if k not in state]
+    bad += [f"{k} unexpected" for k in state if k not in own]
+    bad += [f"{k} {_shape(state[k])} where the model has {tuple(v.shape)}" for k, v in own.items()
+            if k in state and _shape(state[k]) != tuple(v.shape)]
+    if bad:
+        more = f", and {len(bad) - 3} more" if len(bad) > 3 else ""
+        raise CheckpointError(f"{path}: weights do not fit {into}: "
+                              f"{len(bad)} mismatched tensors ({'; '.join(bad[:3])}{more})")
+    module.load_state_dict(state)
+
+
+def _shape(value: Any) -> tuple[int, ...] | str:
+    return tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
 
 
 def is_checkpoint(path: str | Path) -> bool:

@@ -1,11 +1,13 @@
 """Build and load the C++ loops of the fused SLDS-DVBF recursion (``slds_fused.cpp``).
 
 Built on first use with the system C++ compiler against the installed torch (about 12 s on
-2 cores, once per source, compiler and torch), cached as ``~/.cache/lssm/native/<hash>.so``
-(``LSSM_CACHE_DIR`` moves it); written to a temporary file and renamed, so a killed build
-leaves nothing half-written and concurrent builds are harmless. Where no compiler is found
-or the build fails, the fused recursion falls back to its Python loops (same values,
-slower) with one warning. ``LSSM_NATIVE=0`` turns the native loops off.
+2 cores, once per source, compiler, flags and torch version, whichever virtual environment
+asks), cached as ``~/.cache/lssm/native/<hash>.so`` (``LSSM_CACHE_DIR`` moves it); written
+to a temporary file and renamed, so a killed build leaves nothing half-written and
+concurrent builds are harmless. Callbacks registered with ``on_build`` hear of a build
+before it starts (the CLI says so on stderr). Where no compiler is found or the build
+fails, the fused recursion falls back to its Python loops (same values, slower) with one
+warning. ``LSSM_NATIVE=0`` turns the native loops off.
 """
 
 from __future__ import annotations
@@ -14,13 +16,22 @@ import hashlib
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
 import warnings
+from collections.abc import Callable
+from functools import lru_cache
 from pathlib import Path
 
 SOURCE = Path(__file__).with_name("slds_fused.cpp")
+BUILD_MESSAGE = "compiling the native SLDS-DVBF loops (once, about 12 s)"
 _loaded: dict[str, object] = {}
+_build_callbacks: list[Callable[[str], None]] = []
+
+
+def on_build(callback: Callable[[str], None]) -> None:
+    """Call ``callback(BUILD_MESSAGE)`` before each compilation."""
+    if callback not in _build_callbacks:
+        _build_callbacks.append(callback)
 
 
 def cache_dir() -> Path:
@@ -42,14 +53,30 @@ def _compile_command(src: Path, out: Path) -> list[str]:
             str(src), "-o", str(out), f"-L{lib}", f"-Wl,-rpath,{lib}", "-lc10", "-ltorch_cpu", "-ltorch"]
 
 
-def _library_path() -> Path:
-    """Cache path keyed by the source, the compile command (compiler, flags, torch's
-    headers and libraries) and the torch and Python versions."""
+@lru_cache(maxsize=None)
+def _compiler_version(cxx: str) -> str:
+    try:
+        return subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def build_key() -> str:
+    """What the binary depends on: the source, the compiler (its ``--version``), the flags
+    without the paths of torch's headers and libraries (they differ per virtual
+    environment, not per binary), and the torch version (with its C++ ABI flag among the
+    flags). Python is not among them: the library links torch's C++ libraries only, which
+    torch has loaded (by name) before this library is, whichever environment built it."""
     import torch
 
-    cmd = " ".join(_compile_command(SOURCE, Path("out.so")))
-    key = hashlib.sha256(SOURCE.read_bytes() + cmd.encode() + torch.__version__.encode() + sys.version.encode())
-    return cache_dir() / f"lssm_fused_{key.hexdigest()[:16]}.so"
+    cmd = _compile_command(SOURCE, Path("out.so"))
+    flags = [a for a in cmd[1:] if not a.startswith(("-I", "-L", "-Wl,-rpath")) and a not in (str(SOURCE), "out.so")]
+    parts = [SOURCE.read_bytes(), _compiler_version(cmd[0]).encode(), " ".join(flags).encode(), torch.__version__.encode()]
+    return hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
+
+
+def _library_path() -> Path:
+    return cache_dir() / f"lssm_fused_{build_key()}.so"
 
 
 def build() -> Path:
@@ -58,23 +85,27 @@ def build() -> Path:
     if path.exists():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
-    if sys.stderr.isatty():
-        print("lssm: compiling the native SLDS-DVBF loops (once, about 12 s)", file=sys.stderr)
+    for callback in _build_callbacks:
+        callback(BUILD_MESSAGE)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
     os.close(fd)
     try:
-        try:
-            res = subprocess.run(_compile_command(SOURCE, Path(tmp)), capture_output=True, text=True)
-        except OSError as e:  # the compiler named by CXX cannot be run
-            raise RuntimeError(f"cannot run the C++ compiler: {e}") from e
-        if res.returncode != 0:
-            first = next((ln for ln in res.stderr.splitlines() if "error" in ln), res.stderr.strip()[:200])
-            raise RuntimeError(f"compiling {SOURCE.name} failed: {first}")
+        _compile(Path(tmp))
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def _compile(out: Path) -> None:
+    try:
+        res = subprocess.run(_compile_command(SOURCE, out), capture_output=True, text=True)
+    except OSError as e:  # the compiler named by CXX cannot be run
+        raise RuntimeError(f"cannot run the C++ compiler: {e}") from e
+    if res.returncode != 0:
+        first = next((ln for ln in res.stderr.splitlines() if "error" in ln), res.stderr.strip()[:200])
+        raise RuntimeError(f"compiling {SOURCE.name} failed: {first}")
 
 
 def fused_ops():

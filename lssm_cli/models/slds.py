@@ -34,6 +34,7 @@ from torch.distributions.relaxed_categorical import ExpRelaxedCategorical
 from lssm_cli.errors import UsageError
 from lssm_cli.models.base import Batch, Belief, LatentModel, ModelParams
 from lssm_cli.models.nn import ResMLP, fusion_precision, gaussian_nll, kl_normal
+from lssm_cli.models.native import fused_ops
 from lssm_cli.models.slds_fused import FusedConfig, FusedRecursion, fused_filter
 
 MIN_VAR = 1e-4
@@ -122,6 +123,11 @@ class SLDSDVBF(LatentModel):
     @property
     def state_dim(self) -> int:
         return self.z_dim + self.s_dim
+
+    def warm_up(self) -> None:
+        """Build (or load) the native loops of the fused recursion."""
+        if self.params.fused:
+            fused_ops()
 
     def temperatures(self) -> tuple[float, float]:
         """(prior, posterior) Concrete temperatures at the current training step:

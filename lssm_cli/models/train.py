@@ -26,7 +26,8 @@ from lssm_cli.data.sequences import Sequences
 from lssm_cli.errors import ConfigError, LssmError, UsageError
 from lssm_cli.models import model_class
 from lssm_cli.models.base import LatentModel
-from lssm_cli.models.checkpoint import read_checkpoint, save_checkpoint
+from lssm_cli.models.checkpoint import CheckpointError, load_weights, read_checkpoint, save_checkpoint
+from lssm_cli.outputs import MetricsLog, locks_output
 
 
 class TrainParams(BaseModel):
@@ -115,16 +116,38 @@ def model_meta(config: FitConfig, robot: RobotConfig, model: LatentModel) -> dic
     }
 
 
+def recorded_fit_config(meta: dict[str, Any], path: str | Path, key: str = "fit_config") -> FitConfig:
+    """The ``FitConfig`` a checkpoint's metadata records under ``key``, validated; one line
+    where it does not describe a model."""
+    try:
+        config = FitConfig(**meta[key])
+        config.resolve()
+    except ValidationError as e:
+        raise CheckpointError(f"{path}: damaged checkpoint metadata: {key}: {format_validation_error(e)}") from None
+    except (UsageError, TypeError) as e:
+        raise CheckpointError(f"{path}: damaged checkpoint metadata: {key}: {e}") from None
+    return config
+
+
+def recorded_model(meta: dict[str, Any], path: str | Path, key: str = "fit_config", dims: str = "dims") -> LatentModel:
+    """The model (random weights) whose architecture a checkpoint's metadata records under
+    ``key`` and ``dims``; one line where they do not describe one."""
+    config = recorded_fit_config(meta, path, key)
+    d = meta[dims]
+    try:
+        return build_model(config, int(d["obs"]), int(d["act"]), int(d["goal"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: damaged checkpoint metadata: {dims}: {type(e).__name__}: {e}") from None
+
+
 def load_model(path: str | Path) -> tuple[LatentModel, dict[str, Any]]:
     """A trained model (eval mode) and its checkpoint metadata."""
     ck = read_checkpoint(path)
     meta = ck.meta
     if meta.get("kind") != "model":
         raise UsageError(f"{path}: holds a {meta.get('kind')} checkpoint, not a model")
-    config = FitConfig(**meta["fit_config"])
-    d = meta["dims"]
-    model = build_model(config, d["obs"], d["act"], d["goal"])
-    model.load_state_dict(ck.model_state)
+    model = recorded_model(meta, path)
+    load_weights(model, ck.model_state, path)
     model.eval()
     return model, meta
 
@@ -176,6 +199,7 @@ def evaluate_loss(model: LatentModel, data: Sequences, train: TrainParams, seed:
     return metrics
 
 
+@locks_output("out")
 def fit(
     datasets: Sequence[str | Path],
     out: str | Path,
@@ -192,14 +216,16 @@ def fit(
     ``out``; with ``resume`` continue from the checkpoint at ``out`` (same config). ``data``:
     the datasets' sequences already in memory (or a buffer of them), used instead of
     reading ``datasets`` again. ``robot``: read the datasets through this robot config (a
-    resumed fit reads them through its checkpoint's)."""
+    resumed fit reads them through its checkpoint's). Holds ``output_lock(out)``
+    throughout; drops the records of ``out`` in ``metrics.jsonl`` logged after the step it
+    starts from (a resumed fit logs them again)."""
     out = Path(out)
     start_step, optimizer_state, rng_state, np_state = 0, None, None, None
     if resume:
         ck = read_checkpoint(out)
         if ck.meta.get("kind") != "model":
             raise UsageError(f"{out}: holds a {ck.meta.get('kind')} checkpoint, not a model to resume")
-        config = FitConfig(**ck.meta["fit_config"])
+        config = recorded_fit_config(ck.meta, out)
         start_step = int(ck.meta["step"])
         seed = int(ck.meta["seed"])
         optimizer_state, rng_state = ck.optimizer_state, ck.rng_state
@@ -220,7 +246,7 @@ def fit(
     opt = torch.optim.Adam(model.parameters(), lr=train.lr)
     rng = np.random.default_rng(seed)
     if resume:
-        model.load_state_dict(ck.model_state)
+        load_weights(model, ck.model_state, out)
         opt.load_state_dict(optimizer_state)
         if rng_state is not None:
             torch.set_rng_state(rng_state)
@@ -228,10 +254,11 @@ def fit(
             rng.bit_generator.state = np_state
     meta = model_meta(config, data.robot, model)
     meta.update(seed=seed, datasets=[str(p) for p in datasets], train_episodes=len(train_data), val_episodes=len(val_data))
-    metrics_path = out.parent / "metrics.jsonl"
     writer = _tensorboard(tensorboard)
     if steps < start_step:
         raise UsageError(f"--steps {steps} is below the checkpoint's step {start_step}")
+    metrics_log = MetricsLog(out.parent / "metrics.jsonl")
+    metrics_log.drop_steps_after(out.name, start_step)
 
     def lr_at(step: int) -> float:
         return train.lr * train.lr_decay_rate ** (step / train.lr_decay_steps)
@@ -241,6 +268,7 @@ def fit(
 
     relabeller, reward_env = _relabeller(datasets, data, train.relabel_goals, train.relabel_hindsight) if train.relabel_goals > 0 else (None, None)
     model.train()
+    model.warm_up()  # a first-use build (the native loops) stays out of the timings
     t0 = time.perf_counter()
     last: dict[str, float] = {}
     val: dict[str, float] = {}
@@ -272,8 +300,7 @@ def fit(
             line = {"time": time.time(), "checkpoint": out.name, "model": config.model, "step": done,
                     "lr": lr_at(step), "steps_per_s": rate, **{f"train_{k}": v for k, v in metrics.items()},
                     **{f"val_{k}": v for k, v in val.items()}}
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps(line) + "\n")
+            metrics_log.append(line)
             if writer is not None:
                 for k, v in line.items():
                     if isinstance(v, float) and k != "time":

@@ -82,7 +82,7 @@ def test_existing_checkpoint_and_resume_rules(tmp_path, dataset):
     r = invoke("fit-model", tmp_path / "nope.h5", "--out", tmp_path / "x.ckpt")
     assert r.exit_code == 2 and "no such dataset" in r.output
     r = invoke("fit-model", dataset, "--out", tmp_path / "new.ckpt", "--resume")
-    assert r.exit_code == 1 and "no such checkpoint" in r.output
+    assert r.exit_code == 2 and "exactly one of --steps" in r.output
 
 
 def test_resume_after_sigkill(tmp_path, dataset):
