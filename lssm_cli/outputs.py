@@ -185,18 +185,27 @@ class MetricsLog:
         self.path = Path(path)
 
     def append(self, record: dict[str, Any]) -> None:
-        with output_lock(self.path, wait=True), open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
+        """Add ``record`` as one line (after a newline, if a killed writer left a cut line)."""
+        line = json.dumps(record) + "\n"
+        with output_lock(self.path, wait=True), open(self.path, "ab+") as f:  # writes go to the end
+            end = f.seek(0, os.SEEK_END)
+            if end:
+                f.seek(end - 1)
+                line = line if f.read(1) == b"\n" else "\n" + line
+            f.write(line.encode())
 
     def drop(self, stale: Callable[[dict[str, Any]], bool]) -> int:
-        """Remove the records for which ``stale`` is true (lines that are not records stay),
-        by an atomic rename of the rewritten file; returns how many went."""
+        """Remove the records for which ``stale`` is true and a last line cut by a killed
+        writer (other lines that are not records stay), by an atomic rename of the
+        rewritten file; returns how many lines went."""
         with output_lock(self.path, wait=True):
             try:
                 lines = self.path.read_text().splitlines(keepends=True)
             except FileNotFoundError:
                 return 0
             keep = [ln for ln in lines if not _is_stale(ln, stale)]
+            if keep and not keep[-1].endswith("\n"):  # appends hold the lock: its writer is dead
+                keep.pop()
             if len(keep) == len(lines):
                 return 0
             tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")

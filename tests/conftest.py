@@ -54,3 +54,28 @@ def write_dataset(panda_config):
         return path
 
     return write
+
+
+@pytest.fixture
+def lock_holder():
+    """``hold(path)`` starts a real process that holds ``output_lock(path)`` until killed
+    (``.kill()``; all are killed at teardown) and returns it once the lock is held."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, time\nfrom lssm_cli.outputs import output_lock\n"
+            "with output_lock(sys.argv[1]):\n    print('locked', flush=True)\n    time.sleep(600)\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    procs = []
+
+    def hold(path):
+        p = subprocess.Popen([sys.executable, "-c", code, str(path)], stdout=subprocess.PIPE, env=env)
+        procs.append(p)
+        assert p.stdout.readline().strip() == b"locked"
+        return p
+
+    yield hold
+    for p in procs:
+        p.kill()
+        p.wait()

@@ -142,6 +142,33 @@ def test_info_errors(tmp_path):
     assert r.exit_code == 1 and "no such file" in r.output
 
 
+def test_info_on_a_fifo_fails_at_once(tmp_path):
+    fifo = tmp_path / "pipe.h5"
+    os.mkfifo(fifo)
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-m", "lssm_cli", "info", str(fifo)], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.startswith(f"error: {fifo}: not a regular file") and len(r.stderr.splitlines()) == 1
+
+
+def test_collect_and_export_never_write_over_their_inputs(tmp_path):
+    pytest.importorskip("minari")
+    robot = tmp_path / "robot.yaml"
+    robot.write_text(Path(__file__).resolve().parents[2].joinpath("examples/robots/panda-sim.yaml").read_text())
+    before = robot.read_text()
+    r = invoke("collect", "-n", 1, "--config", robot, "--out", robot, "--overwrite")
+    assert r.exit_code == 2 and "is also an input of this command" in r.output, r.output
+    assert robot.read_text() == before
+    folder = tmp_path / "mx"
+    assert invoke("collect", "-n", 1, "--out", tmp_path / "d.h5", "-q").exit_code == 0
+    assert invoke("export-minari", tmp_path / "d.h5", folder, "--json").exit_code == 0
+    os.replace(tmp_path / "d.h5", folder / "d.h5")  # the dataset now lies in the export
+    r = invoke("export-minari", folder / "d.h5", folder, "--overwrite")
+    assert r.exit_code == 2 and "holds an input of this command" in r.output, r.output
+    r = invoke("export-minari", folder / "d.h5", folder / "d.h5", "--overwrite")
+    assert r.exit_code == 2 and "is also an input" in r.output, r.output
+    assert read_header(folder / "d.h5").total_episodes == 1
+
+
 def test_export_minari_loads_in_minari(tmp_path):
     minari = pytest.importorskip("minari")
     out = tmp_path / "d.h5"

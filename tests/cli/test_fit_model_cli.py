@@ -112,5 +112,142 @@ def test_resume_after_sigkill(tmp_path, dataset):
     s = json.loads(r.stdout)
     assert s["resumed_from"] == last and s["steps"] == last + 5
     assert not [q for q in tmp_path.iterdir() if q.name.endswith(".tmp")], "stale temp file left"
-    for line in (tmp_path / "metrics.jsonl").read_text().splitlines()[:-1]:
-        json.loads(line)
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    steps = [json.loads(line)["step"] for line in lines]  # a line cut by the kill went with the steps after the checkpoint
+    assert steps == list(range(5, last + 6, 5)), "steps logged after the checkpoint were logged twice"
+
+
+def _one_line(r, code, message):
+    assert r.exit_code == code, r.output
+    assert message in r.output and len(r.output.strip().splitlines()) == 1 and "internal error" not in r.output
+
+
+def test_an_output_that_is_an_input_is_refused_and_left_as_it_was(tmp_path, dataset):
+    before = dataset.read_bytes()
+    os.link(dataset, tmp_path / "backup.h5")
+    (tmp_path / "alias.h5").symlink_to(dataset)
+    for out in (dataset, tmp_path / "backup.h5", tmp_path / "alias.h5"):
+        r = invoke("fit-model", dataset, "--out", out, "--steps", 2, "--overwrite")
+        _one_line(r, 2, "is also an input of this command")
+    cfg = tmp_path / "model.yaml"
+    cfg.write_text("model: rssm\n")
+    _one_line(invoke("fit-model", dataset, "--config", cfg, "--out", cfg, "--overwrite"), 2, "is also an input")
+    assert dataset.read_bytes() == before and cfg.read_text() == "model: rssm\n"
+
+
+def test_a_checkpoint_another_process_writes_is_refused_at_once(tmp_path, dataset, lock_holder):
+    out = tmp_path / "m.ckpt"
+    assert invoke("fit-model", dataset, "--out", out, "--steps", 2, "-q").exit_code == 0
+    assert not (tmp_path / ".m.ckpt.lock").exists()  # removed on exit
+    before = out.read_bytes()
+    holder = lock_holder(out)
+    _one_line(invoke("fit-model", dataset, "--out", out, "--resume", "--extra-steps", 3), 1, f"another lssm process is writing {out}")
+    _one_line(invoke("fit-model", dataset, "--out", out, "--overwrite", "--steps", 3), 1, "another lssm process is writing")
+    assert out.read_bytes() == before
+    holder.kill()  # a stale lock file left by a killed process blocks nothing
+    holder.wait()
+    r = invoke("fit-model", dataset, "--out", out, "--resume", "--extra-steps", 3, "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["steps"] == 5 and not (tmp_path / ".m.ckpt.lock").exists()
+
+
+@pytest.mark.slow
+def test_two_real_resumes_of_one_checkpoint_cannot_both_run(tmp_path, dataset):
+    out = tmp_path / "m.ckpt"
+    assert invoke("fit-model", dataset, "--out", out, "--steps", 2, "-q").exit_code == 0
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cmd = [sys.executable, "-m", "lssm_cli", "fit-model", str(dataset), "--out", str(out), "--resume", "-q"]
+    first = subprocess.Popen([*cmd, "--extra-steps", "100000"], env=env, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / ".m.ckpt.lock").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        second = subprocess.run([*cmd, "--extra-steps", "100"], env=env, capture_output=True, text=True, timeout=120)
+        assert second.returncode == 1, second.stderr
+        assert second.stderr.strip() == f"error: another lssm process is writing {out}"
+        assert first.poll() is None
+    finally:
+        first.kill()
+        first.wait()
+
+
+def test_resume_without_a_checkpoint_starts_a_fresh_fit(tmp_path, dataset):
+    """The README's cron recipe on a fresh directory."""
+    out = tmp_path / "m.ckpt"
+    r = invoke("fit-model", dataset, "--out", out, "--resume", "--extra-steps", 3, "--json")
+    assert r.exit_code == 0, r.output
+    assert f"{out}: no checkpoint yet; starting a fresh fit" in " ".join(r.stderr.split())
+    assert json.loads(r.stdout)["steps"] == 3 and json.loads(r.stdout)["resumed_from"] == 0
+    r = invoke("fit-model", dataset, "--out", out, "--resume", "--extra-steps", 3, "--json")
+    assert r.exit_code == 0, r.output
+    assert "fresh" not in r.stderr and json.loads(r.stdout)["resumed_from"] == 3 and read_checkpoint(out).meta["step"] == 6
+
+
+def test_an_unwritable_directory_is_refused_before_training(tmp_path, dataset, monkeypatch):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if Path(p) == ro and mode & os.W_OK else access(p, mode, **kw))
+    _one_line(invoke("fit-model", dataset, "--out", ro / "m.ckpt", "--steps", 2), 2, f"directory {ro} is not writable")
+    assert not list(ro.iterdir())
+
+
+def _rewrite_checkpoint(path, edit_meta=None, edit_weights=None):
+    import torch
+
+    blob = torch.load(path, weights_only=True)
+    meta = json.loads(blob["meta"])
+    if edit_meta:
+        edit_meta(meta)
+    if edit_weights:
+        edit_weights(blob["model"])
+    blob["meta"] = json.dumps(meta)
+    torch.save(blob, path)
+
+
+def test_damaged_checkpoints_fail_in_one_line(tmp_path, dataset):
+    import torch
+
+    out = tmp_path / "m.ckpt"
+    assert invoke("fit-model", dataset, "--out", out, "--steps", 2, "-q").exit_code == 0
+    good = out.read_bytes()
+    _rewrite_checkpoint(out, edit_meta=lambda m: m.pop("step"))
+    _one_line(invoke("fit-model", dataset, "--out", out, "--resume", "--extra-steps", 1), 1, "damaged checkpoint metadata: no 'step'")
+    out.write_bytes(good)
+    _rewrite_checkpoint(out, edit_meta=lambda m: m.pop("fit_config"))
+    _one_line(invoke("evaluate", out, "--data", dataset), 1, "no 'fit_config'")
+    out.write_bytes(good)
+    _rewrite_checkpoint(out, edit_meta=lambda m: m["fit_config"].update(model="transformer"))
+    _one_line(invoke("evaluate", out, "--data", dataset), 1, "damaged checkpoint metadata: fit_config")
+
+    def mismatch(state):
+        for k in list(state)[:5]:
+            state[k] = torch.zeros(3, 1)
+        state["extra.weight"] = torch.zeros(1)
+
+    out.write_bytes(good)
+    _rewrite_checkpoint(out, edit_weights=mismatch)
+    for args in (["evaluate", out, "--data", dataset], ["fit-model", dataset, "--out", out, "--resume", "--extra-steps", 1]):
+        r = invoke(*args)
+        _one_line(r, 1, "weights do not fit the model its metadata describes: 6 mismatched tensors (")
+        assert "and 3 more" in r.output and len(r.output) < 400
+    pickled = tmp_path / "raw.ckpt"
+    torch.save({"meta": "{}"}, pickled, _use_new_zipfile_serialization=False)  # a raw pickle, not a torch archive
+    _one_line(invoke("info", pickled), 1, f"{pickled}: not an lssm checkpoint")
+
+
+def test_the_first_use_build_is_announced_and_kept_out_of_the_rate(tmp_path, dataset, monkeypatch):
+    from lssm_cli.models import native
+
+    def slow_failing_compile(out):
+        time.sleep(1.0)
+        raise RuntimeError("no compiler in this test")
+
+    monkeypatch.setattr(native, "_loaded", {})  # as in a fresh process
+    monkeypatch.setattr(native, "_library_path", lambda: tmp_path / "not-built-yet.so")
+    monkeypatch.setattr(native, "_compile", slow_failing_compile)
+    with pytest.warns(UserWarning, match="native SLDS-DVBF loops unavailable"):
+        r = invoke("fit-model", dataset, "--out", tmp_path / "m.ckpt", "--steps", 4, "--json")
+    assert r.exit_code == 0, r.output
+    assert native.BUILD_MESSAGE in " ".join(r.stderr.split())  # said off a terminal too
+    assert json.loads(r.stdout)["seconds"] < 1.0  # 4 small steps; the 1 s build is not in them

@@ -72,6 +72,36 @@ def test_fit_policy_usage_errors(pipeline, tmp_path, args, message):
     assert not (tmp_path / "x.ckpt").exists()
 
 
+def test_outputs_that_are_inputs_are_refused(pipeline, tmp_path):
+    d, _ = pipeline
+    before = {p: p.read_bytes() for p in (d / "d.h5", d / "m.ckpt", d / "p.ckpt")}
+    for out in (d / "d.h5", d / "m.ckpt"):
+        for flag in ("--overwrite", "--resume"):
+            r = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", out, "--steps", 2, flag)
+            assert r.exit_code == 2 and "is also an input of this command" in r.output, r.output
+    r = invoke("collect", "--env", "point-mass", "--policy", d / "p.ckpt", "-n", 1, "--out", d / "p.ckpt", "--overwrite")
+    assert r.exit_code == 2 and "is also an input" in r.output, r.output
+    r = invoke("evaluate", d / "m.ckpt", "--data", d / "d.h5", "--plots", d / "d.h5")
+    assert r.exit_code == 2 and "is also an input" in r.output, r.output
+    (tmp_path / "taken.png").write_bytes(b"png")
+    r = invoke("evaluate", d / "p.ckpt", "--episodes", 1, "--plots", tmp_path / "taken.png")
+    assert r.exit_code == 2 and "is a file, not a directory" in r.output and len(r.output.strip().splitlines()) == 1
+    assert {p: p.read_bytes() for p in before} == before
+
+
+def test_fit_policy_resume_without_a_checkpoint_starts_a_fresh_fit(pipeline, tmp_path):
+    d, _ = pipeline
+    out = tmp_path / "q.ckpt"
+    r = invoke("fit-policy", "--data", d / "d.h5", "--out", out, "--resume", "--steps", 2)
+    assert r.exit_code == 2 and "give the model checkpoint to start one" in r.output
+    r = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", out, "--resume", "--steps", 2, "--json")
+    assert r.exit_code == 0, r.output
+    assert "no policy checkpoint yet; starting a fresh fit" in " ".join(r.stderr.split())
+    assert json.loads(r.stdout)["steps"] == 2
+    r = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", out, "--resume", "--steps", 4, "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["resumed_from"] == 2, r.output
+
+
 def test_collect_refuses_a_model_checkpoint_as_policy(pipeline, tmp_path):
     d, _ = pipeline
     r = invoke("collect", "--env", "point-mass", "--policy", d / "m.ckpt", "-n", 1, "--out", tmp_path / "x.h5")

@@ -29,6 +29,36 @@ def test_train_loop_runs_and_resumes(tmp_path):
     assert json.loads((out / "loop.json").read_text())["params"]["collect_steps"] == 20
 
 
+def _records(out):
+    return [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_reruns_and_resumes_log_each_cycle_and_step_once_and_a_locked_run_is_refused(tmp_path, lock_holder):
+    out = tmp_path / "run"
+    args = ["train", "--env", "point-mass", "--out", str(out), "-q", "--json"]
+    r = runner.invoke(app, [*args, "--env-steps", "100", *SETTINGS])
+    assert r.exit_code == 0, r.output
+    last = json.loads(r.stdout)
+    before = _records(out)
+    r = runner.invoke(app, args)  # the budget is reached: nothing to do, nothing logged
+    assert r.exit_code == 0 and json.loads(r.stdout) == last, r.output
+    assert _records(out) == before
+    # as if killed after logging the last cycle but before saving that it did: logged again, once
+    state = json.loads((out / "loop.json").read_text())
+    del state["logged"]
+    (out / "loop.json").write_text(json.dumps(state))
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    cycles = [x["cycle"] for x in _records(out) if "cycle" in x]
+    assert cycles == [0]
+    for name in ("model.ckpt", "policy.ckpt"):
+        steps = [x["step"] for x in _records(out) if x.get("checkpoint") == name]
+        assert len(steps) == len(set(steps)) and steps == sorted(steps), (name, steps)
+    lock_holder(out)
+    r = runner.invoke(app, args)
+    assert r.exit_code == 1 and r.output.strip() == f"error: another lssm process is writing {out}", r.output
+
+
 def test_train_refuses_new_settings_on_resume_and_finishes_a_killed_collection(tmp_path):
     out = tmp_path / "run"
     r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "120", "-q", *SETTINGS])

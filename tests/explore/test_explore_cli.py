@@ -107,6 +107,24 @@ def test_layout_and_output_errors(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.txt", "r.h5"]
 
 
+def test_the_layout_is_never_its_own_output_and_a_locked_run_is_refused(tmp_path, lock_holder):
+    lava = tmp_path / "lava.txt"
+    lava.write_text((GRIDS / "lava.txt").read_text())
+    (tmp_path / "alias.txt").symlink_to(lava)
+    for out in (lava, tmp_path / "alias.txt"):
+        r = invoke("--env", lava, "--steps", 5, "--out", out, "--overwrite")
+        assert r.exit_code == 2 and "is also an input of this command" in r.output, r.output
+    assert lava.read_text() == (GRIDS / "lava.txt").read_text()
+    out = tmp_path / "r.h5"
+    r = invoke("--env", GRIDS / "chain.txt", "--steps", 5, "--out", out, "--resume")
+    assert r.exit_code == 0 and "no run to resume yet; starting a fresh one" in " ".join(r.stderr.split())
+    before = out.read_bytes()
+    lock_holder(out)
+    r = invoke("--env", GRIDS / "chain.txt", "--steps", 9, "--out", out, "--resume")
+    assert r.exit_code == 1 and r.output.strip() == f"error: another lssm process is writing {out}", r.output
+    assert out.read_bytes() == before
+
+
 def test_resume_continues_with_the_stored_seed(tmp_path):
     out = tmp_path / "r.h5"
     args = ["--env", GRIDS / "noisy-actions-0.2.txt", "--criterion", "surprise", "--out", out, "--json"]

@@ -84,6 +84,51 @@ def test_resume_continues_where_an_uninterrupted_run_would_be(tmp_path, tiny_dat
         torch.testing.assert_close(x, y, msg=k)
 
 
+def test_a_resumed_fit_logs_each_step_once(tmp_path, tiny_dataset):
+    """Killed after logging steps past its last checkpoint, a fit resumed from that
+    checkpoint logs those steps again: metrics.jsonl keeps the new records only."""
+    cfg = FitConfig(train={"log_every": 2, "checkpoint_every": 5})
+    out = tmp_path / "m.ckpt"
+
+    def kill_at_9(step, metrics):
+        if step == 9:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit([tiny_dataset], out, cfg, steps=20, seed=0, on_step=kill_at_9)
+    assert read_checkpoint(out).meta["step"] == 5
+    log = tmp_path / "metrics.jsonl"
+    assert [json.loads(x)["step"] for x in log.read_text().splitlines()] == [2, 4, 6, 8]
+    with open(log, "a") as f:  # another checkpoint's records in the same folder stay
+        f.write(json.dumps({"checkpoint": "other.ckpt", "step": 8}) + "\n")
+    fit([tiny_dataset], out, cfg, steps=10, resume=True)
+    records = [json.loads(x) for x in log.read_text().splitlines()]
+    assert [(r["checkpoint"], r["step"]) for r in records] == [
+        ("m.ckpt", 2), ("m.ckpt", 4), ("other.ckpt", 8), ("m.ckpt", 6), ("m.ckpt", 8), ("m.ckpt", 10)]
+    assert not list(tmp_path.glob(".m.ckpt.lock"))
+
+
+def test_damaged_metadata_and_mismatched_weights_are_one_line_errors(tmp_path, tiny_dataset):
+    out = tmp_path / "m.ckpt"
+    fit([tiny_dataset], out, FitConfig(), steps=1)
+    blob = torch.load(out, weights_only=True)
+    meta = json.loads(blob["meta"])
+    for key in ("step", "fit_config", "dims"):
+        torch.save({**blob, "meta": json.dumps({k: v for k, v in meta.items() if k != key})}, tmp_path / "x.ckpt")
+        with pytest.raises(CheckpointError, match=f"damaged checkpoint metadata: no '{key}'"):
+            load_model(tmp_path / "x.ckpt")
+    torch.save({**blob, "meta": json.dumps({**meta, "step": "ten"})}, tmp_path / "x.ckpt")
+    with pytest.raises(CheckpointError, match="'step' is not a JSON int"):
+        read_checkpoint(tmp_path / "x.ckpt")
+    wide = {**meta, "params": None, "fit_config": {**meta["fit_config"], "params": {"z_dim": 9}}}
+    torch.save({**blob, "meta": json.dumps(wide)}, tmp_path / "x.ckpt")
+    with pytest.raises(CheckpointError) as e:
+        load_model(tmp_path / "x.ckpt")
+    msg = str(e.value)
+    assert "weights do not fit the model its metadata describes" in msg and "\n" not in msg and len(msg) < 400
+    assert "where the model has" in msg and "more)" in msg
+
+
 def test_validation_episodes_keep_their_side_when_the_dataset_grows(panda_config, make_episode):
     from lssm_cli.data.sequences import Sequences
 
