@@ -24,7 +24,7 @@ def fit_model(
     extra_steps: Optional[int] = typer.Option(None, "--extra-steps", min=1, help="With --resume: train this many steps beyond the checkpoint."),
     robot: Optional[Path] = typer.Option(None, "--robot", "-r", help="Robot config file to read the datasets through (e.g. a subset of their streams: examples/robots/drone-mocap.yaml); default: the datasets' own."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of initialisation, windows and noise."),
-    resume: bool = typer.Option(False, "--resume", help="Continue the checkpoint at --out with its own config."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the checkpoint at --out with its own config (none yet: start a fresh fit)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing checkpoint at --out."),
     tensorboard: Optional[Path] = typer.Option(None, "--tensorboard", help="Also log to TensorBoard in this directory."),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),

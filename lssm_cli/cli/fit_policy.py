@@ -27,7 +27,7 @@ def fit_policy(
     env: Optional[str] = typer.Option(None, "--env", help="SAC: environment to train in."),
     env_steps: int = typer.Option(60000, "--env-steps", min=1, help="SAC: environment steps (thesis: 60,000)."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed."),
-    resume: bool = typer.Option(False, "--resume", help="MBAC: continue the checkpoint at --out."),
+    resume: bool = typer.Option(False, "--resume", help="MBAC: continue the checkpoint at --out (none yet: start a fresh fit on the model given)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing checkpoint at --out."),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),

@@ -90,7 +90,7 @@ def test_resume_after_sigkill(tmp_path, dataset):
     out = tmp_path / "m.ckpt"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cmd = [sys.executable, "-m", "lssm_cli", "fit-model", str(dataset), "--out", str(out), "--steps", "100000",
-           "--set", "train.checkpoint_every=5", "--set", "train.log_every=5", "-q"]
+           "--set", "train.checkpoint_every=5", "--set", "train.log_every=2", "-q"]
     p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
     step = 0
@@ -114,7 +114,7 @@ def test_resume_after_sigkill(tmp_path, dataset):
     assert not [q for q in tmp_path.iterdir() if q.name.endswith(".tmp")], "stale temp file left"
     lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
     steps = [json.loads(line)["step"] for line in lines]  # a line cut by the kill went with the steps after the checkpoint
-    assert steps == list(range(5, last + 6, 5)), "steps logged after the checkpoint were logged twice"
+    assert steps == sorted({*range(2, last + 5, 2), last + 5}), "steps logged after the checkpoint were logged twice"
 
 
 def _one_line(r, code, message):
