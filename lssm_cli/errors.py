@@ -30,3 +30,7 @@ class OutputExistsError(UsageError):
 
 
 DatasetExistsError = OutputExistsError  # the name datasets raised it under first
+
+
+class OutputLockedError(LssmError):
+    """Another process is writing the output (it holds its lock)."""

@@ -17,7 +17,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal, Optional, TypeVar
 
-from lssm_cli.errors import LssmError, OutputExistsError, UsageError
+from lssm_cli.errors import LssmError, OutputExistsError, OutputLockedError, UsageError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -92,10 +92,6 @@ def check_output(
         if mode == "overwrite" and not directory and not os.access(path, os.W_OK):
             raise UsageError(f"{path}: file is not writable")
     return path
-
-
-class OutputLockedError(LssmError):
-    """Another process holds the lock on an output."""
 
 
 _held: dict[str, list[int]] = {}  # real path -> [lock fd, nesting depth] of the locks this process holds

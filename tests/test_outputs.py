@@ -5,8 +5,8 @@ import os
 
 import pytest
 
-from lssm_cli.errors import OutputExistsError, UsageError
-from lssm_cli.outputs import MetricsLog, OutputLockedError, check_output, lock_file, output_lock
+from lssm_cli.errors import OutputExistsError, OutputLockedError, UsageError
+from lssm_cli.outputs import MetricsLog, check_output, lock_file, output_lock
 
 
 def test_an_output_that_is_an_input_is_refused_through_links_whatever_the_mode(tmp_path):
