@@ -8,6 +8,7 @@ import math
 import os
 import signal
 import sys
+import time
 from collections.abc import Callable
 from enum import Enum
 from pathlib import Path
@@ -185,6 +186,22 @@ def report_plots(paths: list[str]) -> None:
         stderr.print("wrote no plots (nothing to draw)")
         return
     stderr.print(f"wrote {len(paths)} plot{'s' if len(paths) != 1 else ''}:" + "".join(f"\n  {p}" for p in paths))
+
+
+class StepRate:
+    """Steps per second since the first step reported, so setup (reading data, a first-use
+    build) stays out of it: ``rate(step)`` records ``step`` and gives e.g. ``"52.3 steps/s"``
+    ("" before a second step)."""
+
+    def __init__(self) -> None:
+        self.first: tuple[float, int] | None = None
+
+    def __call__(self, step: int) -> str:
+        now = time.perf_counter()
+        if self.first is None:
+            self.first = (now, step)
+        t, s = self.first
+        return f"{(step - s) / max(now - t, 1e-9):.1f} steps/s" if step > s else ""
 
 
 def parse_values(items: list[str] | None, what: str) -> dict[str, Any]:

@@ -3,7 +3,6 @@ SAC baseline in the environment."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Optional
 
@@ -12,6 +11,7 @@ import typer
 from lssm_cli.cli.common import (
     COUNT_MAX,
     SEED_MAX,
+    StepRate,
     BadSample,
     handle_errors,
     on_bad_sample_option,
@@ -22,6 +22,7 @@ from lssm_cli.cli.common import (
     stderr,
 )
 from lssm_cli.errors import UsageError
+from lssm_cli.outputs import check_output, output_lock
 
 
 @handle_errors
@@ -38,7 +39,7 @@ def fit_policy(
     env: Optional[str] = typer.Option(None, "--env", help="SAC: environment to train in."),
     env_steps: int = typer.Option(60000, "--env-steps", min=1, max=COUNT_MAX, help="SAC: environment steps (thesis: 60,000)."),
     seed: int = typer.Option(0, "--seed", min=0, max=SEED_MAX, help="Seed."),
-    resume: bool = typer.Option(False, "--resume", help="MBAC: continue the checkpoint at --out."),
+    resume: bool = typer.Option(False, "--resume", help="MBAC: continue the checkpoint at --out (none yet: start a fresh fit on the model given)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing checkpoint at --out."),
     on_bad_sample: BadSample = on_bad_sample_option(),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
@@ -54,12 +55,11 @@ def fit_policy(
         if critic not in ("value", "mc"):
             raise UsageError(f"--critic must be value or mc, got {critic!r}")
         overrides["critic"] = critic
-    if out.exists() and not (resume or overwrite):
-        raise UsageError(f"{out}: already exists; pass --resume or --overwrite")
     if resume and overwrite:
         raise UsageError("--resume and --overwrite exclude each other")
+    mode = "update" if resume else "overwrite" if overwrite else "create"
     if algo == "sac":
-        _fit_sac(env, env_steps, out, seed, overrides, json_out, quiet)
+        _fit_sac(env, env_steps, out, mode, config, seed, overrides, json_out, quiet)
         return
     if algo != "mbac":
         raise UsageError(f"unknown --algo {algo!r}; known: mbac, sac")
@@ -68,8 +68,7 @@ def fit_policy(
     for p in [*([model] if model else []), *data]:
         if not p.exists():
             raise UsageError(f"{p}: no such file")
-    if out.is_dir() or not out.parent.is_dir():
-        raise UsageError(f"{out}: not a file path in an existing directory")
+    check_output(out, [model, *data, config], mode, what="policy checkpoint", hint="pass --resume or --overwrite")
     from lssm_cli.control.mbac import fit_policy as fit, resolve_params
 
     if not resume:  # validate before loading anything
@@ -78,19 +77,24 @@ def fit_policy(
         resolve_params(preset or "small", overrides, source="--set/--critic")
     elif overrides or preset:
         raise UsageError("--resume continues with the checkpoint's own parameters; drop --preset/--config/--set/--critic")
-    with progress(quiet) as bar:
-        task = bar.add_task("fit-policy", total=steps, rate="")
-        t0 = time.perf_counter()
-        first = [None]
+    with output_lock(out):  # from the checkpoint's first read to its last write
+        if resume and not out.exists():
+            if model is None:
+                raise UsageError(f"{out}: no policy checkpoint to resume yet; give the model checkpoint to start one")
+            if not quiet:
+                stderr.print(f"{out}: no policy checkpoint yet; starting a fresh fit")
+            resume = False
+        with progress(quiet) as bar:
+            task = bar.add_task("fit-policy", total=steps, rate="")
+            rate = StepRate()
 
-        def on_step(step, m):
-            first[0] = first[0] or step
-            if step % 5 == 0 or step == steps:
-                rate = (step - first[0] + 1) / max(time.perf_counter() - t0, 1e-9)
-                bar.update(task, completed=step, rate=f"imagined return {m['imagined_return']:.3g} value loss {m['value_loss']:.3g} {rate:.1f} steps/s")
+            def on_step(step, m):
+                per_s = rate(step)
+                if step % 5 == 0 or step == steps:
+                    bar.update(task, completed=step, rate=f"imagined return {m['imagined_return']:.3g} value loss {m['value_loss']:.3g} {per_s}")
 
-        result = fit(model, data, out, steps, preset=preset or "small", overrides=overrides, seed=seed, resume=resume,
-                     on_step=on_step, refresh_model=resume and model is not None, on_bad_sample=on_bad_sample.value)
+            result = fit(model, data, out, steps, preset=preset or "small", overrides=overrides, seed=seed, resume=resume,
+                         on_step=on_step, refresh_model=resume and model is not None, on_bad_sample=on_bad_sample.value)
     report_dropped(result.dropped_episodes)
     if json_out:
         print_json(result.as_dict())
@@ -98,7 +102,7 @@ def fit_policy(
         stderr.print(f"mbac: {result.steps} steps -> {out}; imagined return {result.metrics.get('imagined_return', float('nan')):.3f}")
 
 
-def _fit_sac(env, env_steps, out, seed, overrides, json_out, quiet):
+def _fit_sac(env, env_steps, out, mode, config, seed, overrides, json_out, quiet):
     if env is None:
         raise UsageError("--algo sac needs --env")
     from lssm_cli.envs import resolve_env_id
@@ -107,10 +111,14 @@ def _fit_sac(env, env_steps, out, seed, overrides, json_out, quiet):
     from lssm_cli.control.sac import require_sb3, train_sac
 
     require_sb3()  # before creating --out
+    if mode == "update":
+        raise UsageError("--resume is for MBAC; --algo sac trains afresh (--overwrite replaces the checkpoint)")
     if out.is_dir() or out.suffix == "":
-        out.mkdir(parents=True, exist_ok=True)
+        check_output(out, [config], "update", directory=True)
+        out.mkdir(exist_ok=True)
         out = out / "policy.ckpt"
-    with progress(quiet) as bar:
+    check_output(out, [config], mode, what="policy checkpoint", hint="pass --overwrite")
+    with output_lock(out), progress(quiet) as bar:
         task = bar.add_task("sac", total=env_steps, rate="")
 
         def on_progress(step, info):
