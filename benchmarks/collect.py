@@ -13,10 +13,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from lssm_cli.data.collect import CollectSpec, collect, run_episode, episode_seeds
 from lssm_cli.control.scripted import make_policy
 from lssm_cli.data.store import DatasetWriter
 from lssm_cli.envs import default_robot_config, make_env
+from lssm_cli.run.collect import CollectSpec, collect, run_episode, episode_seeds
 
 
 def bare_loop(env_name: str, episodes: int) -> float:

@@ -68,12 +68,14 @@ def main() -> None:
     from lssm_cli.config import load_robot_config
     from lssm_cli.control.mbac import fit_policy
     from lssm_cli.control.runtime import load_policy, make_collection_policy
-    from lssm_cli.data.collect import CollectSpec, collect
     from lssm_cli.data.store import DatasetWriter, read_header
     from lssm_cli.envs import make_env
     from lssm_cli.envs.drone import drone_robot_config
-    from lssm_cli.evaluate.fly_to_marker import evaluate_fly_to_marker, format_stat as fmt
+    from lssm_cli.evaluate.protocols import format_stat as fmt
     from lssm_cli.models.train import FitConfig, fit
+    from lssm_cli.run.collect import CollectSpec, collect
+    from lssm_cli.run.fly_to_marker import evaluate_fly_to_marker
+    from lssm_cli.run.relabel import env_relabeller
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -107,7 +109,7 @@ def main() -> None:
                 continue
             t0 = time.perf_counter()
             fit_config = FitConfig(params=MODEL_SETTINGS, train=TRAIN_SETTINGS)
-            fit([data], model, fit_config, args.model_steps, robot=config)
+            fit([data], model, fit_config, args.model_steps, robot=config, make_relabeller=env_relabeller)
             fit_policy(model, [data], policy, args.policy_steps)  # the env's policy defaults
             wall_file.write_text(json.dumps({"train_s": time.perf_counter() - t0}))
         t0 = time.perf_counter()

@@ -39,10 +39,10 @@ def run_one(name: str, out: str, env_steps: int, episodes: int) -> dict:
     """Train one algorithm (or reuse its finished result) and evaluate it."""
     import torch
 
-    from lssm_cli.control.loop import LoopParams, run_loop
     from lssm_cli.control.runtime import load_policy
     from lssm_cli.envs import make_env
-    from lssm_cli.evaluate.policy_eval import evaluate_policy
+    from lssm_cli.run.loop import LoopParams, run_loop
+    from lssm_cli.run.policy_eval import evaluate_policy
 
     torch.set_num_threads(1)
     folder = run_dir(Path(out), name)
@@ -89,7 +89,7 @@ def main() -> None:
 
     from lssm_cli.control.runtime import make_collection_policy
     from lssm_cli.envs import default_robot_config, make_env
-    from lssm_cli.evaluate.policy_eval import evaluate_policy
+    from lssm_cli.run.policy_eval import evaluate_policy
 
     torch.set_num_threads(1)
     rnd, _ = evaluate_policy(make_collection_policy("random", default_robot_config("panda-sim")), make_env("panda-sim"),

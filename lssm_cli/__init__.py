@@ -3,6 +3,6 @@
 Importing the package registers its gymnasium environments (``lssm/PandaReach-v0``).
 """
 
-__version__ = "0.1.0"
+from lssm_cli._version import __version__  # noqa: F401
 
 from lssm_cli import envs as _envs  # noqa: E402,F401  (registers gymnasium ids)

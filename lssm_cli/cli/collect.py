@@ -12,10 +12,10 @@ import typer
 from lssm_cli.cli.common import handle_errors, parse_assignments, print_json, progress, stderr
 from lssm_cli.config import load_robot_config
 from lssm_cli.control.runtime import make_collection_policy
-from lssm_cli.data.collect import CollectSpec, collect as collect_episodes
 from lssm_cli.data.store import DatasetWriter
 from lssm_cli.envs import ENV_ALIASES, default_robot_config, make_env, resolve_env_id
 from lssm_cli.errors import UsageError
+from lssm_cli.run.collect import CollectSpec, collect as collect_episodes
 
 
 @handle_errors

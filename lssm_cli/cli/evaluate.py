@@ -10,8 +10,15 @@ from rich.console import Console
 from rich.table import Table
 
 from lssm_cli.cli.common import handle_errors, print_json, stderr
+from lssm_cli.config.robot import RobotConfig
+from lssm_cli.control.runtime import DRONE_POLICIES, load_policy, make_collection_policy
+from lssm_cli.control.scripted import POLICIES
 from lssm_cli.envs import DRONE_SIM_ID as DRONE_ID
+from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
 from lssm_cli.errors import UsageError
+
+# Modules that import torch are imported inside the commands, so that `lssm --help` and the
+# commands that need no torch start in a fraction of a second.
 
 
 def _horizons(text: str) -> list[int]:
@@ -44,8 +51,6 @@ def evaluate(
     """Evaluate a model (filter K steps, predict open loop under the recorded actions: MSE/RMSE
     per horizon against the static baseline, calibration) or a policy (average return over
     fixed evaluation seeds, final errors, success rate)."""
-    from lssm_cli.control.runtime import DRONE_POLICIES
-    from lssm_cli.control.scripted import POLICIES
     from lssm_cli.models.checkpoint import read_checkpoint
 
     scripted = str(checkpoint) in (*POLICIES, *DRONE_POLICIES) and not checkpoint.exists()
@@ -65,8 +70,6 @@ def evaluate(
 
     hs = _horizons(horizons)
     model, meta = load_model(checkpoint)
-    from lssm_cli.config.robot import RobotConfig
-
     seqs = Sequences.from_datasets(data, robot=RobotConfig.model_validate(meta["robot_config"]))
     metrics = evaluate_model(model, seqs, filter_steps=filter_steps, horizons=hs, samples=samples, seed=seed, max_windows=max_windows)
     metrics.update(checkpoint=str(checkpoint), model_kind=meta["model"], step=meta["step"], data=[str(p) for p in data])
@@ -95,10 +98,8 @@ def evaluate(
 
 
 def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol="auto", data=None) -> None:
-    from lssm_cli.control.runtime import load_policy, make_collection_policy
-    from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
-    from lssm_cli.evaluate.policy_eval import evaluate_policy
     from lssm_cli.models.checkpoint import read_checkpoint
+    from lssm_cli.run.policy_eval import evaluate_policy
 
     if scripted:
         if env is None:
@@ -161,7 +162,7 @@ def _quiver(policy, robot, data, out: Path):
         if not data:
             return None
     from lssm_cli.data.sequences import Sequences
-    from lssm_cli.evaluate.fly_to_marker import policy_quiver
+    from lssm_cli.evaluate.protocols import policy_quiver
     from lssm_cli.evaluate.policy_plots import plot_policy_quiver
 
     seqs = Sequences.from_datasets(data, robot=robot, keep_raw=True)
@@ -169,8 +170,8 @@ def _quiver(policy, robot, data, out: Path):
 
 
 def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out, data=None) -> None:
-    from lssm_cli.envs import make_env
-    from lssm_cli.evaluate.fly_to_marker import evaluate_fly_to_marker, format_stat as fmt
+    from lssm_cli.evaluate.protocols import format_stat as fmt
+    from lssm_cli.run.fly_to_marker import evaluate_fly_to_marker
 
     e = make_env(env_id, robot_config=robot)
     try:

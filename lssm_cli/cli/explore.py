@@ -12,6 +12,7 @@ import typer
 from lssm_cli.cli.common import handle_errors, print_json, progress, stderr
 from lssm_cli.errors import UsageError
 from lssm_cli.explore.grid import load_grid
+from lssm_cli.explore.plots import plot_run
 from lssm_cli.explore.run import (
     ExploreConfig,
     check_out_path,
@@ -90,8 +91,6 @@ def explore(
     summary = summarise(run, out)
     summary["plots"] = []
     if plots is not None:
-        from lssm_cli.explore.plots import plot_run
-
         label = _label(run.config)
         lava = summary["lava"]
         paths = plot_run(

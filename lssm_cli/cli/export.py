@@ -8,6 +8,7 @@ from typing import Optional
 import typer
 
 from lssm_cli.cli.common import handle_errors, print_json, stderr
+from lssm_cli.data.minari_export import export_minari as export
 
 
 @handle_errors
@@ -19,8 +20,6 @@ def export_minari(
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
 ) -> None:
     """Export a dataset to a directory that minari.MinariDataset(DIR) loads (needs the minari extra)."""
-    from lssm_cli.data.minari_export import export_minari as export
-
     out = export(dataset, out_dir, dataset_id=dataset_id, overwrite=overwrite)
     if json_out:
         print_json({"dir": str(out)})

@@ -9,6 +9,8 @@ from typing import Optional
 import typer
 
 from lssm_cli.cli.common import handle_errors, parse_assignments, print_json, progress, stderr
+from lssm_cli.config import load_robot_config
+from lssm_cli.config.loader import load_model
 from lssm_cli.errors import UsageError
 
 
@@ -31,9 +33,9 @@ def fit_model(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Fit an SLDS-DVBF (or an RSSM / LSTM baseline) on the ELBO; checkpoints are atomic."""
-    from lssm_cli.config.loader import load_model
-    from lssm_cli.models.checkpoint import read_checkpoint
+    from lssm_cli.models.checkpoint import read_checkpoint  # torch: imported by the command, not by --help
     from lssm_cli.models.train import FitConfig, apply_overrides, fit
+    from lssm_cli.run.relabel import env_relabeller
 
     if resume and overwrite:
         raise UsageError("--resume and --overwrite exclude each other")
@@ -66,8 +68,6 @@ def fit_model(
             raise UsageError(f"{p}: no such dataset")
     robot_config = None
     if robot is not None:
-        from lssm_cli.config import load_robot_config
-
         robot_config = load_robot_config(robot)
 
     with progress(quiet) as bar:
@@ -83,7 +83,7 @@ def fit_model(
         if resume:
             bar.update(task, completed=int(read_checkpoint(out).meta["step"]))
         result = fit(data, out, fit_config or FitConfig(), steps, seed=seed, resume=resume, tensorboard=tensorboard,
-                     on_step=on_step, robot=robot_config)
+                     on_step=on_step, robot=robot_config, make_relabeller=env_relabeller)
     if json_out:
         print_json(result.as_dict())
     elif not quiet:

@@ -10,6 +10,8 @@ from typing import Optional
 import typer
 
 from lssm_cli.cli.common import handle_errors, parse_values, print_json, progress, stderr
+from lssm_cli.config.loader import read_mapping
+from lssm_cli.envs import resolve_env_id
 from lssm_cli.errors import UsageError
 
 
@@ -34,8 +36,6 @@ def fit_policy(
 ) -> None:
     """Fit a policy: MBAC on imagined rollouts in a frozen model (Algorithm 1's inner loop),
     or SAC in the environment with the last 3 observations stacked (Table A.5)."""
-    from lssm_cli.config.loader import read_mapping
-
     overrides = read_mapping(config) if config else {}
     overrides.update(parse_values(set_, "--set"))
     if critic is not None:
@@ -58,7 +58,7 @@ def fit_policy(
             raise UsageError(f"{p}: no such file")
     if out.is_dir() or not out.parent.is_dir():
         raise UsageError(f"{out}: not a file path in an existing directory")
-    from lssm_cli.control.mbac import fit_policy as fit, resolve_params
+    from lssm_cli.control.mbac import fit_policy as fit, resolve_params  # torch: imported by the command, not by --help
 
     if not resume:
         resolve_params(preset or "small", overrides)  # validate before loading anything
@@ -86,8 +86,6 @@ def fit_policy(
 def _fit_sac(env, env_steps, out, seed, overrides, json_out, quiet):
     if env is None:
         raise UsageError("--algo sac needs --env")
-    from lssm_cli.envs import resolve_env_id
-
     resolve_env_id(env)
     try:
         from lssm_cli.control.sac import train_sac

@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.table import Table
 
 from lssm_cli.cli.common import handle_errors, print_json
-from lssm_cli.data.describe import describe_checkpoint, describe_dataset
+from lssm_cli.data.describe import describe_dataset
 
 
 def _fmt(values) -> str:
@@ -27,7 +27,8 @@ def info(
 ) -> None:
     """Describe a dataset (episodes, steps, streams with shapes and ranges, robot, policy,
     seeds) or a checkpoint (model, hyperparameters, training progress, data)."""
-    from lssm_cli.models.checkpoint import is_checkpoint
+    from lssm_cli.models.checkpoint import is_checkpoint  # torch: imported by the command, not by --help
+    from lssm_cli.models.describe import describe_checkpoint
 
     d = describe_checkpoint(path) if is_checkpoint(path) else describe_dataset(path)
     if json_out:

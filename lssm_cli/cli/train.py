@@ -6,8 +6,11 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from pydantic import ValidationError
 
 from lssm_cli.cli.common import handle_errors, parse_values, print_json, stderr
+from lssm_cli.config.loader import format_validation_error
+from lssm_cli.errors import ConfigError, UsageError
 
 
 @handle_errors
@@ -23,11 +26,7 @@ def train(
     """Collect with a random policy, then alternate model fitting, policy fitting and
     collection with the current policy, evaluating on fixed seeds as it goes. Rerunning on
     the same --out resumes (with its saved settings; --env-steps raises the budget)."""
-    from pydantic import ValidationError
-
-    from lssm_cli.config.loader import format_validation_error
-    from lssm_cli.control.loop import LoopParams, run_loop
-    from lssm_cli.errors import ConfigError, UsageError
+    from lssm_cli.run.loop import LoopParams, run_loop  # torch: imported by the command, not by --help
 
     values = parse_values(set_, "--set")
     try:

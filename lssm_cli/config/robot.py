@@ -18,6 +18,12 @@ from lssm_cli.config import transforms
 Range = tuple[float, float]
 
 
+def per_step(control_period: float, period: float) -> int:
+    """Measurements of a stream with ``period`` per model step: round(step / period), >= 1
+    (the slot rule that fills them is ``lssm_cli.data.multirate``)."""
+    return max(1, int(round(control_period / period)))
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -175,8 +181,6 @@ class RobotConfig(_Strict):
         """Measurements of a stream per control step, stacked as the model's input:
         round(control_period / period), at least 1 (a 9 ms stream at 72 ms gives 8; thesis
         Table 3.2's effective dimension is ``per_step * dim``)."""
-        from lssm_cli.data.multirate import per_step
-
         s = self._resolve(stream)
         return s.window or per_step(self.control_period, s.period)
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from lssm_cli.config.rotations import matrix_to_rot6d, quat_to_matrix, rot6d_to_matrix  # noqa: F401  (re-exported)
+
 TRANSFORMS = ("quat_xyzw_to_rot6d", "quat_wxyz_to_rot6d", "pose_xyzw_to_pos_rot6d", "pose_xyzw_to_body_pos_rot6d",
               "lidar24_wma_velocity")
 """Names accepted by ``SensorStream.transform``."""
@@ -53,41 +55,6 @@ def lidar_wma_velocity(window: np.ndarray, period: float, directions: np.ndarray
     rates = np.einsum("i,...ik->...k", w * tc, r) / (w * tc * tc).sum()
     v = -rates @ np.linalg.pinv(directions).T
     return np.concatenate([wma, v], -1)
-
-
-def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of quaternions (..., 4) in (x, y, z, w) order.
-
-    The quaternion is normalised first, so unnormalised sensor readings are accepted.
-    """
-    q = np.asarray(q_xyzw, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    m = np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    )
-    return m.reshape(q.shape[:-1] + (3, 3))
-
-
-def matrix_to_rot6d(m: np.ndarray) -> np.ndarray:
-    """6D representation (..., 6): first column then second column of ``m`` (..., 3, 3)."""
-    return np.concatenate([m[..., :, 0], m[..., :, 1]], axis=-1)
-
-
-def rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) from 6D vectors by Gram-Schmidt (Zhou et al., eq. 15)."""
-    r6 = np.asarray(r6, dtype=np.float64)
-    a1, a2 = r6[..., :3], r6[..., 3:]
-    b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
-    a2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
-    b2 = a2 / np.linalg.norm(a2, axis=-1, keepdims=True)
-    b3 = np.cross(b1, b2)
-    return np.stack([b1, b2, b3], axis=-1)
 
 
 def quat_to_rot6d(q: np.ndarray, order: str = "xyzw") -> np.ndarray:

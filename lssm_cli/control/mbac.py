@@ -37,6 +37,7 @@ from lssm_cli.config.robot import RobotConfig
 from lssm_cli.data.multirate import StepWindows
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.data.store import read_header
+from lssm_cli.envs import make_env, policy_defaults
 from lssm_cli.errors import ConfigError, LssmError, UsageError
 from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import read_checkpoint, save_checkpoint
@@ -303,8 +304,6 @@ class PolicyFitResult:
 def _achieved_goal_fn(env_id: str, data: Sequences):
     """The env's ``achieved_goal`` for hindsight goals (a clear error where it has none or
     the recorded episodes are not in memory)."""
-    from lssm_cli.envs import make_env
-
     if data.raw is None:
         raise UsageError("hindsight_goals needs the recorded episodes (Sequences with keep_raw)")
     try:
@@ -369,8 +368,6 @@ def fit_policy(
         start_step, seed = int(meta["step"]), int(meta["seed"])
         opt_state = ck.optimizer_state
     else:
-        from lssm_cli.envs import policy_defaults
-
         defaults = policy_defaults(read_header(datasets[0]).env_id) if datasets else {}
         params = resolve_params(preset, {**defaults, **(overrides or {})})
         model, model_meta = load_model(model_path)

@@ -33,9 +33,10 @@ from typing import Any
 
 import numpy as np
 
+from lssm_cli.config.rotations import wrap_angle, yaw_of_quaternion
 from lssm_cli.envs.drone import (
     G, GOAL_XY, GOAL_Z, PITCH_LIMIT, ROLL_LIMIT, STEP, TICK_MS, TICKS_PER_STEP,
-    YAW_RATE_LIMIT, Z_LIMIT, wrap_angle, yaw_of_quaternion,
+    YAW_RATE_LIMIT, Z_LIMIT,
 )
 from lssm_cli.errors import UsageError
 

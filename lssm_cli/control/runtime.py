@@ -11,8 +11,11 @@ filter) and ``sac-policy`` (stable-baselines3 SAC actor weights, no pickle).
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 
+from lssm_cli.control.pid import make_pid_explorer
+from lssm_cli.control.scripted import POLICIES, make_policy
 from lssm_cli.errors import LssmError, UsageError
 
 DRONE_POLICIES = ("pid", "pid-goal")
@@ -26,7 +29,7 @@ POLICY_KINDS = {
 
 def policy_kind(path: str | Path) -> str:
     """The kind of the checkpoint at ``path`` (``model``, ``mbac-policy``, ``sac-policy``)."""
-    from lssm_cli.models.checkpoint import read_checkpoint
+    from lssm_cli.models.checkpoint import read_checkpoint  # torch: only for learned policies
 
     return str(read_checkpoint(path).meta.get("kind"))
 
@@ -34,8 +37,6 @@ def policy_kind(path: str | Path) -> str:
 def load_policy(path: str | Path, deterministic: bool = True):
     """A ``CollectionPolicy`` from a policy checkpoint; ``deterministic`` acts with the
     policy's mean, else samples (exploration while collecting)."""
-    import importlib
-
     kind = policy_kind(path)
     if kind not in POLICY_KINDS:
         raise UsageError(f"{path}: holds a {kind} checkpoint, not a policy")
@@ -51,12 +52,8 @@ def make_collection_policy(name: str, robot, params: dict | None = None):
     """A scripted policy by name (``random``, ``ou``) or a learned one from a checkpoint
     path. Learned policies sample from their action distribution while collecting unless
     ``params`` sets ``deterministic=1``."""
-    from lssm_cli.control.scripted import POLICIES, make_policy
-
     params = dict(params or {})
     if name in DRONE_POLICIES:
-        from lssm_cli.control.pid import make_pid_explorer
-
         return make_pid_explorer(robot, params, goal=name == "pid-goal")
     if name in POLICIES:
         return make_policy(name, robot.action_low, robot.action_high, params)

@@ -33,7 +33,9 @@ import torch
 from gymnasium import spaces
 
 from lssm_cli.config import Normaliser, RobotConfig
+from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
 from lssm_cli.errors import LssmError, UsageError
+from lssm_cli.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 
 KIND = "sac-policy"
 FRAME_STACK = 3
@@ -288,9 +290,6 @@ def learn_sac(
     import stable_baselines3
     from stable_baselines3 import SAC
 
-    from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
-    from lssm_cli.models.checkpoint import save_checkpoint
-
     env_id = resolve_env_id(env)
     env_steps = int(env_steps)
     if env_steps < 1:
@@ -451,8 +450,6 @@ class SACRuntime:
     @classmethod
     def from_checkpoint(cls, path: str | Path, deterministic: bool = True) -> "SACRuntime":
         """Rebuild the SB3 actor from the meta and load its weights (no unpickling)."""
-        from lssm_cli.models.checkpoint import CheckpointError, read_checkpoint
-
         ck = read_checkpoint(path)
         meta = ck.meta
         if meta.get("kind") != KIND:

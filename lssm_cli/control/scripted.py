@@ -6,6 +6,7 @@ inside a worker process and recorded in a dataset's metadata.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping
 from typing import Any, Protocol
 
@@ -92,8 +93,6 @@ def make_policy(
         raise UsageError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")
     cls = POLICIES[name]
     params = dict(params or {})
-    import inspect
-
     allowed = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "low", "high")]
     unknown = sorted(set(params) - set(allowed))
     if unknown:

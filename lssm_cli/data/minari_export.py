@@ -30,8 +30,10 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Optional
 
+import gymnasium as gym
 import numpy as np
 
+from lssm_cli._version import __version__
 from lssm_cli.data.store import DatasetHeader, DatasetReader
 from lssm_cli.errors import UsageError
 
@@ -66,8 +68,6 @@ def export_minari(
         import minari.dataset._storages.hdf5_storage  # noqa: F401
     except ImportError as e:
         raise UsageError(f"{MINARI_MISSING} (minari's hdf5 storage cannot load: {e})") from None
-
-    import gymnasium as gym
 
     source = Path(dataset)
     out = Path(out_dir).absolute()  # minari joins a relative temp path twice
@@ -221,14 +221,8 @@ def _metadata(header: DatasetHeader, source: Path, dataset_id: str, env_spec, mi
         },
     }
     if env_spec is not None:
-        meta["requirements"] = [f"lssm>={_lssm_version()}"]
+        meta["requirements"] = [f"lssm>={__version__}"]
     return meta
-
-
-def _lssm_version() -> str:
-    from lssm_cli import __version__
-
-    return __version__
 
 
 def _buffers(reader: DatasetReader, episode_buffer: Any, collections: list[int]) -> Iterator[Any]:

@@ -26,12 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from lssm_cli.config.robot import per_step  # noqa: F401  (defined beside RobotConfig, which uses it)
 from lssm_cli.errors import DatasetError
-
-
-def per_step(control_period: float, period: float) -> int:
-    """Measurements of a stream with ``period`` per model step: round(step / period), >= 1."""
-    return max(1, int(round(control_period / period)))
 
 
 def slot_times(step_times: np.ndarray, n: int, period: float, step: float | None = None) -> np.ndarray:

@@ -20,9 +20,9 @@ import torch
 
 from lssm_cli.config.normalise import Normaliser
 from lssm_cli.config.robot import RobotConfig
+from lssm_cli.data.batch import Batch
 from lssm_cli.data.store import Episode
 from lssm_cli.errors import UsageError
-from lssm_cli.models.base import Batch
 
 RewardFn = Callable[[dict, np.ndarray, np.ndarray], np.ndarray]
 

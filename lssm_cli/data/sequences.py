@@ -16,10 +16,10 @@ import torch
 
 from lssm_cli.config.normalise import Normaliser
 from lssm_cli.config.robot import RobotConfig
+from lssm_cli.data.batch import Batch
 from lssm_cli.data.multirate import assemble
 from lssm_cli.data.store import DatasetReader, Episode
 from lssm_cli.errors import DatasetError, UsageError
-from lssm_cli.models.base import Batch
 
 
 def step_observations(robot: RobotConfig, ep: Episode) -> dict[str, np.ndarray]:

@@ -40,6 +40,7 @@ from typing import Any, Literal, Optional
 import h5py
 import numpy as np
 
+from lssm_cli._version import __version__
 from lssm_cli.config.robot import RobotConfig
 from lssm_cli.errors import DatasetError, DatasetExistsError, UsageError
 
@@ -103,12 +104,6 @@ class DatasetHeader:
 
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-
-
-def _lssm_version() -> str:
-    from lssm_cli import __version__
-
-    return __version__
 
 
 def _check_format(path: Path, f: h5py.File) -> int:
@@ -384,7 +379,7 @@ class DatasetWriter:
             "params": params,
             "seed": seed,
             "started_at": _now(),
-            "lssm_version": _lssm_version(),
+            "lssm_version": __version__,
         }
         if mode == "append" and self.path.exists():
             header = read_header(self.path)

@@ -7,7 +7,12 @@ pybullet is imported only when an env is built, so importing ``lssm_cli`` stays 
 
 from __future__ import annotations
 
+import importlib
+
 import gymnasium
+
+from lssm_cli.config import RobotConfig, builtin_robot_config
+from lssm_cli.errors import UsageError
 
 PANDA_REACH_ID = "lssm/PandaReach-v0"
 
@@ -35,8 +40,6 @@ def resolve_env_id(name: str) -> str:
     """Registered gymnasium id of an alias or lssm id, else ``UsageError``."""
     env_id = ENV_ALIASES.get(name, name)
     if env_id not in _ENTRY_POINTS:
-        from lssm_cli.errors import UsageError
-
         known = ", ".join([*ENV_ALIASES, *_ENTRY_POINTS])
         raise UsageError(f"unknown env {name!r}; known: {known}")
     return env_id
@@ -56,8 +59,6 @@ def make_env(name: str, robot_config=None, **kwargs) -> gymnasium.Env:
 def policy_defaults(name: str) -> dict:
     """MBAC settings an env asks for (its class attribute ``POLICY_DEFAULTS``, e.g. the
     drone's previous actions, eq. 3.14); {} for unknown envs (real-robot logs)."""
-    import importlib
-
     try:
         env_id = resolve_env_id(name)
     except Exception:
@@ -66,10 +67,8 @@ def policy_defaults(name: str) -> dict:
     return dict(getattr(getattr(importlib.import_module(module), cls), "POLICY_DEFAULTS", {}))
 
 
-def default_robot_config(name: str):
+def default_robot_config(name: str) -> RobotConfig:
     """The builtin ``RobotConfig`` an env alias or id uses by default."""
-    from lssm_cli.config import builtin_robot_config
-
     return builtin_robot_config(_ROBOT_CONFIGS[resolve_env_id(name)])
 
 

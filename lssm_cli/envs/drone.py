@@ -66,7 +66,8 @@ import numpy as np
 from gymnasium import spaces
 
 from lssm_cli.config import ActionDim, RobotConfig, builtin_robot_config
-from lssm_cli.config.transforms import quat_to_matrix
+from lssm_cli.config.rotations import quat_from_rpy, quat_to_matrix, wrap_angle, yaw_of_quaternion
+from lssm_cli.config.transforms import LIDAR24_DIRECTIONS
 from lssm_cli.data.multirate import StreamBuffer, per_step
 from lssm_cli.errors import ConfigError, UsageError
 
@@ -184,42 +185,8 @@ _KEEP = 0.15
 """Seconds of measurements kept in the buffers before the step time (enough for a stack)."""
 
 
-def _lidar_directions() -> np.ndarray:
-    az = np.radians(np.arange(8) * 45.0)
-    rings = [
-        np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.full(8, np.sin(el))], axis=1)
-        for el in np.radians([0.0, 45.0, -45.0])
-    ]
-    return np.concatenate(rings)
-
-
-LIDAR_DIRECTIONS = _lidar_directions()
+LIDAR_DIRECTIONS = LIDAR24_DIRECTIONS
 """(24, 3) unit ray directions in the body frame, see the module doc."""
-
-
-def wrap_angle(a):
-    """Angle(s) wrapped to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def quat_from_rpy(roll, pitch, yaw) -> np.ndarray:
-    """Quaternions (..., 4) in (x, y, z, w) order of ZYX Euler angles, w >= 0."""
-    cr, sr = np.cos(np.multiply(roll, 0.5)), np.sin(np.multiply(roll, 0.5))
-    cp, sp = np.cos(np.multiply(pitch, 0.5)), np.sin(np.multiply(pitch, 0.5))
-    cy, sy = np.cos(np.multiply(yaw, 0.5)), np.sin(np.multiply(yaw, 0.5))
-    q = np.stack([
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-        cr * cp * cy + sr * sp * sy,
-    ], axis=-1)
-    return np.where(q[..., 3:] < 0.0, -q, q)
-
-
-def yaw_of_quaternion(q) -> np.ndarray:
-    """Yaw (rad) of quaternions (..., 4) in (x, y, z, w) order (ZYX Euler angles)."""
-    x, y, z, w = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def lidar_distances(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:

@@ -37,7 +37,7 @@ import pybullet_data
 from gymnasium import spaces
 
 from lssm_cli.config import Normaliser, RobotConfig, builtin_robot_config
-from lssm_cli.config.transforms import quat_to_matrix
+from lssm_cli.config.rotations import quat_from_euler, quat_mul, rotation_angle_deg
 from lssm_cli.envs._quiet import import_pybullet
 from lssm_cli.errors import ConfigError, LssmError, UsageError
 
@@ -103,37 +103,6 @@ _RIGID_PAIRS = {(-1, 0), (0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 6),
 
 _COLLISION_LINKS = (-1, 0, 1, 2, 3, 4, 5, 6, 8, 9, 10)
 """Links with a collision shape (``panda_link8`` and the grasp target have none)."""
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternions in (x, y, z, w) order."""
-    x1, y1, z1, w1 = a
-    x2, y2, z2, w2 = b
-    return np.array([
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-    ])
-
-
-def quat_from_euler(angles: np.ndarray) -> np.ndarray:
-    """Quaternion (x, y, z, w) of rotations about fixed x, then y, then z (``Rz Ry Rx``)."""
-    out = np.array([0.0, 0.0, 0.0, 1.0])
-    for axis, angle in enumerate(angles):
-        q = np.zeros(4)
-        q[axis] = math.sin(angle / 2.0)
-        q[3] = math.cos(angle / 2.0)
-        out = quat_mul(q, out)
-    return out
-
-
-def rotation_angle_deg(q1: np.ndarray, q2: np.ndarray) -> float:
-    """Geodesic angle (degrees) between the rotations of two (x, y, z, w) quaternions."""
-    m = quat_to_matrix(q1).T @ quat_to_matrix(q2)
-    c = np.clip((np.trace(m) - 1.0) / 2.0, -1.0, 1.0)
-    s = np.linalg.norm([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]) / 2.0
-    return math.degrees(math.atan2(s, c))
 
 
 def _check_config(config: RobotConfig) -> None:

@@ -11,19 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lssm_cli.errors import UsageError
 from lssm_cli.evaluate.model_eval import PredictionExample
-
-
-def _pyplot():
-    try:
-        import matplotlib
-    except ImportError:
-        raise UsageError("--plots needs matplotlib: pip install 'lssm[plots]'") from None
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
+from lssm_cli.extras import pyplot as _pyplot
 
 
 def plot_predictions(

@@ -7,8 +7,12 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from lssm_cli.data.store import Episode
-from lssm_cli.evaluate.plots import _pyplot
+from lssm_cli.envs.drone import CAGE_HIGH, CAGE_LOW
+from lssm_cli.evaluate.protocols import PAIRS
+from lssm_cli.extras import pyplot as _pyplot
 
 
 def plot_trajectories(episodes: Sequence[Episode], out_dir: str | Path, position: str = "ee_position", goal: str = "goal_position", count: int = 4) -> list[Path]:
@@ -64,8 +68,6 @@ def plot_returns(metrics_jsonl: str | Path, out: str | Path, key: str = "eval_re
 
 def _cage_from_above(ax, title: str) -> None:
     """Axes showing drone-sim's cage from above, to scale."""
-    from lssm_cli.envs.drone import CAGE_HIGH, CAGE_LOW
-
     ax.set_xlim(CAGE_LOW[0], CAGE_HIGH[0])
     ax.set_ylim(CAGE_LOW[1], CAGE_HIGH[1])
     ax.set_aspect("equal")
@@ -78,10 +80,6 @@ def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float =
     """Fly-to-marker figures: position error over time of every flight with the mean and
     one standard deviation of the successful ones (thesis figures 3.6 and 3.7), and the
     flights seen from above against their goals."""
-    import numpy as np
-
-    from lssm_cli.evaluate.fly_to_marker import PAIRS
-
     plt = _pyplot()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -119,11 +117,9 @@ def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float =
 
 
 def plot_policy_quiver(quiver: dict, out: str | Path) -> Path:
-    """Thesis figure 3.5b from ``fly_to_marker.policy_quiver``: the cage from above, arrows
+    """Thesis figure 3.5b from ``evaluate.protocols.policy_quiver``: the cage from above, arrows
     for the policy's mean roll / pitch command per cell, coloured by their magnitude relative
     to the largest, and the goal."""
-    import numpy as np
-
     plt = _pyplot()
     c, d = quiver["centres"], quiver["directions"]
     mag = np.linalg.norm(d, axis=1) if len(d) else np.zeros(0)

@@ -12,20 +12,10 @@ import numpy as np
 
 from lssm_cli.errors import UsageError
 from lssm_cli.explore.grid import GridWorld
+from lssm_cli.extras import pyplot as _pyplot
 
 LAVA_COLOR = "#ff8c00"
 WALL_COLOR = "#7f7f7f"
-
-
-def _pyplot():
-    try:
-        import matplotlib
-    except ImportError:
-        raise UsageError("--plots needs matplotlib: pip install 'lssm[plots]'") from None
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _save(plt, fig, ax, path: str | Path, title: str = "") -> Path:

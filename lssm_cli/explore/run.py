@@ -36,6 +36,7 @@ from typing import Any, Optional
 import h5py
 import numpy as np
 
+from lssm_cli._version import __version__
 from lssm_cli.errors import DatasetError, UsageError
 from lssm_cli.explore.empowerment import BA_MAX_ITER, BA_TOL
 from lssm_cli.explore.explorers import CRITERIA, make_explorer
@@ -106,12 +107,6 @@ class ExploreConfig:
 
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-
-
-def _lssm_version() -> str:
-    from lssm_cli import __version__
-
-    return __version__
 
 
 @dataclass
@@ -292,7 +287,7 @@ class ExplorationRun:
                 a["steps_per_s"] = self.steps_per_second()
                 a["created_at"] = self.created_at
                 a["updated_at"] = _now()
-                a["lssm_version"] = _lssm_version()
+                a["lssm_version"] = __version__
                 a["rng_state"] = json.dumps(snap.rng_state)
                 a["env_state"] = snap.env_state
                 t = self.t

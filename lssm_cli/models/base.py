@@ -8,6 +8,7 @@ Conventions (all tensors float32, normalised to [-1, 1] by the robot config):
     g: (B, T, goal_dim)  goal features (goal_dim may be 0)
     u_prev: (B, T, act_dim) the action before each step (u[:, t-1]; before a window's first
                          step the episode's previous action, zeros at an episode start)
+Training windows arrive as a ``Batch`` (``lssm_cli.data.batch``) of x, u, r, g and u_prev.
 A model's *state* is one flat vector per time step (B, state_dim): what a policy sees and
 what ``imagine`` propagates (SLDS-DVBF: [z, s]; RSSM: [h, z]; LSTM: [h, c]).
 """
@@ -22,23 +23,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
-
-@dataclass
-class Batch:
-    """A batch of training windows (see module doc for shapes)."""
-
-    x: Tensor
-    u: Tensor
-    r: Tensor
-    g: Tensor
-    u_prev: Tensor | None = None
-
-    def __post_init__(self) -> None:
-        if self.u_prev is None:  # windows that start their episodes
-            self.u_prev = torch.cat([torch.zeros_like(self.u[:, :1]), self.u[:, :-1]], 1)
-
-    def to(self, device: torch.device | str) -> "Batch":
-        return Batch(*(t.to(device) for t in (self.x, self.u, self.r, self.g, self.u_prev)))
+from lssm_cli.data.batch import Batch
 
 
 @dataclass

@@ -20,6 +20,7 @@ from typing import Any, Optional
 
 import torch
 
+from lssm_cli._version import __version__
 from lssm_cli.errors import LssmError
 
 FORMAT_NAME = "lssm-model"
@@ -50,8 +51,6 @@ def save_checkpoint(
     """Write atomically: a temporary file beside ``path``, fsync, then rename over it, so a
     kill at any moment leaves the previous checkpoint or the new one."""
     path = Path(path)
-    from lssm_cli import __version__
-
     meta = dict(meta)
     meta.update(
         format=FORMAT_NAME,

@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from lssm_cli.config.loader import format_validation_error
 from lssm_cli.config.robot import RobotConfig
+from lssm_cli.data.relabel import GoalRelabeller
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.errors import ConfigError, LssmError, UsageError
 from lssm_cli.models import model_class
@@ -48,6 +49,11 @@ class TrainParams(BaseModel):
     threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default). Small models run fastest on 1.")
     relabel_goals: float = Field(0.0, ge=0, le=1, description="Share of training windows whose goal is replaced by one recorded elsewhere in the data, rewards recomputed by the env's compute_reward (thesis 3.5.1).")
     relabel_hindsight: float = Field(0.0, ge=0, le=1, description="Of the relabelled windows, the share whose goal is the one the robot achieves at a random step of the same window (the env's achieved_goal) instead of one recorded elsewhere: steps at and near the goal, which random goals rarely give.")
+
+
+RelabellerFactory = Callable[[Sequence[Any], Sequences, float, float], tuple[GoalRelabeller, Any]]
+"""(datasets, sequences, share, hindsight share) -> (the relabeller, a resource with ``close()``
+to release after training); see ``lssm_cli.run.relabel.env_relabeller``."""
 
 
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
@@ -187,12 +193,15 @@ def fit(
     on_step: Callable[[int, dict[str, float]], None] | None = None,
     data: Sequences | None = None,
     robot: RobotConfig | None = None,
+    make_relabeller: RelabellerFactory | None = None,
 ) -> FitResult:
     """Train ``config.model`` on ``datasets`` up to ``steps`` total steps, checkpointing to
     ``out``; with ``resume`` continue from the checkpoint at ``out`` (same config). ``data``:
     the datasets' sequences already in memory (or a buffer of them), used instead of
     reading ``datasets`` again. ``robot``: read the datasets through this robot config (a
-    resumed fit reads them through its checkpoint's)."""
+    resumed fit reads them through its checkpoint's). ``make_relabeller``: builds the goal
+    relabeller ``train.relabel_goals`` asks for (``lssm_cli.run.relabel.env_relabeller``,
+    from the datasets' env)."""
     out = Path(out)
     start_step, optimizer_state, rng_state, np_state = 0, None, None, None
     if resume:
@@ -239,7 +248,9 @@ def fit(
     def checkpoint(step: int, val: dict[str, float]) -> None:
         save_checkpoint(out, {**meta, "step": step, "val": val, "numpy_rng": rng.bit_generator.state}, model, opt)
 
-    relabeller, reward_env = _relabeller(datasets, data, train.relabel_goals, train.relabel_hindsight) if train.relabel_goals > 0 else (None, None)
+    if train.relabel_goals > 0 and make_relabeller is None:
+        raise UsageError("train.relabel_goals needs a relabeller built from the datasets' env (make_relabeller)")
+    relabeller, reward_env = make_relabeller(datasets, data, train.relabel_goals, train.relabel_hindsight) if train.relabel_goals > 0 else (None, None)
     model.train()
     t0 = time.perf_counter()
     last: dict[str, float] = {}
@@ -290,32 +301,6 @@ def fit(
     if reward_env is not None:
         reward_env.close()
     return FitResult(str(out), config.model, steps, start_step, time.perf_counter() - t0, last, val, len(train_data), len(val_data))
-
-
-def _relabeller(datasets, data: Sequences, share: float, hindsight: float = 0.0):
-    """Goal relabelling (``lssm_cli.data.relabel``) with the reward of the datasets' env;
-    returns it and the env (to close after training). The recorded episodes come from
-    ``data.raw`` (``from_datasets(keep_raw=True)``), else from ``datasets``, indexed by
-    ``data.ids``."""
-    from lssm_cli.data.relabel import GoalRelabeller
-    from lssm_cli.data.store import load_episodes, read_header
-    from lssm_cli.envs import make_env
-
-    env_id = read_header(datasets[0]).env_id
-    try:
-        env = make_env(env_id, robot_config=data.robot)
-    except UsageError:
-        raise UsageError(f"train.relabel_goals: the datasets' env {env_id!r} is not known here") from None
-    reward = getattr(env.unwrapped, "compute_reward", None)
-    if reward is None:
-        env.close()
-        raise UsageError(f"train.relabel_goals: env {env_id} exposes no compute_reward")
-    achieved = getattr(env.unwrapped, "achieved_goal", None)
-    if hindsight and achieved is None:
-        env.close()
-        raise UsageError(f"train.relabel_hindsight: env {env_id} exposes no achieved_goal")
-    episodes = data.raw if data.raw is not None else [ep for p in datasets for ep in load_episodes(p)]
-    return GoalRelabeller(data.robot, episodes, reward, share, hindsight, achieved), env
 
 
 def _tensorboard(logdir):

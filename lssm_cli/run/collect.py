@@ -16,7 +16,9 @@ from typing import Any, Optional
 import numpy as np
 
 from lssm_cli.config.robot import RobotConfig
+from lssm_cli.control.runtime import make_collection_policy
 from lssm_cli.data.store import DatasetWriter, Episode
+from lssm_cli.envs import make_env
 
 
 @dataclass(frozen=True)
@@ -91,12 +93,8 @@ class _Worker:
     """One environment and policy, built once per process."""
 
     def __init__(self, spec: CollectSpec):
-        from lssm_cli.envs import make_env
-
         self.spec = spec
         self.env = make_env(spec.env, robot_config=spec.robot_config)
-        from lssm_cli.control.runtime import make_collection_policy
-
         self.policy = make_collection_policy(spec.policy, spec.robot_config, spec.policy_params)
 
     def episode(self, index: int) -> Episode:

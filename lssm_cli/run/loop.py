@@ -29,7 +29,18 @@ from typing import Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from lssm_cli.config import load_robot_config
+from lssm_cli.control.mbac import MBACRuntime, fit_policy, resolve_params
+from lssm_cli.control.runtime import make_collection_policy
+from lssm_cli.data.sequences import Sequences
+from lssm_cli.data.store import DatasetWriter, read_header
+from lssm_cli.envs import default_robot_config, make_env, policy_defaults, resolve_env_id
 from lssm_cli.errors import LssmError, UsageError
+from lssm_cli.models.checkpoint import read_checkpoint
+from lssm_cli.models.train import FitConfig, fit
+from lssm_cli.run.collect import CollectSpec, collect
+from lssm_cli.run.policy_eval import evaluate_policy
+from lssm_cli.run.relabel import env_relabeller
 
 
 class LoopParams(BaseModel):
@@ -55,10 +66,8 @@ class LoopParams(BaseModel):
     model_params: dict[str, Any] = Field(default_factory=dict, description="Model hyperparameter overrides on the preset, e.g. {\"z_dim\": 32}.")
     model_train: dict[str, Any] = Field(default_factory=dict, description="Model training overrides, e.g. {\"relabel_goals\": 0.5}.")
 
-    def fit_config(self):
-        """The model fit the loop runs (``lssm_cli.models.train.FitConfig``)."""
-        from lssm_cli.models.train import FitConfig
-
+    def fit_config(self) -> FitConfig:
+        """The model fit the loop runs."""
         return FitConfig(model=self.model, preset=self.model_preset, params=self.model_params, train=self.model_train)
 
 
@@ -76,17 +85,6 @@ def run_loop(
 ) -> dict[str, Any]:
     """Run (or resume) Algorithm 1 in ``out_dir``; returns the last metrics line. A resumed
     run keeps its saved settings; ``env_steps`` (when given) sets a new total budget."""
-    from lssm_cli.control.mbac import MBACRuntime, fit_policy, resolve_params
-    from lssm_cli.control.runtime import make_collection_policy
-    from lssm_cli.config import load_robot_config
-    from lssm_cli.data.collect import CollectSpec, collect
-    from lssm_cli.data.sequences import Sequences
-    from lssm_cli.data.store import DatasetWriter, read_header
-    from lssm_cli.envs import default_robot_config, make_env, policy_defaults, resolve_env_id
-    from lssm_cli.evaluate.policy_eval import evaluate_policy
-    from lssm_cli.models.checkpoint import read_checkpoint
-    from lssm_cli.models.train import fit
-
     env_id = resolve_env_id(env)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -166,7 +164,8 @@ def run_loop(
             model_target = params.initial_model_steps + (cycle + 1) * params.iterations
             model_step = int(read_checkpoint(model_ckpt).meta["step"]) if model_ckpt.exists() else 0
             if model_step < model_target:
-                fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists(), data=buffer)
+                fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists(), data=buffer,
+                    make_relabeller=env_relabeller)
             policy_target = (cycle + 1) * params.iterations
             fit_policy(model_ckpt, [data], policy_ckpt, policy_target, preset=params.policy_preset,
                        overrides={**params.policy, "critic": params.critic}, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,

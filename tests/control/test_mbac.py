@@ -13,11 +13,11 @@ from lssm_cli.control.mbac import (
     soft_update,
 )
 from lssm_cli.control.scripted import make_policy
-from lssm_cli.data.collect import CollectSpec, collect, episode_seeds, run_episode
 from lssm_cli.data.store import DatasetWriter
 from lssm_cli.envs import default_robot_config, make_env
 from lssm_cli.models.slds import SLDSDVBF, SLDSParams
 from lssm_cli.models.train import FitConfig, fit
+from lssm_cli.run.collect import CollectSpec, collect, episode_seeds, run_episode
 
 torch.set_num_threads(1)
 

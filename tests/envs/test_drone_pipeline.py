@@ -12,9 +12,9 @@ from typer.testing import CliRunner
 from lssm_cli.cli.main import app
 from lssm_cli.config import load_robot_config
 from lssm_cli.data import DatasetWriter, load_episodes
-from lssm_cli.data.collect import episode_seeds, run_episode
 from lssm_cli.data.multirate import assemble
 from lssm_cli.envs import make_env
+from lssm_cli.run.collect import episode_seeds, run_episode
 
 runner = CliRunner()
 
@@ -74,7 +74,7 @@ def test_model_policy_and_fly_to_marker_through_the_cli(drone_data, tmp_path):
     assert meta["params"]["prev_actions"] == 2  # eq. 3.14 by the env's default
     assert meta["robot_config"]["name"] == "drone-mocapvel"
     from lssm_cli.control.runtime import load_policy
-    from lssm_cli.evaluate.fly_to_marker import PAIRS, evaluate_fly_to_marker
+    from lssm_cli.run.fly_to_marker import PAIRS, evaluate_fly_to_marker
 
     env = make_env("drone-sim", robot_config=load_robot_config(MOCAPVEL))
     summary, flights = evaluate_fly_to_marker(load_policy(policy), env, pairs=PAIRS[:2], max_s=1.0)
@@ -89,7 +89,7 @@ def test_model_policy_and_fly_to_marker_through_the_cli(drone_data, tmp_path):
 
 
 def test_command_direction_is_where_the_craft_goes():
-    from lssm_cli.evaluate.fly_to_marker import command_direction
+    from lssm_cli.evaluate.protocols import command_direction
 
     env = make_env("drone-sim")
     for yaw in (0.0, np.pi / 2, -3 * np.pi / 4):
@@ -108,7 +108,7 @@ def test_policy_quiver_of_an_mbac_policy_through_the_cli(drone_data, tmp_path):
     """Figure 3.5b: mean roll / pitch direction per cage cell over recorded flights."""
     from lssm_cli.control.runtime import load_policy
     from lssm_cli.data.sequences import Sequences
-    from lssm_cli.evaluate.fly_to_marker import PAIRS, policy_quiver
+    from lssm_cli.evaluate.protocols import PAIRS, policy_quiver
 
     model, policy = tmp_path / "m.ckpt", tmp_path / "p.ckpt"
     assert runner.invoke(app, ["fit-model", str(drone_data), "--robot", str(MOCAPVEL), "--out", str(model), "--steps", "3", "-q"]).exit_code == 0

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from lssm_cli.evaluate.fly_to_marker import PAIRS, success_window
+from lssm_cli.evaluate.protocols import PAIRS, success_window
 
 DT = 0.072
 

@@ -1,0 +1,18 @@
+"""Optional dependencies (the pip extras of ``pyproject.toml``), imported where a command
+needs them, with one line naming the extra when one is missing."""
+
+from __future__ import annotations
+
+from lssm_cli.errors import UsageError
+
+
+def pyplot():
+    """``matplotlib.pyplot`` on the non-interactive Agg backend (the ``plots`` extra)."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise UsageError("--plots needs matplotlib: pip install 'lssm[plots]'") from None
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
