@@ -1,4 +1,5 @@
-"""Datasets: the HDF5 episode store and episode collection."""
+"""Datasets: the HDF5 episode store, multi-rate stacking, training windows and goal relabelling
+(collecting episodes from an env is ``lssm_cli.run.collect``)."""
 
 from lssm_cli.data.store import (
     FORMAT_NAME,
