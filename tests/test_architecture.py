@@ -10,7 +10,10 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("importlinter")
+try:  # the contract must not switch itself off: a missing checker fails the run
+    import importlinter  # noqa: F401
+except ImportError:
+    pytest.fail("tests/test_architecture.py needs import-linter (the dev extra: pip install -e '.[dev]')", pytrace=False)
 
 ROOT = Path(__file__).resolve().parents[1]
 LINT = "from importlinter.cli import lint_imports; raise SystemExit(lint_imports(no_cache=True, no_logo=True))"

@@ -1,4 +1,5 @@
-"""Configuration: robot configs (pydantic), file loading and normalisation."""
+"""Configuration: robot configs (pydantic), file loading, stream transforms, rotations and
+normalisation."""
 
 from pathlib import Path
 
