@@ -14,6 +14,7 @@ from enum import Enum
 from pathlib import Path
 from typing import Any, Optional, TypeVar
 
+import numpy as np
 import typer
 from rich.console import Console, ConsoleDimensions
 from rich.progress import (
@@ -120,8 +121,6 @@ def print_json(data: Any) -> None:
 
 def _finite(o: Any) -> Any:
     """``o`` with numpy values as Python ones and non-finite floats as None, recursively."""
-    import numpy as np
-
     if isinstance(o, (np.generic, np.ndarray)):
         o = o.tolist()
     if isinstance(o, float):

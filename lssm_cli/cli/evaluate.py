@@ -22,9 +22,16 @@ from lssm_cli.cli.common import (
     report_plots,
     stderr,
 )
+from lssm_cli.config.robot import RobotConfig
+from lssm_cli.control.runtime import DRONE_POLICIES, load_policy, make_collection_policy
+from lssm_cli.control.scripted import POLICIES
 from lssm_cli.envs import DRONE_SIM_ID as DRONE_ID
+from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
 from lssm_cli.errors import UsageError
 from lssm_cli.outputs import check_output
+
+# Modules that import torch are imported inside the commands, so that `lssm --help` and the
+# commands that need no torch start in a fraction of a second.
 
 
 def _horizons(text: str) -> list[int]:
@@ -59,8 +66,6 @@ def evaluate(
     """Evaluate a model (filter K steps, predict open loop under the recorded actions: MSE/RMSE
     per horizon against the static baseline, calibration) or a policy (average return over
     fixed evaluation seeds, final errors, success rate)."""
-    from lssm_cli.control.runtime import DRONE_POLICIES
-    from lssm_cli.control.scripted import POLICIES
     from lssm_cli.models.checkpoint import read_checkpoint
 
     scripted = str(checkpoint) in (*POLICIES, *DRONE_POLICIES) and not checkpoint.exists()
@@ -79,7 +84,6 @@ def evaluate(
         raise UsageError("evaluating a model needs --data")
     if env is not None:
         raise UsageError("--env is for policies; a model is evaluated on --data")
-    from lssm_cli.config.robot import RobotConfig
     from lssm_cli.data.sequences import Sequences
     from lssm_cli.evaluate.model_eval import evaluate_model, prediction_examples
     from lssm_cli.evaluate.split import evaluation_split
@@ -121,10 +125,8 @@ def evaluate(
 
 
 def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol="auto", data=None) -> None:
-    from lssm_cli.control.runtime import load_policy, make_collection_policy
-    from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
-    from lssm_cli.evaluate.policy_eval import evaluate_policy
     from lssm_cli.models.checkpoint import read_checkpoint
+    from lssm_cli.run.policy_eval import evaluate_policy
 
     if scripted:
         if env is None:
@@ -191,7 +193,7 @@ def _quiver(policy, robot, data, out: Path):
         if not data:
             return None
     from lssm_cli.data.sequences import Sequences
-    from lssm_cli.evaluate.fly_to_marker import policy_quiver
+    from lssm_cli.evaluate.protocols import policy_quiver
     from lssm_cli.evaluate.policy_plots import plot_policy_quiver
 
     seqs = Sequences.from_datasets(data, robot=robot, keep_raw=True)
@@ -199,10 +201,10 @@ def _quiver(policy, robot, data, out: Path):
 
 
 def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out, data=None) -> None:
-    from lssm_cli.envs import make_env
-    from lssm_cli.evaluate.fly_to_marker import evaluate_fly_to_marker, format_stat as fmt
+    from lssm_cli.evaluate.protocols import format_stat as fmt
+    from lssm_cli.run.fly_to_marker import evaluate_fly_to_marker
 
-    from lssm_cli.evaluate.fly_to_marker import PAIRS
+    from lssm_cli.evaluate.protocols import PAIRS
 
     e = make_env(env_id, robot_config=robot)
     try:

@@ -13,6 +13,7 @@ from lssm_cli.cli.common import SEED_MAX, handle_errors, print_json, progress, s
 from lssm_cli.errors import UsageError
 from lssm_cli.explore.grid import load_grid
 from lssm_cli.outputs import check_output, output_lock
+from lssm_cli.explore.plots import plot_run
 from lssm_cli.explore.run import (
     ExploreConfig,
     read_config,
@@ -94,8 +95,6 @@ def explore(
     summary = summarise(run, out)
     summary["plots"] = []
     if plots is not None:
-        from lssm_cli.explore.plots import plot_run
-
         label = _label(run.config)
         lava = summary["lava"]
         paths = plot_run(

@@ -8,6 +8,7 @@ from typing import Optional
 import typer
 
 from lssm_cli.cli.common import handle_errors, print_json, stderr
+from lssm_cli.data.minari_export import export_minari as export, exported_summary
 
 
 @handle_errors
@@ -20,8 +21,6 @@ def export_minari(
 ) -> None:
     """Export a dataset to a directory that minari.MinariDataset(DIR) loads (needs the minari extra);
     --json gives the directory, the dataset id, episodes and steps."""
-    from lssm_cli.data.minari_export import export_minari as export, exported_summary
-
     summary = exported_summary(export(dataset, out_dir, dataset_id=dataset_id, overwrite=overwrite))
     if json_out:
         print_json(summary)

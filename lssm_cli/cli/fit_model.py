@@ -20,6 +20,7 @@ from lssm_cli.cli.common import (
     report_dropped,
     stderr,
 )
+from lssm_cli.config import load_robot_config
 from lssm_cli.errors import UsageError
 from lssm_cli.outputs import check_output, output_lock
 
@@ -48,8 +49,9 @@ def fit_model(
     The progress line shows the ELBO per time step (higher is better) and its parts: the
     reconstruction negative log-likelihood (recon NLL, lower is better; negative once the
     decoder's density of the normalised observations exceeds 1) and the KL terms."""
-    from lssm_cli.models.checkpoint import read_checkpoint
+    from lssm_cli.models.checkpoint import read_checkpoint  # torch: imported by the command, not by --help
     from lssm_cli.models.train import FitConfig, apply_overrides, fit, load_fit_config
+    from lssm_cli.run.relabel import env_relabeller
 
     if resume and overwrite:
         raise UsageError("--resume and --overwrite exclude each other")
@@ -73,8 +75,6 @@ def fit_model(
             raise UsageError(f"{p}: no such dataset")
     robot_config = None
     if robot is not None:
-        from lssm_cli.config import load_robot_config
-
         robot_config = load_robot_config(robot)
 
     with output_lock(out):  # from the checkpoint's first read to its last write
@@ -99,7 +99,8 @@ def fit_model(
                     bar.update(task, completed=step, rate=f"ELBO {m['elbo']:.3g} (recon NLL {m['recon']:.3g}, KL z {m['kl_z']:.3g}, KL s {m.get('kl_s', 0):.3g}) {per_s}")
 
             result = fit(data, out, fit_config, steps, seed=seed, resume=resume, tensorboard=tensorboard,
-                         on_step=on_step, robot=robot_config, on_bad_sample=on_bad_sample.value)
+                         on_step=on_step, robot=robot_config, on_bad_sample=on_bad_sample.value,
+                         make_relabeller=env_relabeller)
     report_dropped(result.dropped_episodes)
     if json_out:
         print_json(result.as_dict())

@@ -21,6 +21,8 @@ from lssm_cli.cli.common import (
     report_dropped,
     stderr,
 )
+from lssm_cli.config.loader import read_mapping
+from lssm_cli.envs import resolve_env_id
 from lssm_cli.errors import UsageError
 from lssm_cli.outputs import check_output, output_lock
 
@@ -47,8 +49,6 @@ def fit_policy(
 ) -> None:
     """Fit a policy: MBAC on imagined rollouts in a frozen model (Algorithm 1's inner loop),
     or SAC in the environment with the last 3 observations stacked (Table A.5)."""
-    from lssm_cli.config.loader import read_mapping
-
     overrides = read_mapping(config) if config else {}
     overrides.update(parse_values(set_, "--set"))
     if critic is not None:
@@ -69,7 +69,7 @@ def fit_policy(
         if not p.exists():
             raise UsageError(f"{p}: no such file")
     check_output(out, [model, *data, config], mode, what="policy checkpoint", hint="pass --resume or --overwrite")
-    from lssm_cli.control.mbac import fit_policy as fit, resolve_params
+    from lssm_cli.control.mbac import fit_policy as fit, resolve_params  # torch: imported by the command, not by --help
 
     if not resume:  # validate before loading anything
         if config:
@@ -105,8 +105,6 @@ def fit_policy(
 def _fit_sac(env, env_steps, out, mode, config, seed, overrides, json_out, quiet):
     if env is None:
         raise UsageError("--algo sac needs --env")
-    from lssm_cli.envs import resolve_env_id
-
     resolve_env_id(env)
     from lssm_cli.control.sac import require_sb3, train_sac
 

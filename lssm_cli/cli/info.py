@@ -9,7 +9,6 @@ from rich.console import Console
 from rich.table import Table
 
 from lssm_cli.cli.common import console, handle_errors, print_json
-from lssm_cli.data.describe import describe
 
 
 def _fmt(values) -> str:
@@ -27,6 +26,8 @@ def info(
 ) -> None:
     """Describe a dataset (episodes, steps, streams with shapes and ranges, robot, policy,
     seeds) or a checkpoint (model, hyperparameters, training progress, data)."""
+    from lssm_cli.models.describe import describe  # torch: imported by the command, not by --help
+
     d = describe(path)
     if json_out:
         print_json(d)

@@ -18,10 +18,10 @@ import torch
 
 from lssm_cli.config.normalise import Normaliser
 from lssm_cli.config.robot import RobotConfig
+from lssm_cli.data.batch import Batch
 from lssm_cli.data.multirate import assemble
 from lssm_cli.data.store import DatasetHeader, DatasetReader, Episode
 from lssm_cli.errors import DatasetError, NonFiniteDataError, UsageError
-from lssm_cli.models.base import Batch
 
 BAD_SAMPLE_CHOICES = ("error", "drop")
 

@@ -12,19 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lssm_cli.errors import MissingExtraError
 from lssm_cli.evaluate.model_eval import PredictionExample
-
-
-def _pyplot():
-    try:
-        import matplotlib
-    except ImportError:
-        raise MissingExtraError("--plots", "plots") from None
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
+from lssm_cli.extras import pyplot as _pyplot
 
 
 def prediction_figure(ex: PredictionExample, control_period: float | None = None):

@@ -7,9 +7,13 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from lssm_cli.config.robot import RobotConfig
 from lssm_cli.data.store import Episode
-from lssm_cli.evaluate.plots import _pyplot
+from lssm_cli.envs.drone import CAGE_HIGH, CAGE_LOW
+from lssm_cli.evaluate.protocols import PAIRS
+from lssm_cli.extras import pyplot as _pyplot
 
 POSITION_STREAMS = (("ee_position", "goal_position"), ("position", "goal_position"))
 """(position, goal) stream pairs ``plot_trajectories`` looks for, first found drawn."""
@@ -92,8 +96,6 @@ def plot_returns(metrics_jsonl: str | Path, out: str | Path, key: str = "eval_re
 
 def _cage_from_above(ax, title: str) -> None:
     """Axes showing drone-sim's cage from above, to scale."""
-    from lssm_cli.envs.drone import CAGE_HIGH, CAGE_LOW
-
     ax.set_xlim(CAGE_LOW[0], CAGE_HIGH[0])
     ax.set_ylim(CAGE_LOW[1], CAGE_HIGH[1])
     ax.set_aspect("equal")
@@ -106,8 +108,6 @@ def flight_error_figure(flights: Sequence[dict], radius_m: float = 0.3):
     """Position error over time of every flight (thin grey lines) with the mean and one
     standard deviation (grey band) of the successful ones and the success radius (thesis
     figures 3.6 and 3.7), each named in the legend."""
-    import numpy as np
-
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ok = [f for f in flights if f["success_index"] >= 0]
@@ -131,8 +131,6 @@ def flight_error_figure(flights: Sequence[dict], radius_m: float = 0.3):
 def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float = 0.3) -> list[Path]:
     """Fly-to-marker figures: ``flight_error_figure`` and the flights seen from above
     against their goals."""
-    from lssm_cli.evaluate.fly_to_marker import PAIRS
-
     plt = _pyplot()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -156,11 +154,9 @@ def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float =
 
 
 def plot_policy_quiver(quiver: dict, out: str | Path) -> Path:
-    """Thesis figure 3.5b from ``fly_to_marker.policy_quiver``: the cage from above, arrows
+    """Thesis figure 3.5b from ``evaluate.protocols.policy_quiver``: the cage from above, arrows
     for the policy's mean roll / pitch command per cell, coloured by their magnitude relative
     to the largest, and the goal."""
-    import numpy as np
-
     plt = _pyplot()
     c, d = quiver["centres"], quiver["directions"]
     mag = np.linalg.norm(d, axis=1) if len(d) else np.zeros(0)

@@ -11,22 +11,12 @@ from typing import Optional
 
 import numpy as np
 
-from lssm_cli.errors import MissingExtraError, UsageError
+from lssm_cli.errors import UsageError
 from lssm_cli.explore.grid import GridWorld
+from lssm_cli.extras import pyplot as _pyplot
 
 LAVA_COLOR = "#ff8c00"
 WALL_COLOR = "#7f7f7f"
-
-
-def _pyplot():
-    try:
-        import matplotlib
-    except ImportError:
-        raise MissingExtraError("--plots", "plots") from None
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _save(plt, fig, ax, path: str | Path, title: str = "") -> Path:

@@ -20,6 +20,7 @@ from typing import Any, Optional
 
 import torch
 
+from lssm_cli._version import __version__
 from lssm_cli.errors import LssmError
 
 FORMAT_NAME = "lssm-model"
@@ -59,8 +60,6 @@ def save_checkpoint(
     kill at any moment leaves the previous checkpoint or the new one. A symlink at ``path``
     stays; its target is replaced."""
     path = Path(os.path.realpath(path))
-    from lssm_cli import __version__
-
     meta = dict(meta)
     meta.update(
         format=FORMAT_NAME,

@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from lssm_cli.config.loader import format_validation_error, load_model as load_config
 from lssm_cli.config.robot import RobotConfig
+from lssm_cli.data.relabel import GoalRelabeller
 from lssm_cli.data.sequences import Sequences, split_record
 from lssm_cli.errors import ConfigError, LssmError, MissingExtraError, UsageError
 from lssm_cli.models import model_class
@@ -56,6 +57,11 @@ class TrainParams(BaseModel):
         if self.max_window < self.min_window:
             raise ValueError(f"max_window ({self.max_window}) is below min_window ({self.min_window})")
         return self
+
+
+RelabellerFactory = Callable[[Sequence[Any], Sequences, float, float], tuple[GoalRelabeller, Any]]
+"""(datasets, sequences, share, hindsight share) -> (the relabeller, a resource with ``close()``
+to release after training); see ``lssm_cli.run.relabel.env_relabeller``."""
 
 
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
@@ -240,6 +246,7 @@ def fit(
     data: Sequences | None = None,
     robot: RobotConfig | None = None,
     on_bad_sample: str = "error",
+    make_relabeller: RelabellerFactory | None = None,
 ) -> FitResult:
     """Train ``config.model`` on ``datasets`` up to ``steps`` total steps, checkpointing to
     ``out``; with ``resume`` continue from the checkpoint at ``out`` (same config). ``data``:
@@ -248,7 +255,9 @@ def fit(
     resumed fit reads them through its checkpoint's). ``on_bad_sample``: episodes with NaN or
     Inf values raise (``error``) or are left out (``drop``, counted in the result). Holds
     ``output_lock(out)`` throughout; drops the records of ``out`` in ``metrics.jsonl`` logged
-    after the step it starts from (a resumed fit logs them again)."""
+    after the step it starts from (a resumed fit logs them again). ``make_relabeller``: builds the goal
+    relabeller ``train.relabel_goals`` asks for (``lssm_cli.run.relabel.env_relabeller``,
+    from the datasets' env)."""
     out = Path(out)
     start_step, optimizer_state, rng_state, np_state = 0, None, None, None
     if resume:
@@ -300,7 +309,9 @@ def fit(
         save_checkpoint(out, {**meta, "step": step, "val": val, "numpy_rng": rng.bit_generator.state}, model, opt)
         saved[0] = step
 
-    relabeller, reward_env = _relabeller(datasets, data, train.relabel_goals, train.relabel_hindsight) if train.relabel_goals > 0 else (None, None)
+    if train.relabel_goals > 0 and make_relabeller is None:
+        raise UsageError("train.relabel_goals needs a relabeller built from the datasets' env (make_relabeller)")
+    relabeller, reward_env = make_relabeller(datasets, data, train.relabel_goals, train.relabel_hindsight) if train.relabel_goals > 0 else (None, None)
     model.train()
     model.warm_up()  # a first-use build (the native loops) stays out of the timings
     t0 = time.perf_counter()
@@ -362,32 +373,6 @@ def _divergence(loss: float, step: int, batch, out: Path, saved: int | None) -> 
         return f"loss became {loss} at step {step}: the training batch holds non-finite values (the data as normalised); {kept}"
     return (f"loss became {loss} at step {step}: the optimisation diverged (the data is finite); {kept}; "
             "try a lower train.lr or train.grad_clip")
-
-
-def _relabeller(datasets, data: Sequences, share: float, hindsight: float = 0.0):
-    """Goal relabelling (``lssm_cli.data.relabel``) with the reward of the datasets' env;
-    returns it and the env (to close after training). The recorded episodes come from
-    ``data.raw`` (``from_datasets(keep_raw=True)``), else from ``datasets``, indexed by
-    ``data.ids``."""
-    from lssm_cli.data.relabel import GoalRelabeller
-    from lssm_cli.data.store import load_episodes, read_header
-    from lssm_cli.envs import make_env
-
-    env_id = read_header(datasets[0]).env_id
-    try:
-        env = make_env(env_id, robot_config=data.robot)
-    except UsageError:
-        raise UsageError(f"train.relabel_goals: the datasets' env {env_id!r} is not known here") from None
-    reward = getattr(env.unwrapped, "compute_reward", None)
-    if reward is None:
-        env.close()
-        raise UsageError(f"train.relabel_goals: env {env_id} exposes no compute_reward")
-    achieved = getattr(env.unwrapped, "achieved_goal", None)
-    if hindsight and achieved is None:
-        env.close()
-        raise UsageError(f"train.relabel_hindsight: env {env_id} exposes no achieved_goal")
-    episodes = data.raw if data.raw is not None else [ep for p in datasets for ep in load_episodes(p)]
-    return GoalRelabeller(data.robot, episodes, reward, share, hindsight, achieved), env
 
 
 def _tensorboard(logdir):

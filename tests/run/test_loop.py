@@ -148,7 +148,7 @@ def test_train_keeps_to_its_budget_and_ends_with_a_summary(tmp_path):
 
 
 def test_run_loop_reports_progress_from_the_start(tmp_path):
-    from lssm_cli.control.loop import LoopParams, run_loop
+    from lssm_cli.run.loop import LoopParams, run_loop
 
     seen = []
     params = LoopParams(env_steps=100, initial_steps=100, collect_steps=20, iterations=5, initial_model_steps=10,

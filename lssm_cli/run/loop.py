@@ -32,8 +32,19 @@ from typing import Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from lssm_cli.config import load_robot_config
+from lssm_cli.control.mbac import MBACRuntime, fit_policy, resolve_params
+from lssm_cli.control.runtime import make_collection_policy
+from lssm_cli.data.sequences import Sequences
+from lssm_cli.data.store import DatasetWriter, read_header
+from lssm_cli.envs import default_robot_config, make_env, policy_defaults, resolve_env_id
 from lssm_cli.errors import LssmError, UsageError
+from lssm_cli.models.checkpoint import read_checkpoint
+from lssm_cli.models.train import FitConfig, fit
 from lssm_cli.outputs import MetricsLog, output_lock
+from lssm_cli.run.collect import CollectSpec, collect
+from lssm_cli.run.policy_eval import evaluate_policy
+from lssm_cli.run.relabel import env_relabeller
 
 
 class LoopParams(BaseModel):
@@ -59,10 +70,8 @@ class LoopParams(BaseModel):
     model_params: dict[str, Any] = Field(default_factory=dict, description="Model hyperparameter overrides on the preset, e.g. {\"z_dim\": 32}.")
     model_train: dict[str, Any] = Field(default_factory=dict, description="Model training overrides, e.g. {\"relabel_goals\": 0.5}.")
 
-    def fit_config(self):
-        """The model fit the loop runs (``lssm_cli.models.train.FitConfig``)."""
-        from lssm_cli.models.train import FitConfig
-
+    def fit_config(self) -> FitConfig:
+        """The model fit the loop runs."""
         return FitConfig(model=self.model, preset=self.model_preset, params=self.model_params, train=self.model_train)
 
 
@@ -86,10 +95,6 @@ def run_loop(
     ``on_event(line)`` after each cycle; ``on_progress(phase, done, total)`` while
     collecting (episodes) and fitting (steps). Holds ``output_lock(out_dir)`` from reading
     the saved state to the last write."""
-    from lssm_cli.control.mbac import resolve_params
-    from lssm_cli.config import load_robot_config
-    from lssm_cli.envs import resolve_env_id
-
     t0 = time.perf_counter()
     env_id = resolve_env_id(env)
     out = Path(out_dir)
@@ -106,17 +111,6 @@ def run_loop(
 
 
 def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_steps: int | None, on_progress, t0: float) -> dict[str, Any]:
-    from lssm_cli.control.mbac import MBACRuntime, fit_policy
-    from lssm_cli.control.runtime import make_collection_policy
-    from lssm_cli.config import load_robot_config
-    from lssm_cli.data.collect import CollectSpec, collect
-    from lssm_cli.data.sequences import Sequences
-    from lssm_cli.data.store import DatasetWriter, read_header
-    from lssm_cli.envs import default_robot_config, make_env, policy_defaults
-    from lssm_cli.evaluate.policy_eval import evaluate_policy
-    from lssm_cli.models.checkpoint import read_checkpoint
-    from lssm_cli.models.train import fit
-
     state_file = out / "loop.json"
     state: dict[str, Any] = {"env": env_id, "seed": seed, "params": params.model_dump(), "cycle": 0, "collect_until": None}
     if state_file.exists():
@@ -197,7 +191,7 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
             model_step = int(read_checkpoint(model_ckpt).meta["step"]) if model_ckpt.exists() else 0
             if model_step < model_target:
                 fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists(), data=buffer,
-                    on_step=progress(f"cycle {cycle}: fit model", model_target))
+                    on_step=progress(f"cycle {cycle}: fit model", model_target), make_relabeller=env_relabeller)
             policy_target = (cycle + 1) * params.iterations
             fit_policy(model_ckpt, [data], policy_ckpt, policy_target, preset=params.policy_preset,
                        overrides={**params.policy, "critic": params.critic}, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,

@@ -2,8 +2,9 @@
 
 from lssm_cli.control.runtime import make_collection_policy
 from lssm_cli.envs import default_robot_config, make_env
-from lssm_cli.evaluate.fly_to_marker import PAIRS, evaluate_fly_to_marker
-from lssm_cli.evaluate.policy_eval import evaluate_policy
+from lssm_cli.evaluate.protocols import PAIRS
+from lssm_cli.run.fly_to_marker import evaluate_fly_to_marker
+from lssm_cli.run.policy_eval import evaluate_policy
 
 
 def test_evaluate_policy_reports_every_episode():
