@@ -27,30 +27,31 @@ MAX_CONFIG_BYTES = 1 << 20
 """Config files larger than this (1 MiB) are refused before they are read."""
 
 
-def read_text(path: Path, max_bytes: int = MAX_CONFIG_BYTES) -> str:
+def read_text(path: Path, max_bytes: int = MAX_CONFIG_BYTES, what: str = "config file") -> str:
     """The UTF-8 text of the regular file ``path`` (not a FIFO, device or directory) of at
-    most ``max_bytes``; anything else is a ConfigError naming the file."""
+    most ``max_bytes``; anything else is a ConfigError naming the file (and ``what`` it
+    should have been)."""
     try:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))  # a FIFO must not block the open
     except OSError as e:
-        raise ConfigError(f"{path}: cannot read config: {e.strerror or e}") from None
+        raise ConfigError(f"{path}: cannot read {what}: {e.strerror or e}") from None
     st = os.fstat(fd)
     if not stat.S_ISREG(st.st_mode):
         os.close(fd)
-        raise ConfigError(f"{path}: not a regular file, so not a config file")
+        raise ConfigError(f"{path}: not a regular file, so not a {what}")
     with os.fdopen(fd, "rb") as f:
         if st.st_size > max_bytes:
-            raise ConfigError(f"{path}: {st.st_size:,} bytes, larger than a config file can be ({max_bytes:,})")
+            raise ConfigError(f"{path}: {st.st_size:,} bytes, larger than a {what} can be ({max_bytes:,})")
         try:
             raw = f.read(max_bytes + 1)
         except OSError as e:
-            raise ConfigError(f"{path}: cannot read config: {e.strerror or e}") from None
+            raise ConfigError(f"{path}: cannot read {what}: {e.strerror or e}") from None
     if len(raw) > max_bytes:  # grew while being read
-        raise ConfigError(f"{path}: larger than a config file can be ({max_bytes:,} bytes)")
+        raise ConfigError(f"{path}: larger than a {what} can be ({max_bytes:,} bytes)")
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as e:
-        raise ConfigError(f"{path}: not a text file (not UTF-8 at byte {e.start})") from None
+        raise ConfigError(f"{path}: not a text file (not UTF-8 at byte {e.start}), so not a {what}") from None
 
 
 def read_mapping(path: str | Path) -> dict:

@@ -153,6 +153,7 @@ class Sequences:
         if not paths:
             raise UsageError("no dataset given")
         through, episodes, sources, dropped = robot, [], [], 0
+        parts: list[Sequences] = []
         for p in paths:
             with DatasetReader(p) as r:
                 if robot is None:
@@ -167,12 +168,17 @@ class Sequences:
                         if on_bad_sample == "error":
                             raise
                         dropped += 1
+                try:
+                    parts.append(cls.from_episodes(robot, mine))
+                except DatasetError as e:
+                    via = f" (read through the robot config {robot.name!r} given)" if through is not None else ""
+                    raise DatasetError(f"{p}: {e}{via}") from None
                 episodes.extend(mine)
                 sources.append(Source(str(Path(p).resolve()), dataset_fingerprint(r.header, mine[0] if mine else None), len(mine)))
         if not episodes:
             held = f" ({dropped} dropped for NaN or infinite values)" if dropped else ""
             raise DatasetError(f"{paths[0]}: dataset holds no episodes{held}")
-        seqs = cls.from_episodes(robot, episodes)
+        seqs = cls(robot, *([a for part in parts for a in getattr(part, k)] for k in ("x", "u", "r", "g")))
         seqs.raw = episodes if keep_raw else None
         seqs.sources = sources
         seqs.dropped = dropped

@@ -185,16 +185,16 @@ def _header(path: Path, f: h5py.File) -> DatasetHeader:
 _NUMBERS, _FLAGS = "fiu", "biu"  # numpy dtype kinds accepted for values and for flags
 
 
-def _array(g: h5py.Group, name: str, kinds: str, where: str) -> np.ndarray:
-    """The dataset ``name`` of ``g`` read into memory, refused unless its dtype kind is in ``kinds``."""
+def _array(g: h5py.Group, name: str, kinds: str, where: str, load: bool = True) -> np.ndarray | h5py.Dataset:
+    """The dataset ``name`` of ``g`` read into memory (``load=False``: the h5py dataset
+    itself, for its shape and dtype), refused unless its dtype kind is in ``kinds``."""
     d = g.get(name)
     if not isinstance(d, h5py.Dataset):
         raise DatasetError(f"{where}: {'no' if d is None else 'a group, not a'} '{name}' dataset")
-    a = np.asarray(d[()])
-    if a.dtype.kind not in kinds:
+    if d.dtype.kind not in kinds:
         expected = "booleans or integers" if kinds == _FLAGS else "numbers"
         raise DatasetError(f"{where}: '{name}' has dtype {d.dtype}, expected {expected}")
-    return a
+    return np.asarray(d[()]) if load else d
 
 
 def _group(g: h5py.Group, name: str, where: str) -> h5py.Group:
@@ -204,34 +204,34 @@ def _group(g: h5py.Group, name: str, where: str) -> h5py.Group:
     return sub
 
 
-def _read_episode(g: h5py.Group, where: str) -> Episode:
+def _read_episode(g: h5py.Group, where: str, load: bool = True) -> Episode:
     """The episode in group ``g``, its members and dtypes checked against the format (shapes
-    are ``_validate_episode``'s)."""
+    are ``_validate_episode``'s); ``load=False`` leaves its arrays as h5py datasets."""
     obs = _group(g, "observations", where)
     infos = {}
     if "infos" in g:
         inf = _group(g, "infos", where)
-        infos = {k: _array(inf, k, "b" + _NUMBERS, where + "/infos") for k in inf}
+        infos = {k: _array(inf, k, "b" + _NUMBERS, where + "/infos", load) for k in inf}
     measurements = {}
     if "measurements" in g:
         meas = _group(g, "measurements", where)
         for k in meas:
             m = _group(meas, k, where + "/measurements")
-            measurements[k] = tuple(_array(m, n, _NUMBERS, f"{where}/measurements/{k}") for n in ("time", "value"))
+            measurements[k] = tuple(_array(m, n, _NUMBERS, f"{where}/measurements/{k}", load) for n in ("time", "value"))
     seed = g.attrs.get("seed", -1)
     try:
         ident, collection = int(g.attrs["id"]), int(g.attrs.get("collection", 0))
     except (KeyError, TypeError, ValueError):
         raise DatasetError(f"{where}: no integer 'id' attribute") from None
     return Episode(
-        observations={k: _array(obs, k, _NUMBERS, where + "/observations") for k in obs},
-        actions=_array(g, "actions", _NUMBERS, where),
-        rewards=_array(g, "rewards", _NUMBERS, where),
-        terminations=_array(g, "terminations", _FLAGS, where),
-        truncations=_array(g, "truncations", _FLAGS, where),
+        observations={k: _array(obs, k, _NUMBERS, where + "/observations", load) for k in obs},
+        actions=_array(g, "actions", _NUMBERS, where, load),
+        rewards=_array(g, "rewards", _NUMBERS, where, load),
+        terminations=_array(g, "terminations", _FLAGS, where, load),
+        truncations=_array(g, "truncations", _FLAGS, where, load),
         infos=infos,
         measurements=measurements,
-        step_times=_array(g, "step_times", _NUMBERS, where) if "step_times" in g else None,
+        step_times=_array(g, "step_times", _NUMBERS, where, load) if "step_times" in g else None,
         seed=int(seed) if int(seed) >= 0 else None,
         id=ident,
         collection=collection,
@@ -274,15 +274,17 @@ class DatasetReader:
     def __len__(self) -> int:
         return self.header.total_episodes
 
-    def episode(self, i: int) -> Episode:
+    def episode(self, i: int, load: bool = True) -> Episode:
         """Episode ``i``, validated against the format and the dataset's robot config
         (members, dtypes, lengths, shapes; finite values): a ``DatasetError`` naming the
-        episode and field otherwise (``NonFiniteDataError`` for NaN or infinite values)."""
+        episode and field otherwise (``NonFiniteDataError`` for NaN or infinite values).
+        ``load=False`` checks its structure only, reading no values (arrays stay h5py
+        datasets, measurements' times excepted)."""
         name, where = f"episode_{i}", f"{self.path}: episode {i}"
         g = self._f.get(name)
         if not isinstance(g, h5py.Group):
             raise DatasetError(f"{self.path}: no episode {i} (it has {len(self)})")
-        ep = _read_episode(g, where)
+        ep = _read_episode(g, where, load)
         if ep.id != i:
             raise DatasetError(f"{where}: its 'id' attribute says {ep.id}")
         steps = g.attrs.get("total_steps")
@@ -290,8 +292,17 @@ class DatasetReader:
             _validate_episode(ep, self.header.robot_config, steps=None if steps is None else int(steps))
         except DatasetError as e:
             raise DatasetError(f"{where}: {e}") from None
-        _check_finite(ep, where)
+        if load:
+            _check_finite(ep, where)
         return ep
+
+    def check_structure(self) -> None:
+        """Every episode's members, dtypes, lengths and shapes (``episode(i, load=False)``)
+        and the header's step count, without reading the recorded values."""
+        total = sum(int(self.episode(i, load=False).num_steps) for i in range(len(self)))
+        if total != self.header.total_steps:
+            raise DatasetError(f"{self.path}: damaged dataset: the header counts {self.header.total_steps} steps, "
+                               f"the episodes hold {total}")
 
     def episodes(self) -> Iterator[Episode]:
         """Every episode in order (see ``episode``); the steps must add up to the header's."""
@@ -464,6 +475,10 @@ class DatasetWriter:
             that robot config and env match (and creates it when missing); ``overwrite``
             replaces it, the old file staying in place until the first episode commits.
         durable: fsync every commit, so a power loss (not only a killed process) keeps it.
+        check_existing: when appending, check the structure of the episodes already there
+            first (``DatasetReader.check_structure``: no values read), so a damaged file is
+            refused rather than extended; a caller that has just read and validated the whole
+            file (the learn-to-control loop) may skip it.
 
     A full disk (or a file-size limit) stops the writer with a ``DatasetError`` naming the
     errno; the dataset keeps its committed episodes and no shadow copy is left.
@@ -480,8 +495,10 @@ class DatasetWriter:
         seed: Optional[int] = None,
         mode: Mode = "create",
         durable: bool = True,
+        check_existing: bool = True,
     ):
         _check_seed(seed, "seed")
+        self._check_existing = check_existing
         path = Path(path)
         self.path = Path(os.path.realpath(path)) if path.is_symlink() else path
         self.robot_config = robot_config
@@ -546,7 +563,13 @@ class DatasetWriter:
             "lssm_version": __version__,
         }
         if mode == "append" and self.path.exists():
-            header = read_header(self.path)
+            with DatasetReader(self.path) as r:
+                header = r.header
+                if self._check_existing:
+                    try:
+                        r.check_structure()
+                    except DatasetError as e:
+                        raise DatasetError(f"cannot append: {e}") from None
             if header.env_id != env_id:
                 raise UsageError(
                     f"{self.path}: cannot append: dataset env is {header.env_id!r}, not {env_id!r}"

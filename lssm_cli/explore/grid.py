@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lssm_cli.config.loader import read_text
 from lssm_cli.errors import UsageError
 
 MOVES: dict[str, tuple[int, int]] = {
@@ -268,10 +269,7 @@ def load_grid(path: str | Path) -> GridWorld:
         raise UsageError(f"{path}: no such layout file")
     if path.is_dir():
         raise UsageError(f"{path}: is a directory, not a layout file")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise UsageError(f"{path}: cannot read layout: {e}") from None
+    text = read_text(path, what="layout file")  # refuses a FIFO (without blocking), a device, binary
     return parse_grid(text, name=path.stem, where=str(path))
 
 

@@ -162,7 +162,8 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
             return
         mode = "append" if data.exists() else "create"
         pol = make_collection_policy(policy, robot)
-        with DatasetWriter(data, robot_config=robot, env_id=env_id, policy=pol.name, policy_params=pol.params(), seed=seed, mode=mode) as w:
+        with DatasetWriter(data, robot_config=robot, env_id=env_id, policy=pol.name, policy_params=pol.params(), seed=seed, mode=mode,
+                           check_existing=False) as w:  # seqs read and validated every episode
             spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params={}, seed=seed)
             first = w.num_episodes
             report = progress(phase, missing)

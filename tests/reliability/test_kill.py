@@ -13,7 +13,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -129,9 +128,13 @@ def _fit_policy_prepare(folder: Path) -> list[str]:
             "--set", "checkpoint_every=3", "--set", "log_every=3", "-q"]
 
 
+def _policy_step(folder: Path) -> int:
+    return int(read_checkpoint(folder / "p.ckpt").meta["step"]) if (folder / "p.ckpt").exists() else 0
+
+
 def _resume_policy(folder: Path) -> list[str]:
     return ["fit-policy", str(folder / "m.ckpt"), "--data", str(folder / "d.h5"), "--out", str(folder / "p.ckpt"),
-            "--resume", "--steps", "6", "--set", "checkpoint_every=3", "--set", "log_every=3", "-q"]
+            "--resume", "--steps", str(_policy_step(folder) + 3), "-q"]  # a resume keeps its own settings
 
 
 def _fit_policy_check(folder: Path, finished: bool) -> None:
@@ -176,16 +179,22 @@ def _explore_prepare(folder: Path) -> list[str]:
             "--out", str(folder / "e.h5"), "--checkpoint-every", "1", "-q"]
 
 
+def _explore_steps(folder: Path) -> int:
+    if not (folder / "e.h5").exists():
+        return 0
+    with h5py.File(folder / "e.h5", "r") as f:
+        return int(np.sum(f["visits"][()]))
+
+
 def _explore_rerun(folder: Path) -> list[str]:
-    return ["explore", "--env", str(GRID), "--criterion", "eg", "--steps", "300", "--seed", "0",
+    return ["explore", "--env", str(GRID), "--criterion", "eg", "--steps", str(_explore_steps(folder) + 300), "--seed", "0",
             "--out", str(folder / "e.h5"), "--resume", "-q"]
 
 
 def _explore_check(folder: Path, finished: bool) -> None:
     if not (folder / "e.h5").exists() and not finished:
         return
-    with h5py.File(folder / "e.h5", "r") as f:
-        assert int(np.sum(f["visits"][()])) >= (300 if finished else 0)
+    assert _explore_steps(folder) >= (300 if finished else 0)  # the file reads
     if finished:
         _no_strays(folder, {"e.h5"})
 
