@@ -20,8 +20,7 @@ from __future__ import annotations
 
 import json
 import math
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -38,12 +37,13 @@ from lssm_cli.data.multirate import StepWindows
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.data.store import read_header
 from lssm_cli.envs import make_env, policy_defaults
-from lssm_cli.errors import ConfigError, LssmError, UsageError
+from lssm_cli.errors import ConfigError, UsageError
 from lssm_cli.models.base import LatentModel
-from lssm_cli.models.checkpoint import CheckpointError, load_weights, read_checkpoint, save_checkpoint
+from lssm_cli.models.checkpoint import CheckpointError, load_weights, read_checkpoint
 from lssm_cli.models.nn import check_fits_in_memory
 from lssm_cli.models.train import load_model, recorded_model
-from lssm_cli.outputs import MetricsLog, locks_output
+from lssm_cli.models.trainer import Diverged, OnStep, Optimizers, Trainer, restore
+from lssm_cli.outputs import locks_output
 
 FILTER_BATCH = 256  # episodes per batched filter pass of ``filtered_start_states``
 
@@ -344,6 +344,63 @@ def build_agent(meta: dict[str, Any], path: str | Path) -> MBACAgent:
     return MBACAgent(model, params, meta.get("command_range"))
 
 
+class MBACUpdate:
+    """MBAC's update rule for ``Trainer`` (Algorithm 1's inner loop): imagined rollouts of
+    ``horizon`` steps from random entries of the start-state pool, the policy by gradient
+    ascent on eq. 3.13, the value on the targets of eq. 3.9, the target network by eq. 3.10."""
+
+    def __init__(self, agent: MBACAgent, params: MBACParams, pool: tuple[Tensor, Tensor, Tensor, Tensor],
+                 hindsight: tuple[Tensor, Tensor] | None, reward_range: tuple[float, float] | None,
+                 value_range: tuple[float, float], rng: np.random.Generator, meta: dict[str, Any], last: dict[str, float]):
+        self.agent, self.params, self.pool, self.hindsight = agent, params, pool, hindsight
+        self.reward_range, self.value_range, self.rng, self.meta, self.last = reward_range, value_range, rng, meta, last
+        self.opts = Optimizers(policy=torch.optim.Adam(agent.policy.parameters(), lr=params.policy_lr),
+                               value=torch.optim.Adam(agent.value.parameters(), lr=params.value_lr))
+
+    def step(self, step: int) -> dict[str, float]:
+        agent, params, rng = self.agent, self.params, self.rng
+        pool_states, pool_goals, pool_prev, pool_last = self.pool
+        idx = torch.from_numpy(rng.integers(0, len(pool_states), params.batch_size))
+        z0, goal = pool_states[idx], pool_goals[idx]
+        if self.hindsight is not None:  # a goal the recording reached 0..hindsight_steps steps later
+            ach_goals, ach_ends = self.hindsight
+            later = torch.minimum(idx + torch.from_numpy(rng.integers(0, params.hindsight_steps + 1, len(idx))), ach_ends[idx])
+            swap = torch.from_numpy(rng.random(len(idx)) < params.hindsight_goals)
+            goal = torch.where(swap.unsqueeze(1), ach_goals[later], goal)
+        states, actions, rewards, conds = imagine_rollout(agent, z0, goal, params.horizon, pool_prev[idx], pool_last[idx], self.reward_range)
+        last_v = agent.value(states[:, -1], conds[:, -1]).clamp(*self.value_range) if params.critic == "value" else None
+        ret = discounted_return(rewards, last_v, params.gamma)
+        policy_loss = -ret.mean()
+        if not math.isfinite(policy_loss.item()):
+            raise Diverged("policy objective", policy_loss.item())
+        self.opts["policy"].zero_grad(set_to_none=True)
+        policy_loss.backward()
+        self.opts["policy"].step()
+        value_loss = torch.zeros(())
+        if params.critic == "value":
+            with torch.no_grad():
+                y = n_step_targets(rewards, agent.target(states[:, -1], conds[:, -1]).clamp(*self.value_range), params.gamma)
+            value_loss = ((agent.value(states[:, :-1].detach(), conds[:, :-1].detach()) - y) ** 2).mean()
+            self.opts["value"].zero_grad(set_to_none=True)
+            value_loss.backward()
+            self.opts["value"].step()
+            soft_update(agent.target, agent.value, params.target_rate)
+        with torch.no_grad():
+            _, std = agent.policy.dist(z0, conds[:, 0])
+        self.last = {"imagined_return": ret.mean().item(), "imagined_reward": rewards.mean().item(),
+                     "value_loss": value_loss.item(), "policy_std": std.mean().item()}
+        return self.last
+
+    def record(self, done: int, metrics: dict[str, float], steps_per_s: float) -> dict[str, Any]:
+        return dict(metrics)
+
+    def state(self, done: int):
+        return {**self.meta, "step": done, "metrics": self.last}, self.agent, self.opts
+
+    def close(self) -> None:
+        pass
+
+
 @locks_output("out")
 def fit_policy(
     model_path: str | Path | None,
@@ -354,20 +411,21 @@ def fit_policy(
     overrides: dict[str, Any] | None = None,
     seed: int = 0,
     resume: bool = False,
-    on_step: Callable[[int, dict[str, float]], None] | None = None,
+    on_step: OnStep | None = None,
     refresh_model: bool = False,
     data: Sequences | None = None,
     on_bad_sample: str = "error",
 ) -> PolicyFitResult:
-    """Train an MBAC policy offline on a fixed model and dataset (Algorithm 1's inner loop).
-    With ``resume`` the policy continues from ``out``; ``refresh_model`` then also swaps in
+    """Train an MBAC policy offline on a fixed model and dataset (``MBACUpdate`` run by
+    ``Trainer``). With ``resume`` the policy continues from ``out`` (its optimizers restored,
+    the random streams seeded by (seed, step)); ``refresh_model`` then also swaps in
     the current weights of the model checkpoint (the learn-to-control loop refits both).
     ``data``: the datasets' sequences already in memory, used instead of reading them;
     ``on_bad_sample``: episodes with NaN or Inf values raise (``error``) or are left out
     (``drop``, counted in the result). Holds ``output_lock(out)`` throughout; drops the
     records of ``out`` in ``metrics.jsonl`` logged after the step it starts from."""
     out = Path(out)
-    start_step, opt_state = 0, None
+    start_step = 0
     if resume:
         ck = read_checkpoint(out)
         meta = ck.meta
@@ -381,7 +439,6 @@ def fit_policy(
             load_weights(agent.model, model.state_dict(), model_path, into=f"the model inside {out}")
             meta["model_step"] = model_meta["step"]
         start_step, seed = int(meta["step"]), int(meta["seed"])
-        opt_state = ck.optimizer_state
     else:
         defaults = policy_defaults(read_header(datasets[0]).env_id) if datasets else {}
         params = resolve_params(preset, {**defaults, **(overrides or {})})
@@ -412,77 +469,26 @@ def fit_policy(
         check_fits_in_memory(lambda: MBACAgent(model, params, meta.get("command_range")), "the MBAC policy and value networks")
         agent = MBACAgent(model, params, meta.get("command_range"))
     agent.model.eval()
-    pool_states, pool_goals, pool_prev, pool_last = filtered_start_states(agent.model, data, params.prev_actions)
+    pool = filtered_start_states(agent.model, data, params.prev_actions)
+    hindsight = None
     if params.hindsight_goals > 0:
-        ach_goals, ach_ends = achieved_goal_pool(data, _achieved_goal_fn(meta["env_id"], data), getattr(agent.model.params, "init_steps", 1))
+        hindsight = achieved_goal_pool(data, _achieved_goal_fn(meta["env_id"], data), getattr(agent.model.params, "init_steps", 1))
     rewards_seen = np.concatenate(data.r)
     seen = (float(rewards_seen.min()), float(rewards_seen.max()))
     reward_range = seen if params.clip_reward else None
     # discounted sums of such rewards: the values a policy can bootstrap from (and not beyond)
     value_range = tuple(r / (1.0 - params.gamma) for r in seen) if params.clip_value and params.gamma < 1 else (-math.inf, math.inf)
-    torch.manual_seed(seed + start_step)
+    torch.manual_seed(seed + start_step)  # MBAC's resume rule: the random streams start from (seed, step)
     rng = np.random.default_rng([seed, start_step])
-    opt_pi = torch.optim.Adam(agent.policy.parameters(), lr=params.policy_lr)
-    opt_v = torch.optim.Adam(agent.value.parameters(), lr=params.value_lr)
-    if opt_state is not None:
-        opt_pi.load_state_dict(opt_state["policy"])
-        opt_v.load_state_dict(opt_state["value"])
-
-    class _Opts:  # save_checkpoint wants one optimizer-like object
-        def state_dict(self):
-            return {"policy": opt_pi.state_dict(), "value": opt_v.state_dict()}
-
-    metrics_log = MetricsLog(out.parent / "metrics.jsonl")
-    metrics_log.drop_steps_after(out.name, start_step)
-    t0 = time.perf_counter()
-    last: dict[str, float] = {}
-    saved = start_step if resume else None  # the step of this fit's checkpoint at ``out``
-    for step in range(start_step, steps):
-        idx = torch.from_numpy(rng.integers(0, len(pool_states), params.batch_size))
-        z0, goal = pool_states[idx], pool_goals[idx]
-        if params.hindsight_goals > 0:  # a goal the recording reached 0..hindsight_steps steps later
-            later = torch.minimum(idx + torch.from_numpy(rng.integers(0, params.hindsight_steps + 1, len(idx))), ach_ends[idx])
-            swap = torch.from_numpy(rng.random(len(idx)) < params.hindsight_goals)
-            goal = torch.where(swap.unsqueeze(1), ach_goals[later], goal)
-        states, actions, rewards, conds = imagine_rollout(agent, z0, goal, params.horizon, pool_prev[idx], pool_last[idx], reward_range)
-        last_v = agent.value(states[:, -1], conds[:, -1]).clamp(*value_range) if params.critic == "value" else None
-        ret = discounted_return(rewards, last_v, params.gamma)
-        policy_loss = -ret.mean()
-        if not math.isfinite(policy_loss.item()):
-            kept = f"the checkpoint at {out} keeps step {saved}" if saved is not None else "no checkpoint was written"
-            raise LssmError(f"policy objective became {policy_loss.item()} at step {step}: the optimisation diverged "
-                            f"(the data is finite); {kept}")
-        opt_pi.zero_grad(set_to_none=True)
-        policy_loss.backward()
-        opt_pi.step()
-        value_loss = torch.zeros(())
-        if params.critic == "value":
-            with torch.no_grad():
-                y = n_step_targets(rewards, agent.target(states[:, -1], conds[:, -1]).clamp(*value_range), params.gamma)
-            value_loss = ((agent.value(states[:, :-1].detach(), conds[:, :-1].detach()) - y) ** 2).mean()
-            opt_v.zero_grad(set_to_none=True)
-            value_loss.backward()
-            opt_v.step()
-            soft_update(agent.target, agent.value, params.target_rate)
-        done = step + 1
-        with torch.no_grad():
-            _, std = agent.policy.dist(z0, conds[:, 0])
-        last = {"imagined_return": ret.mean().item(), "imagined_reward": rewards.mean().item(),
-                "value_loss": value_loss.item(), "policy_std": std.mean().item()}
-        if on_step is not None:
-            on_step(done, last)
-        if done % params.log_every == 0 or done == steps:
-            metrics_log.append({"time": time.time(), "checkpoint": out.name, "algo": "mbac", "step": done, **last})
-        if done % params.checkpoint_every == 0 or done == steps:
-            save_checkpoint(out, {**meta, "step": done, "metrics": last}, agent, _Opts())
-            saved = done
-    if steps <= start_step:
-        if not resume:
-            save_checkpoint(out, {**meta, "step": start_step, "metrics": {}}, agent, _Opts())
-        elif refresh_model:  # new model weights, no policy steps: save the refreshed agent
-            save_checkpoint(out, {**meta, "step": start_step}, agent, _Opts())
-        last = dict(meta.get("metrics") or {})
-    return PolicyFitResult(str(out), max(steps, start_step), start_step, time.perf_counter() - t0, last, data.dropped)
+    update = MBACUpdate(agent, params, pool, hindsight, reward_range, value_range, rng, meta,
+                        dict(meta.get("metrics") or {}) if resume else {})
+    if resume:
+        restore(ck, update.opts, rng_streams=False)
+    trainer = Trainer(out, start_step, resume, params.log_every, params.checkpoint_every, {"algo": "mbac"}, on_step=on_step)
+    last = trainer.run(update, steps, save_if_idle=not resume or refresh_model)
+    if steps <= start_step:  # nothing trained: the metrics the checkpoint holds
+        last = update.last
+    return PolicyFitResult(str(out), max(steps, start_step), start_step, trainer.seconds, last, data.dropped)
 
 
 class MBACRuntime:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,12 +23,13 @@ from lssm_cli.config.loader import format_validation_error, load_model as load_c
 from lssm_cli.config.robot import RobotConfig
 from lssm_cli.data.relabel import GoalRelabeller
 from lssm_cli.data.sequences import Sequences, split_record
-from lssm_cli.errors import ConfigError, LssmError, MissingExtraError, UsageError
+from lssm_cli.errors import ConfigError, UsageError
 from lssm_cli.models import model_class
 from lssm_cli.models.base import LatentModel
-from lssm_cli.models.checkpoint import CheckpointError, load_weights, read_checkpoint, save_checkpoint
+from lssm_cli.models.checkpoint import CheckpointError, load_weights, read_checkpoint
 from lssm_cli.models.nn import check_fits_in_memory
-from lssm_cli.outputs import MetricsLog, locks_output
+from lssm_cli.models.trainer import Diverged, OnStep, Trainer, restore
+from lssm_cli.outputs import locks_output
 
 
 class TrainParams(BaseModel):
@@ -233,6 +233,54 @@ def evaluate_loss(model: LatentModel, data: Sequences, train: TrainParams, seed:
     return metrics
 
 
+class ELBOUpdate:
+    """Model fitting's update rule for ``Trainer``: one Adam step on the negative ELBO of a
+    batch of random windows (learning rate decayed exponentially, gradient norm clipped;
+    appendix A.1.2), goals relabelled where asked; validation at every record."""
+
+    def __init__(self, model: LatentModel, train: TrainParams, train_data: Sequences, val_data: Sequences,
+                 seed: int, rng: np.random.Generator, meta: dict[str, Any], relabeller: GoalRelabeller | None = None,
+                 reward_env: Any = None):
+        self.model, self.train, self.train_data, self.val_data = model, train, train_data, val_data
+        self.seed, self.rng, self.meta, self.relabeller, self.reward_env = seed, rng, meta, relabeller, reward_env
+        self.opt = torch.optim.Adam(model.parameters(), lr=train.lr)
+        self.val: dict[str, float] = {}
+
+    def lr_at(self, step: int) -> float:
+        return self.train.lr * self.train.lr_decay_rate ** (step / self.train.lr_decay_steps)
+
+    def step(self, step: int) -> dict[str, float]:
+        train, data = self.train, self.train_data
+        for g in self.opt.param_groups:
+            g["lr"] = self.lr_at(step)
+        length = int(self.rng.integers(train.min_window, train.max_window + 1))
+        eps, starts, length = data.sample_spans(self.rng, train.batch_size, length)
+        batch = data.batch(list(zip(eps, starts)), length)
+        if self.relabeller is not None:
+            batch = self.relabeller(batch, [data.ids[e] for e in eps], starts, self.rng)
+        loss, metrics = self.model.loss(batch, step)
+        if not math.isfinite(loss.item()):
+            finite = all(bool(torch.isfinite(t).all()) for t in (batch.x, batch.u, batch.r, batch.g))
+            raise Diverged("loss", loss.item(), finite, "try a lower train.lr or train.grad_clip" if finite else "")
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), train.grad_clip)
+        self.opt.step()
+        return metrics
+
+    def record(self, done: int, metrics: dict[str, float], steps_per_s: float) -> dict[str, Any]:
+        self.val = evaluate_loss(self.model, self.val_data, self.train, self.seed, done)
+        return {"lr": self.lr_at(done - 1), "steps_per_s": steps_per_s, **{f"train_{k}": v for k, v in metrics.items()},
+                **{f"val_{k}": v for k, v in self.val.items()}}
+
+    def state(self, done: int):
+        return {**self.meta, "step": done, "val": self.val, "numpy_rng": self.rng.bit_generator.state}, self.model, self.opt
+
+    def close(self) -> None:
+        if self.reward_env is not None:
+            self.reward_env.close()
+
+
 @locks_output("out")
 def fit(
     datasets: Sequence[str | Path],
@@ -242,14 +290,15 @@ def fit(
     seed: int = 0,
     resume: bool = False,
     tensorboard: str | Path | None = None,
-    on_step: Callable[[int, dict[str, float]], None] | None = None,
+    on_step: OnStep | None = None,
     data: Sequences | None = None,
     robot: RobotConfig | None = None,
     on_bad_sample: str = "error",
     make_relabeller: RelabellerFactory | None = None,
 ) -> FitResult:
     """Train ``config.model`` on ``datasets`` up to ``steps`` total steps, checkpointing to
-    ``out``; with ``resume`` continue from the checkpoint at ``out`` (same config). ``data``:
+    ``out`` (``ELBOUpdate`` run by ``Trainer``); with ``resume`` continue from the checkpoint
+    at ``out`` (same config) exactly as an uninterrupted fit would. ``data``:
     the datasets' sequences already in memory (or a buffer of them), used instead of
     reading ``datasets`` again. ``robot``: read the datasets through this robot config (a
     resumed fit reads them through its checkpoint's). ``on_bad_sample``: episodes with NaN or
@@ -259,7 +308,7 @@ def fit(
     relabeller ``train.relabel_goals`` asks for (``lssm_cli.run.relabel.env_relabeller``,
     from the datasets' env)."""
     out = Path(out)
-    start_step, optimizer_state, rng_state, np_state = 0, None, None, None
+    start_step = 0
     if resume:
         ck = read_checkpoint(out)
         if ck.meta.get("kind") != "model":
@@ -267,8 +316,6 @@ def fit(
         config = recorded_fit_config(ck.meta, out)
         start_step = int(ck.meta["step"])
         seed = int(ck.meta["seed"])
-        optimizer_state, rng_state = ck.optimizer_state, ck.rng_state
-        np_state = ck.meta.get("numpy_rng")
         robot = RobotConfig.model_validate(ck.meta["robot_config"])
     params, train = config.resolve()
     if data is None:  # the raw episodes too when relabelling recomputes rewards from them
@@ -282,104 +329,23 @@ def fit(
         torch.set_num_threads(train.threads)
     torch.manual_seed(seed)
     model = build_model(config, data.obs_dim, data.act_dim, data.goal_dim)
-    opt = torch.optim.Adam(model.parameters(), lr=train.lr)
-    rng = np.random.default_rng(seed)
-    if resume:
-        load_weights(model, ck.model_state, out)
-        opt.load_state_dict(optimizer_state)
-        if rng_state is not None:
-            torch.set_rng_state(rng_state)
-        if np_state is not None:
-            rng.bit_generator.state = np_state
     meta = model_meta(config, data.robot, model)
     meta.update(seed=seed, datasets=[str(p) for p in datasets], train_episodes=len(train_data), val_episodes=len(val_data),
                 split=split_record(train_data, val_data))
-    writer = _tensorboard(tensorboard)
+    update = ELBOUpdate(model, train, train_data, val_data, seed, np.random.default_rng(seed), meta)
+    if resume:
+        load_weights(model, ck.model_state, out)
+        restore(ck, update.opt, update.rng)
     if steps < start_step:
         raise UsageError(f"--steps {steps} is below the checkpoint's step {start_step}")
-    metrics_log = MetricsLog(out.parent / "metrics.jsonl")
-    metrics_log.drop_steps_after(out.name, start_step)
-
-    def lr_at(step: int) -> float:
-        return train.lr * train.lr_decay_rate ** (step / train.lr_decay_steps)
-
-    saved = [start_step if resume else None]  # the step of this fit's checkpoint at ``out``
-
-    def checkpoint(step: int, val: dict[str, float]) -> None:
-        save_checkpoint(out, {**meta, "step": step, "val": val, "numpy_rng": rng.bit_generator.state}, model, opt)
-        saved[0] = step
-
     if train.relabel_goals > 0 and make_relabeller is None:
         raise UsageError("train.relabel_goals needs a relabeller built from the datasets' env (make_relabeller)")
-    relabeller, reward_env = make_relabeller(datasets, data, train.relabel_goals, train.relabel_hindsight) if train.relabel_goals > 0 else (None, None)
+    if train.relabel_goals > 0:
+        update.relabeller, update.reward_env = make_relabeller(datasets, data, train.relabel_goals, train.relabel_hindsight)
     model.train()
     model.warm_up()  # a first-use build (the native loops) stays out of the timings
-    t0 = time.perf_counter()
-    last: dict[str, float] = {}
-    val: dict[str, float] = {}
-    window_t0, window_steps = time.perf_counter(), 0
-    for step in range(start_step, steps):
-        for g in opt.param_groups:
-            g["lr"] = lr_at(step)
-        length = int(rng.integers(train.min_window, train.max_window + 1))
-        eps, starts, length = train_data.sample_spans(rng, train.batch_size, length)
-        batch = train_data.batch(list(zip(eps, starts)), length)
-        if relabeller is not None:
-            batch = relabeller(batch, [train_data.ids[e] for e in eps], starts, rng)
-        loss, metrics = model.loss(batch, step)
-        if not math.isfinite(loss.item()):
-            raise LssmError(_divergence(loss.item(), step, batch, out, saved[0]))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), train.grad_clip)
-        opt.step()
-        last = metrics
-        window_steps += 1
-        done = step + 1
-        if on_step is not None:
-            on_step(done, metrics)
-        if done % train.log_every == 0 or done == steps:
-            val = evaluate_loss(model, val_data, train, seed, done)
-            rate = window_steps / max(time.perf_counter() - window_t0, 1e-9)
-            window_t0, window_steps = time.perf_counter(), 0
-            line = {"time": time.time(), "checkpoint": out.name, "model": config.model, "step": done,
-                    "lr": lr_at(step), "steps_per_s": rate, **{f"train_{k}": v for k, v in metrics.items()},
-                    **{f"val_{k}": v for k, v in val.items()}}
-            metrics_log.append(line)
-            if writer is not None:
-                for k, v in line.items():
-                    if isinstance(v, float) and k != "time":
-                        writer.add_scalar(k, v, done)
-        if done % train.checkpoint_every == 0 or done == steps:
-            checkpoint(done, val)
-    if steps == start_step and not resume:
-        checkpoint(steps, val)
-    if steps == start_step and resume:  # nothing to train: keep the checkpoint as it is
-        val = ck.meta.get("val") or {}
-        last = {}
-    if writer is not None:
-        writer.close()
-    if reward_env is not None:
-        reward_env.close()
-    return FitResult(str(out), config.model, steps, start_step, time.perf_counter() - t0, last, val, len(train_data), len(val_data),
+    trainer = Trainer(out, start_step, resume, train.log_every, train.checkpoint_every, {"model": config.model}, tensorboard, on_step)
+    last = trainer.run(update, steps, save_if_idle=not resume)
+    val = (ck.meta.get("val") or {}) if resume and steps == start_step else update.val  # nothing trained: as it was
+    return FitResult(str(out), config.model, steps, start_step, trainer.seconds, last, val, len(train_data), len(val_data),
                      data.dropped)
-
-
-def _divergence(loss: float, step: int, batch, out: Path, saved: int | None) -> str:
-    """Why the loss went non-finite: the batch (the data, as normalised) or the optimisation
-    (the datasets were read as finite), and what checkpoint of this fit is left."""
-    kept = f"the checkpoint at {out} keeps step {saved}" if saved is not None else "no checkpoint was written"
-    if not all(bool(torch.isfinite(t).all()) for t in (batch.x, batch.u, batch.r, batch.g)):
-        return f"loss became {loss} at step {step}: the training batch holds non-finite values (the data as normalised); {kept}"
-    return (f"loss became {loss} at step {step}: the optimisation diverged (the data is finite); {kept}; "
-            "try a lower train.lr or train.grad_clip")
-
-
-def _tensorboard(logdir):
-    if logdir is None:
-        return None
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        raise MissingExtraError("--tensorboard", "tensorboard") from None
-    return SummaryWriter(str(logdir))

@@ -5,7 +5,6 @@ import torch
 
 from lssm_cli.errors import LssmError
 from lssm_cli.models import train
-from lssm_cli.models.base import Batch
 from lssm_cli.models.train import FitConfig, fit
 
 torch.set_num_threads(1)
@@ -40,9 +39,18 @@ def test_divergence_names_the_optimisation_and_the_checkpoint_left(tmp_path, wri
     assert out.exists() == (every == 2)
 
 
-def test_a_non_finite_batch_is_blamed_on_the_data():
-    x = torch.zeros(2, 3, 4)
-    x[1, 2, 0] = float("inf")
-    batch = Batch(x=x, u=torch.zeros(2, 3, 1), r=torch.zeros(2, 3), g=torch.zeros(2, 3, 0))
-    message = train._divergence(float("nan"), 7, batch, "m.ckpt", None)
-    assert "training batch holds non-finite values" in message and "no checkpoint was written" in message
+def test_a_non_finite_batch_is_blamed_on_the_data(tmp_path, write_dataset):
+    """Data that came in finite but turn non-finite as normalised (here: set so in memory)."""
+    import numpy as np
+
+    from lssm_cli.data.sequences import Sequences
+
+    path = write_dataset(tmp_path / "d.h5", episodes=4, env_id="e")
+    data = Sequences.from_datasets([path])
+    for x in data.x:
+        x[:, 0] = np.inf
+    with pytest.raises(LssmError) as e:
+        fit([path], tmp_path / "m.ckpt", FitConfig(), steps=5, seed=0, data=data)
+    assert str(e.value).startswith("loss became nan at step 0: the training batch holds non-finite values (the data as normalised); "
+                                   "no checkpoint was written"), str(e.value)
+    assert "try a lower" not in str(e.value) and not (tmp_path / "m.ckpt").exists()
