@@ -94,3 +94,37 @@ def lock_holder():
     for p in procs:
         p.kill()
         p.wait()
+
+
+@pytest.fixture
+def kill_once_saved():
+    """``kill(args, out, step)`` runs ``lssm ARGS`` in a real process, SIGKILLs it once the
+    checkpoint ``out`` holds ``step`` or later (within 60 s) and returns the step ``out`` then
+    holds (a multiple of the run's checkpoint interval)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+
+    def kill(args, out, step):
+        p = subprocess.Popen([sys.executable, "-m", "lssm_cli", *map(str, args)], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline, seen = time.monotonic() + 60, 0
+        while time.monotonic() < deadline and seen < step and p.poll() is None:
+            time.sleep(0.1)
+            if out.exists():
+                try:
+                    seen = read_checkpoint(out).meta["step"]
+                except Exception:  # noqa: BLE001  (being replaced)
+                    pass
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+        assert seen >= step, p.stderr.read().decode()
+        return read_checkpoint(out).meta["step"]
+
+    return kill

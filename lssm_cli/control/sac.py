@@ -36,6 +36,7 @@ from lssm_cli.config import Normaliser, RobotConfig
 from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
 from lssm_cli.errors import LssmError, MissingExtraError, UsageError
 from lssm_cli.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from lssm_cli.models.trainer import TrainingLog
 
 KIND = "sac-policy"
 FRAME_STACK = 3
@@ -198,7 +199,7 @@ def resolve_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
 # ---------------------------------------------------------------------------- training
 
 
-def _make_callback(on_progress, t0: float):
+def _make_callback(on_progress, t0: float, log: TrainingLog):
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Progress(BaseCallback):
@@ -222,17 +223,19 @@ def _make_callback(on_progress, t0: float):
                 self.report()
 
         def report(self) -> None:
-            """Call ``on_progress`` unless this step was reported already."""
-            if on_progress is None or self.num_timesteps == self._reported[1]:
+            """Log a record and call ``on_progress`` unless this step was reported already."""
+            if self.num_timesteps == self._reported[1]:
                 return
             self._reported = (len(self.returns), self.num_timesteps)
             recent = self.returns[-100:]
-            on_progress(self.num_timesteps, {
+            info = {
                 "episodes": len(self.returns),
                 "return_mean": float(np.mean(recent)) if recent else None,
                 "return_last": self.returns[-1] if self.returns else None,
-                "wall_s": time.perf_counter() - t0,
-            })
+            }
+            log.write(self.num_timesteps, info)
+            if on_progress is not None:
+                on_progress(self.num_timesteps, {**info, "wall_s": time.perf_counter() - t0})
 
     return Progress()
 
@@ -265,10 +268,12 @@ def train_sac(
     fewer updates.
 
     Seeded by ``seed`` (SB3 seeds python, numpy, torch, the action space and the env's
-    first reset). ``on_progress(step, info)`` is called after every collection round that
-    finished episodes, with ``episodes``, ``return_mean`` (last 100 episodes),
-    ``return_last`` and ``wall_s``. ``out`` is the checkpoint file (an existing directory
-    gets ``policy.ckpt`` inside). Returns a summary:
+    first reset). After every collection round that finished episodes and at the end, a
+    record in ``metrics.jsonl`` beside ``out`` (``TrainingLog``: ``algo`` sac, ``step`` the
+    env steps, ``episodes``, ``return_mean`` of the last 100 episodes, ``return_last``) and
+    ``on_progress(step, info)`` with those and ``wall_s``. The actor is saved at the end:
+    interrupted, it leaves ``out`` as it was. ``out`` is the checkpoint file (an existing
+    directory gets ``policy.ckpt`` inside). Returns a summary:
     ``path``, ``env_steps``, ``episodes``, ``return_mean``, ``wall_time_s``, ``steps_per_s``
     (``learn_sac`` also returns the SB3 model).
     """
@@ -302,6 +307,7 @@ def learn_sac(
     out.parent.mkdir(parents=True, exist_ok=True)
 
     venv = StackedFeatures(make_env(env_id, robot_config=robot), hp["frame_stack"], robot)
+    log = TrainingLog(out, 0, {"algo": "sac"})
     try:
         model = SAC(
             "MlpPolicy",
@@ -322,7 +328,7 @@ def learn_sac(
             verbose=0,
         )
         t0 = time.perf_counter()
-        cb = _make_callback(on_progress, t0)
+        cb = _make_callback(on_progress, t0, log)
         rounds, rest = divmod(env_steps, hp["train_freq"])
         if rounds:
             model.learn(total_timesteps=rounds * hp["train_freq"], callback=cb)
@@ -338,6 +344,7 @@ def learn_sac(
         trained = int(model.num_timesteps)
     finally:
         venv.close()
+        log.close()
 
     actor = model.policy.actor
     returns = cb.returns

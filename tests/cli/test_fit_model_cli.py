@@ -2,7 +2,6 @@
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -120,27 +119,18 @@ def test_existing_checkpoint_and_resume_rules(tmp_path, dataset):
     assert r.exit_code == 2 and "exactly one of --steps" in r.output
 
 
-def test_resume_after_sigkill(tmp_path, dataset):
-    """Kill a real `lssm fit-model` mid-run: the last checkpoint loads and --resume goes on."""
+def test_resume_after_sigkill(tmp_path, dataset, kill_once_saved):
+    """Kill a real `lssm fit-model` mid-run: the last checkpoint loads, --resume goes on and
+    ends with the weights of an uninterrupted fit, each step logged once."""
+    import torch
+
+    from lssm_cli.models.train import FitConfig, fit
+
     out = tmp_path / "m.ckpt"
+    last = kill_once_saved(["fit-model", dataset, "--out", out, "--steps", 100000, "--set", "train.checkpoint_every=5",
+                            "--set", "train.log_every=2", "-q"], out, 10)
+    assert last >= 10 and last % 5 == 0
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    cmd = [sys.executable, "-m", "lssm_cli", "fit-model", str(dataset), "--out", str(out), "--steps", "100000",
-           "--set", "train.checkpoint_every=5", "--set", "train.log_every=2", "-q"]
-    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 60
-    step = 0
-    while time.monotonic() < deadline and step < 10:
-        time.sleep(0.1)
-        if out.exists():
-            try:
-                step = read_checkpoint(out).meta["step"]
-            except Exception:  # noqa: BLE001
-                pass
-    p.send_signal(signal.SIGKILL)
-    p.wait(10)
-    assert step >= 10, p.stderr.read().decode()
-    last = read_checkpoint(out).meta["step"]
-    assert last >= step and last % 5 == 0
     r = subprocess.run([sys.executable, "-m", "lssm_cli", "fit-model", str(dataset), "--out", str(out), "--resume",
                         "--extra-steps", "5", "--json"], env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
@@ -150,6 +140,10 @@ def test_resume_after_sigkill(tmp_path, dataset):
     lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
     steps = [json.loads(line)["step"] for line in lines]  # a line cut by the kill went with the steps after the checkpoint
     assert steps == sorted({*range(2, last + 5, 2), last + 5}), "steps logged after the checkpoint were logged twice"
+    (tmp_path / "full").mkdir()
+    fit([dataset], tmp_path / "full" / "m.ckpt", FitConfig(train={"checkpoint_every": 5, "log_every": 2}), last + 5)
+    a, b = read_checkpoint(out).model_state, read_checkpoint(tmp_path / "full" / "m.ckpt").model_state
+    assert all(torch.equal(a[k], b[k]) for k in b), "the resumed fit ended elsewhere than an uninterrupted one"
 
 
 def test_bad_samples_stop_the_fit_or_are_dropped(tmp_path, dataset, poison):

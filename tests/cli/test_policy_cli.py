@@ -102,6 +102,36 @@ def test_fit_policy_resume_without_a_checkpoint_starts_a_fresh_fit(pipeline, tmp
     assert r.exit_code == 0 and json.loads(r.stdout)["resumed_from"] == 2, r.output
 
 
+@pytest.mark.slow
+def test_fit_policy_resume_after_sigkill_goes_on_from_the_last_checkpoint(pipeline, tmp_path, kill_once_saved):
+    """Kill a real `lssm fit-policy` mid-run: the checkpoint left loads, --resume goes on from
+    it to the same weights whatever ran before in the process (MBAC reseeds its random
+    streams from (seed, step) on resume), and each step is logged once."""
+    import shutil
+
+    import torch
+
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    d, _ = pipeline
+    out, copy = tmp_path / "killed" / "p.ckpt", tmp_path / "copy" / "p.ckpt"
+    out.parent.mkdir()
+    copy.parent.mkdir()
+    last = kill_once_saved(["fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", out, "--steps", 100000,
+                            "--set", "checkpoint_every=5", "--set", "log_every=2", "-q"], out, 10)
+    assert last >= 10 and last % 5 == 0
+    shutil.copy(out, copy)
+    for path in (out, copy):
+        torch.rand(7)  # another state of torch's global generator for each
+        r = invoke("fit-policy", "--data", d / "d.h5", "--out", path, "--resume", "--steps", last + 5, "--json")
+        assert r.exit_code == 0 and json.loads(r.stdout)["resumed_from"] == last, r.output
+    a, b = read_checkpoint(out).model_state, read_checkpoint(copy).model_state
+    assert all(torch.equal(a[k], b[k]) for k in b), "the resumed fit depends on more than its checkpoint"
+    steps = [json.loads(line)["step"] for line in (out.parent / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted({*range(2, last + 5, 2), last + 5}), "steps logged after the checkpoint were logged twice"
+    assert not [q for q in out.parent.iterdir() if q.name.endswith(".tmp")], "stale temp file left"
+
+
 def test_collect_refuses_a_model_checkpoint_as_policy(pipeline, tmp_path):
     d, _ = pipeline
     r = invoke("collect", "--env", "point-mass", "--policy", d / "m.ckpt", "-n", 1, "--out", tmp_path / "x.h5")

@@ -173,6 +173,26 @@ def test_policy_resume_continues(point_mass_run, tmp_path):
     assert r.start_step == 400 and r.steps == 410
 
 
+def test_a_non_finite_policy_objective_stops_the_fit_naming_the_checkpoint_left(point_mass_run, tmp_path, monkeypatch):
+    from lssm_cli.control import mbac
+    from lssm_cli.errors import LssmError
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    calls = []
+    real = mbac.discounted_return
+
+    def nan_from_step_3(rewards, last_value, gamma):
+        calls.append(1)
+        return real(rewards, last_value, gamma) * (float("nan") if len(calls) > 3 else 1.0)
+
+    monkeypatch.setattr(mbac, "discounted_return", nan_from_step_3)
+    out = tmp_path / "p.ckpt"
+    with pytest.raises(LssmError, match=f"^policy objective became nan at step 3: the optimisation diverged "
+                                        f"\\(the data is finite\\); the checkpoint at {out} keeps step 2$"):
+        fit_policy(point_mass_run / "m.ckpt", [point_mass_run / "pm.h5"], out, steps=10, overrides={"checkpoint_every": 2})
+    assert read_checkpoint(out).meta["step"] == 2
+
+
 def test_policy_conditioned_on_previous_actions():
     """Eq. 3.14: the condition carries the last k actions, shifted in as the rollout goes."""
     agent = _agent(prev_actions=3)

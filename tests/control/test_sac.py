@@ -64,6 +64,16 @@ def test_train_uses_table_a5_and_exact_budget(trained):
     assert progress[-1][1]["episodes"] == 6 and progress[-1][1]["return_mean"] < 0
 
 
+def test_training_logs_a_record_per_report_beside_the_checkpoint(trained):
+    """The SB3 callback logs through the trainer's ``TrainingLog``: a record where it reports
+    progress, named by the checkpoint, with what ``on_progress`` got."""
+    _, _, path, progress = trained
+    records = [json.loads(line) for line in (path.parent / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["checkpoint"], r["algo"], r["step"]) for r in records] == [("policy.ckpt", "sac", 200), ("policy.ckpt", "sac", 300)]
+    for r, (_, info) in zip(records, progress):
+        assert {k: r[k] for k in ("episodes", "return_mean", "return_last")} == {k: info[k] for k in ("episodes", "return_mean", "return_last")}
+
+
 def test_defaults_are_table_a5():
     hp = sac.resolve_params(None)
     assert hp["batch_size"] == 256 and hp["net_arch"] == [512, 512]
