@@ -410,6 +410,7 @@ def fit_policy(
         if params.action_range == "data":
             meta["command_range"] = data_command_range(data.u, params.ramp)
         check_fits_in_memory(lambda: MBACAgent(model, params, meta.get("command_range")), "the MBAC policy and value networks")
+        torch.manual_seed(seed)  # the initial weights: torch's own seed differs per process
         agent = MBACAgent(model, params, meta.get("command_range"))
     agent.model.eval()
     pool_states, pool_goals, pool_prev, pool_last = filtered_start_states(agent.model, data, params.prev_actions)
