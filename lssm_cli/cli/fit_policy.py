@@ -35,7 +35,7 @@ def fit_policy(
     algo: str = typer.Option("mbac", "--algo", help="mbac (model-based actor-critic) or sac (stable-baselines3, model-free)."),
     preset: Optional[str] = typer.Option(None, "--preset", help="MBAC sizes: small (default; CPU demo) or thesis (Table A.4, Panda)."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="MBAC parameter file (YAML, TOML or JSON), overriding the preset."),
-    set_: Optional[list[str]] = typer.Option(None, "--set", help="Parameter override KEY=VALUE, repeatable: horizon=5, gamma=0.95."),
+    set_: Optional[list[str]] = typer.Option(None, "--set", help="Parameter override KEY=VALUE, repeatable: horizon=5, gamma=0.95; SAC: net_arch=[512,512], her=true (hindsight relabelling, SB3's HerReplayBuffer on the env's goal view)."),
     critic: Optional[str] = typer.Option(None, "--critic", help="value (eq. 3.13 with the learned critic) or mc (Monte Carlo sum, the ablation)."),
     steps: int = typer.Option(1000, "--steps", "-n", min=0, max=COUNT_MAX, help="MBAC: total policy updates."),
     env: Optional[str] = typer.Option(None, "--env", help="SAC: environment to train in."),
@@ -48,7 +48,8 @@ def fit_policy(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Fit a policy: MBAC on imagined rollouts in a frozen model (Algorithm 1's inner loop),
-    or SAC in the environment with the last 3 observations stacked (Table A.5)."""
+    or SAC in the environment with the last 3 observations stacked (Table A.5; --set her=true
+    adds hindsight relabelling)."""
     overrides = read_mapping(config) if config else {}
     overrides.update(parse_values(set_, "--set"))
     if critic is not None:

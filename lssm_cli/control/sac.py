@@ -10,6 +10,10 @@ SAC itself is stable-baselines3's; this module only adapts the env and the check
   affinely to the env's physical limits, ``low + (a + 1) / 2 * (high - low)``.
 * Reward, termination and truncation: the env's, unchanged (SB3 bootstraps over time-limit
   truncations).
+* With ``her``: the env's goal view (``lssm_cli.envs.goal.GoalObservation``: the stacked
+  normalised state streams, goal streams left out, and the achieved and desired goal) for
+  SB3's ``MultiInputPolicy`` and ``HerReplayBuffer``; the actor sees the three concatenated
+  in SB3's key order (achieved goal, desired goal, observation).
 
 Checkpoints are lssm checkpoints (``save_checkpoint``: tensors and JSON only, read with
 ``weights_only=True``): the state dict of the SB3 actor (``model.policy.actor``) and meta
@@ -22,7 +26,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections import deque
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -33,7 +36,8 @@ import torch
 from gymnasium import spaces
 
 from lssm_cli.config import Normaliser, RobotConfig
-from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
+from lssm_cli.envs import default_robot_config, env_class, make_env, resolve_env_id
+from lssm_cli.envs.goal import FrameStack, GoalObservation, observed_goal_vectors
 from lssm_cli.errors import LssmError, MissingExtraError, UsageError
 from lssm_cli.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 
@@ -53,9 +57,17 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "gradient_steps": 100,
     "frame_stack": FRAME_STACK,
     "activation": "relu",
+    "her": False,
+    "her_goals": 4,
+    "her_strategy": "future",
 }
 """Table A.5 (Panda). ``net_arch`` is used for the policy and both critics; ``train_freq``
-is in env steps; ``activation`` is SB3's default (the thesis does not state one)."""
+is in env steps; ``activation`` is SB3's default (the thesis does not state one). ``her``
+(not in the thesis) trains on the env's goal view (``GoalObservation``) with SB3's
+``HerReplayBuffer``: ``her_goals`` relabelled goals per real one, chosen by ``her_strategy``
+(``future``, ``final`` or ``episode``)."""
+
+HER_STRATEGIES = ("future", "final", "episode")
 
 ACTIVATIONS = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
 
@@ -76,31 +88,6 @@ def to_physical(a: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """Normalised actions in [-1, 1] (clipped) to physical units in [low, high]."""
     a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
     return np.clip(low + (a + 1.0) * 0.5 * (high - low), low, high)
-
-
-class FrameStack:
-    """The last ``k`` feature vectors, concatenated oldest first."""
-
-    def __init__(self, k: int):
-        if k < 1:
-            raise UsageError(f"frame_stack must be >= 1, got {k}")
-        self.k = int(k)
-        self._frames: deque[np.ndarray] = deque(maxlen=self.k)
-
-    def reset(self, x: np.ndarray) -> np.ndarray:
-        self._frames.clear()
-        for _ in range(self.k):
-            self._frames.append(np.array(x, copy=True))
-        return self.get()
-
-    def push(self, x: np.ndarray) -> np.ndarray:
-        if len(self._frames) < self.k:
-            return self.reset(x)
-        self._frames.append(np.array(x, copy=True))
-        return self.get()
-
-    def get(self) -> np.ndarray:
-        return np.concatenate(list(self._frames), axis=-1)
 
 
 def _features(normaliser: Normaliser, obs: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -147,6 +134,53 @@ class StackedFeatures(gymnasium.Wrapper):
         return self.stack.push(_features(self.normaliser, obs)), reward, terminated, truncated, info
 
 
+class NormalisedActions(gymnasium.ActionWrapper):
+    """Actions in [-1, 1], clipped and scaled to the robot config's limits (``to_physical``),
+    for the goal view of HER, whose observations ``GoalObservation`` makes."""
+
+    def __init__(self, env: gymnasium.Env, robot_config: RobotConfig):
+        super().__init__(env)
+        self.action_low = np.asarray(robot_config.action_low, dtype=np.float64)
+        self.action_high = np.asarray(robot_config.action_high, dtype=np.float64)
+        self.action_space = _act_space(self.action_low.size)
+
+    def action(self, action):
+        return to_physical(action, self.action_low, self.action_high)
+
+
+def _training_env(env_id: str, robot: RobotConfig, hp: Mapping[str, Any]):
+    """The env SAC trains in and SAC's HER arguments ({} without ``her``)."""
+    env = make_env(env_id, robot_config=robot)
+    if not hp["her"]:
+        return StackedFeatures(env, hp["frame_stack"], robot), {}
+    from stable_baselines3 import HerReplayBuffer
+
+    try:
+        venv = GoalObservation(NormalisedActions(env, robot), hp["frame_stack"], robot)
+    except UsageError:
+        env.close()
+        raise
+    kwargs = {"n_sampled_goal": hp["her_goals"], "goal_selection_strategy": hp["her_strategy"],
+              "copy_info_dict": True}  # the reward needs the step's actions, kept in its info
+    return venv, {"replay_buffer_class": HerReplayBuffer, "replay_buffer_kwargs": kwargs}
+
+
+def _observation_meta(robot: RobotConfig, venv, hp: Mapping[str, Any]) -> dict[str, Any]:
+    """What the actor's input is, for ``SACRuntime`` and for people."""
+    if not hp["her"]:
+        return {"streams": [s.name for s in robot.streams], "feature_dim": venv.feature_dim,
+                "dim": venv.feature_dim * hp["frame_stack"], "dtype": "float32",
+                "layout": "Normaliser.flatten of all streams (goal included) per frame, "
+                "frames concatenated oldest first; reset fills the stack with the first frame"}
+    goal_dim = int(venv.observation_space["desired_goal"].shape[0])
+    return {"streams": [s.name for s in robot.streams if not s.goal], "feature_dim": venv.feature_dim,
+            "goal_streams": [s.name for s in robot.streams if s.goal], "goal_dim": goal_dim,
+            "dim": 2 * goal_dim + venv.feature_dim * hp["frame_stack"], "dtype": "float32",
+            "layout": "achieved goal, desired goal (the goal streams' raw layout; at run time the env's "
+            "achieved_goal of the observation and the observed goal), then Normaliser.flatten of the "
+            "state streams per frame, frames concatenated oldest first"}
+
+
 # ---------------------------------------------------------------------------- params
 
 
@@ -171,6 +205,9 @@ def resolve_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
         for k in ("gamma", "ent_coef", "learning_rate", "tau"):
             out[k] = float(out[k])
         out["activation"] = str(out["activation"]).lower()
+        out["her"] = _flag(out["her"])
+        out["her_goals"] = int(out["her_goals"])
+        out["her_strategy"] = str(out["her_strategy"]).lower()
     except (TypeError, ValueError):
         raise UsageError(f"sac: bad parameter values {params}") from None
     checks = [
@@ -188,11 +225,25 @@ def resolve_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
         (out["learning_rate"] > 0.0, "learning_rate must be > 0"),
         (0.0 < out["tau"] <= 1.0, "tau must be in (0, 1]"),
         (out["activation"] in ACTIVATIONS, f"activation must be one of {', '.join(ACTIVATIONS)}"),
+        (out["her_goals"] >= 1, "her_goals must be >= 1"),
+        (out["her_strategy"] in HER_STRATEGIES, f"her_strategy must be one of {', '.join(HER_STRATEGIES)}"),
     ]
     for ok, msg in checks:
         if not ok:
             raise UsageError(f"sac: {msg}")
     return out
+
+
+def _flag(value) -> bool:
+    """A boolean setting: true/false, 1/0, yes/no."""
+    if isinstance(value, bool):
+        return value
+    text = str(value).strip().lower()
+    if text in ("1", "true", "yes"):
+        return True
+    if text in ("0", "false", "no"):
+        return False
+    raise ValueError(value)
 
 
 # ---------------------------------------------------------------------------- training
@@ -301,10 +352,10 @@ def learn_sac(
         out = out / "policy.ckpt"
     out.parent.mkdir(parents=True, exist_ok=True)
 
-    venv = StackedFeatures(make_env(env_id, robot_config=robot), hp["frame_stack"], robot)
+    venv, her = _training_env(env_id, robot, hp)
     try:
         model = SAC(
-            "MlpPolicy",
+            "MultiInputPolicy" if hp["her"] else "MlpPolicy",
             venv,
             learning_rate=hp["learning_rate"],
             buffer_size=hp["buffer_size"],
@@ -320,6 +371,7 @@ def learn_sac(
             seed=int(seed),
             device="cpu",
             verbose=0,
+            **her,
         )
         t0 = time.perf_counter()
         cb = _make_callback(on_progress, t0)
@@ -353,18 +405,11 @@ def learn_sac(
         "return_mean_last100": float(np.mean(returns[-100:])) if returns else None,
         "wall_time_s": wall,
         "frame_stack": hp["frame_stack"],
-        "observation": {
-            "streams": [s.name for s in robot.streams],
-            "feature_dim": venv.feature_dim,
-            "dim": venv.feature_dim * hp["frame_stack"],
-            "dtype": "float32",
-            "layout": "Normaliser.flatten of all streams (goal included) per frame, "
-            "frames concatenated oldest first; reset fills the stack with the first frame",
-        },
+        "observation": _observation_meta(robot, venv, hp),
         "action": {
-            "dim": int(venv.action_low.size),
-            "low": venv.action_low.tolist(),
-            "high": venv.action_high.tolist(),
+            "dim": len(robot.action_low),
+            "low": list(robot.action_low),
+            "high": list(robot.action_high),
             "layout": "policy acts in [-1, 1]; physical = low + (a + 1) / 2 * (high - low)",
         },
         "actor": {
@@ -373,7 +418,7 @@ def learn_sac(
             "policy": "stable_baselines3.sac.policies.SACPolicy",
             "net_arch": list(actor.net_arch),
             "activation": hp["activation"],
-            "obs_dim": int(venv.observation_space.shape[0]),
+            "obs_dim": int(spaces.flatdim(venv.observation_space)),
             "act_dim": int(venv.action_space.shape[0]),
             "use_sde": bool(actor.use_sde),
             "log_std_init": float(actor.log_std_init),
@@ -441,6 +486,9 @@ class SACRuntime:
         self.robot_config = RobotConfig.model_validate(meta["robot_config"])
         self.normaliser = Normaliser(self.robot_config)
         self.stack = FrameStack(int(meta["frame_stack"]))
+        # HER: the actor also sees the achieved and the desired goal, from the observation
+        self.goal_streams = meta["observation"].get("goal_streams")
+        self.achieved_goal = env_class(meta["env"]).achieved_goal if self.goal_streams else None
         self.action_low = np.asarray(meta["action"]["low"], dtype=np.float64)
         self.action_high = np.asarray(meta["action"]["high"], dtype=np.float64)
         self._gen = torch.Generator().manual_seed(0)
@@ -471,8 +519,20 @@ class SACRuntime:
 
     def reset(self, rng: np.random.Generator, observation: Mapping[str, np.ndarray]) -> None:
         self._gen = torch.Generator().manual_seed(int(rng.integers(0, 2**63 - 1)))
-        self.last_stacked = self.stack.reset(_features(self.normaliser, observation))
+        self.last_stacked = self.stack.reset(self._frame(observation))
         self._fresh = True
+
+    def _frame(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
+        if not self.goal_streams:
+            return _features(self.normaliser, observation)
+        return self.normaliser.flatten(observation, goal=False).astype(np.float32)
+
+    def _input(self, stacked: np.ndarray, observation: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The actor's input: the stack, with HER after the goals (SB3's key order)."""
+        if not self.goal_streams:
+            return stacked
+        achieved, desired = observed_goal_vectors(self.achieved_goal, self.robot_config, observation)
+        return np.concatenate([achieved, desired, stacked]).astype(np.float32)
 
     def act_normalised(self, stacked: np.ndarray) -> np.ndarray:
         """Action in [-1, 1] for a stacked feature vector (SB3's ``predict`` path when
@@ -494,6 +554,6 @@ class SACRuntime:
             self._fresh = False
             stacked = self.last_stacked
         else:
-            stacked = self.stack.push(_features(self.normaliser, observation))
+            stacked = self.stack.push(self._frame(observation))
         self.last_stacked = stacked
-        return to_physical(self.act_normalised(stacked), self.action_low, self.action_high)
+        return to_physical(self.act_normalised(self._input(stacked, observation)), self.action_low, self.action_high)

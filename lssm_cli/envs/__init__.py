@@ -56,15 +56,20 @@ def make_env(name: str, robot_config=None, **kwargs) -> gymnasium.Env:
     return gymnasium.make(env_id, **kwargs)
 
 
+def env_class(name: str) -> type:
+    """The class of an env alias or lssm id (its module imported)."""
+    module, cls = _ENTRY_POINTS[resolve_env_id(name)].split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
 def policy_defaults(name: str) -> dict:
     """MBAC settings an env asks for (its class attribute ``POLICY_DEFAULTS``, e.g. the
     drone's previous actions, eq. 3.14); {} for unknown envs (real-robot logs)."""
     try:
-        env_id = resolve_env_id(name)
-    except Exception:
+        cls = env_class(name)
+    except UsageError:
         return {}
-    module, cls = _ENTRY_POINTS[env_id].split(":")
-    return dict(getattr(getattr(importlib.import_module(module), cls), "POLICY_DEFAULTS", {}))
+    return dict(getattr(cls, "POLICY_DEFAULTS", {}))
 
 
 def default_robot_config(name: str) -> RobotConfig:

@@ -273,7 +273,8 @@ class DroneSimEnv(gymnasium.Env):
     ([roll, pitch] rad, airborne starts only) and ``charge`` (battery charge in [0, 1],
     default ``initial_charge``). ``info`` holds ``position_error`` (m), ``yaw_error``
     (degrees, also with yaw disabled), ``collision``, ``on_floor``, ``time`` (s since
-    reset, the observation's time) and ``measurements`` ({stream: (times, values)}).
+    reset, the observation's time) and ``measurements`` ({stream: (times, values)}); after a
+    step also the true ``velocity``, ``yaw`` and the clipped ``action`` the reward saw.
     """
 
     metadata = {"render_modes": [], "render_fps": round(1.0 / STEP)}
@@ -432,7 +433,7 @@ class DroneSimEnv(gymnasium.Env):
         yaw = float(states["rpy"][-1, 2])
         reward = float(self.reward_fn(p, v, yaw, u, self.goal_pose))
         obs = self._observation(t)
-        info = self._info(t, t_prev, collision)
+        info = {**self._info(t, t_prev, collision), "velocity": v, "yaw": yaw, "action": u}
         for buf in self.buffers.values():
             _trim(buf, t - _KEEP)
         return obs, reward, False, self._steps >= self.episode_steps, info
@@ -463,6 +464,25 @@ class DroneSimEnv(gymnasium.Env):
         pose = np.asarray(obs["mocap_pose"], dtype=np.float64)[..., -1, :]
         vel = np.asarray(obs["mocap_velocity"], dtype=np.float64)[..., -1, :]
         return self.reward_fn(pose[..., :3], vel, yaw_of_quaternion(pose[..., 3:]), action, obs["goal_pose"])
+
+    GOAL_REWARD_INFO = ("velocity", "yaw", "action")
+    """What ``goal_reward`` reads from a step's ``info``: the true velocity and heading and the
+    clipped action of eq. 3.15 (the position comes from the achieved goal)."""
+
+    def goal_vectors(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """(achieved_goal, desired_goal) of ``GoalObservation``: the craft's true pose and the
+        true goal pose, [x, y, z, qx, qy, qz, qw] (the layout of the ``goal_pose`` stream,
+        which is this goal plus motion-capture noise); those the env's reward uses."""
+        s = self._snapshot()
+        return np.concatenate([s["p"], s["q"]]), self.goal_pose.copy()
+
+    def goal_reward(self, achieved_goal, desired_goal, info):
+        """Eq. 3.15 (``reward_fn``) of ``goal_vectors``-shaped poses (leading batch axes) and
+        the true velocity, heading and action in ``info`` (``GOAL_REWARD_INFO``); the goal's
+        heading is the yaw of its quaternion, as in the env's reward."""
+        p = np.asarray(achieved_goal, dtype=np.float64)[..., :3]
+        r = self.reward_fn(p, info["velocity"], info["yaw"], info["action"], desired_goal)
+        return float(r) if np.ndim(r) == 0 else r
 
     @staticmethod
     def achieved_goal(obs) -> dict[str, np.ndarray]:

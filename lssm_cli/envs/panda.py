@@ -146,7 +146,9 @@ class PandaReachEnv(gymnasium.Env):
     (``round(control_period * 240)`` physics substeps), and returns the raw observation,
     the reward of eq. 3.16 (``compute_reward``), ``terminated`` when the safety margin was
     violated and ``truncated`` after ``episode_steps`` steps. ``info`` holds
-    ``position_error`` (m), ``orientation_error`` (degrees) and ``collision``.
+    ``position_error`` (m), ``orientation_error`` (degrees) and ``collision``, and after a
+    step the normalised action and previous action the reward saw (``reward_action``,
+    ``reward_prev_action``: ``GOAL_REWARD_INFO``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -476,10 +478,11 @@ class PandaReachEnv(gymnasium.Env):
                 break
         self._steps += 1
         obs = self._observation()
-        reward = self.compute_reward(obs, u, self._prev_action)
+        u_n, u_prev = self._reward_actions(u, self._prev_action)
+        reward = self._reward(obs["ee_position"], obs["ee_orientation"], obs["goal_position"], obs["goal_orientation"], u_n, u_prev)
         self._prev_action = u
         truncated = self._steps >= self.episode_steps and not collision
-        return obs, reward, collision, truncated, self._info(obs, collision)
+        return obs, reward, collision, truncated, {**self._info(obs, collision), "reward_action": u_n, "reward_prev_action": u_prev}
 
     @staticmethod
     def achieved_goal(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -499,15 +502,19 @@ class PandaReachEnv(gymnasium.Env):
         ``r(x_{t+1}, u_t, u_{t-1})``; relabelled goals go in ``goal_*``). Leading batch axes
         give an array of rewards. No extra penalty on safety termination.
         """
+        return self._reward(obs["ee_position"], obs["ee_orientation"], obs["goal_position"], obs["goal_orientation"],
+                            *self._reward_actions(action, prev_action))
+
+    def _reward_actions(self, action, prev_action) -> tuple[np.ndarray, np.ndarray]:
+        """u_n and u'_n of eq. 3.16: the action and the previous one normalised (zeros for None)."""
+        u_n = self.normaliser.normalise_action(action)
+        return u_n, np.zeros_like(u_n) if prev_action is None else self.normaliser.normalise_action(prev_action)
+
+    def _reward(self, ee_position, ee_orientation, goal_position, goal_orientation, u_n, u_prev):
+        """Eq. 3.16 from raw poses and normalised actions (``compute_reward``)."""
         n = self.normaliser
-        dp = n.normalise("ee_position", obs["ee_position"]) - n.normalise(
-            "goal_position", obs["goal_position"]
-        )
-        do = n.normalise("ee_orientation", obs["ee_orientation"]) - n.normalise(
-            "goal_orientation", obs["goal_orientation"]
-        )
-        u_n = n.normalise_action(action)
-        u_prev = np.zeros_like(u_n) if prev_action is None else n.normalise_action(prev_action)
+        dp = n.normalise("ee_position", ee_position) - n.normalise("goal_position", goal_position)
+        do = n.normalise("ee_orientation", ee_orientation) - n.normalise("goal_orientation", goal_orientation)
         r = -(
             np.sum(dp**2, axis=-1)
             + np.mean(do**2, axis=-1)
@@ -515,6 +522,23 @@ class PandaReachEnv(gymnasium.Env):
             + np.sum((u_n - u_prev) ** 2, axis=-1)
         )
         return float(r) if np.ndim(r) == 0 else r
+
+    # ---------------------------------------------------------------- goal-env view (envs.goal)
+
+    GOAL_REWARD_INFO = ("reward_action", "reward_prev_action")
+    """What ``goal_reward`` reads from a step's ``info``: u_n and u'_n of eq. 3.16."""
+
+    def goal_vectors(self, obs: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(achieved_goal, desired_goal) of ``GoalObservation``: the raw end-effector and goal
+        poses [x, y, z, qx, qy, qz, qw] of ``obs`` (the goal streams' layout)."""
+        return (np.concatenate([obs["ee_position"], obs["ee_orientation"]]),
+                np.concatenate([obs["goal_position"], obs["goal_orientation"]]))
+
+    def goal_reward(self, achieved_goal, desired_goal, info: Mapping[str, np.ndarray]):
+        """Eq. 3.16 of ``goal_vectors``-shaped poses (leading batch axes) and the actions in
+        ``info`` (``GOAL_REWARD_INFO``): the step's reward for the goals it was given."""
+        a, d = np.asarray(achieved_goal, dtype=np.float64), np.asarray(desired_goal, dtype=np.float64)
+        return self._reward(a[..., :3], a[..., 3:], d[..., :3], d[..., 3:], info["reward_action"], info["reward_prev_action"])
 
     def _observation(self) -> dict[str, np.ndarray]:
         q, _ = self._joint_state()

@@ -155,3 +155,16 @@ def test_fit_policy_on_bad_samples(pipeline, tmp_path, poison):
     r = invoke(*args, "--on-bad-sample", "drop", "--json")
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["dropped_episodes"] == 1 and "dropped 1 episode" in r.stderr
+
+
+def test_sac_with_her_fits_and_evaluates_and_needs_a_goal_env(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    small = ["--set", "learning_starts=60", "--set", "net_arch=[16,16]", "--set", "batch_size=16", "--set", "train_freq=50",
+             "--set", "gradient_steps=5", "--set", "buffer_size=500", "--set", "her=true"]
+    out = tmp_path / "her"
+    r = invoke("fit-policy", "--algo", "sac", "--env", "panda-sim", "--env-steps", 100, *small, "--out", out, "--json")
+    assert r.exit_code == 0, r.output
+    m = json.loads(invoke("evaluate", out / "policy.ckpt", "--episodes", 1, "--seed", 4, "--json").stdout)
+    assert m["env"] == "lssm/PandaReach-v0" and len(m["returns"]) == 1
+    r = invoke("fit-policy", "--algo", "sac", "--env", "point-mass", "--env-steps", 100, *small, "--out", tmp_path / "pm")
+    assert r.exit_code == 2 and r.output.strip() == "error: PointMassEnv offers no goal-env view (goal_vectors, goal_reward)"

@@ -217,3 +217,59 @@ def test_architecture_mismatch_is_a_checkpoint_error(trained, tmp_path):
 def test_bad_budget_is_a_usage_error(tmp_path):
     with pytest.raises(UsageError):
         sac.train_sac("panda-sim", 0, tmp_path / "p.ckpt")
+
+
+HER_PARAMS = {"her": True, "learning_starts": 100, "net_arch": [32, 32], "batch_size": 32, "train_freq": 50,
+              "gradient_steps": 10, "buffer_size": 1000}
+
+
+@pytest.fixture(scope="module")
+def trained_her(tmp_path_factory, one_thread):
+    path = tmp_path_factory.mktemp("sac_her") / "policy.ckpt"
+    model, summary = sac.learn_sac("panda-sim", STEPS, path, seed=0, params=HER_PARAMS)
+    return model, summary, path
+
+
+def test_sac_with_her_trains_on_the_goal_view_and_relabels(trained_her):
+    from stable_baselines3 import HerReplayBuffer
+
+    model, summary, path = trained_her
+    assert summary["env_steps"] == STEPS and isinstance(model.replay_buffer, HerReplayBuffer)
+    assert set(model.observation_space.spaces) == {"observation", "achieved_goal", "desired_goal"}
+    assert model.observation_space["observation"].shape == (3 * 16,)  # state streams only: 7 + 3 + 6
+    assert model.replay_buffer.n_sampled_goal == 4 and model._n_updates == STEPS // 50 * 10 - 20  # none before 100 steps
+    batch = model.replay_buffer.sample(64, env=model.get_vec_normalize_env())  # real and relabelled goals
+    assert batch.rewards.shape == (64, 1) and float(batch.rewards.max()) < 0
+    meta = read_checkpoint(path).meta
+    assert meta["hyperparameters"]["her"] is True and meta["observation"]["goal_streams"] == ["goal_position", "goal_orientation"]
+    assert meta["actor"]["obs_dim"] == meta["observation"]["dim"] == 7 + 7 + 48
+
+
+def test_reloaded_her_policy_acts_like_the_trained_model(trained_her):
+    model, _, path = trained_her
+    policy = load_policy(path)
+    robot = default_robot_config("panda-sim")
+    raw = make_env("panda-sim")
+    goal_env = sac.GoalObservation(sac.NormalisedActions(make_env("panda-sim"), robot), 3)
+    try:
+        obs, _ = raw.reset(seed=11)
+        g_obs, _ = goal_env.reset(seed=11)
+        policy.reset(np.random.default_rng(0), obs)
+        for _ in range(6):
+            u = policy.act(obs)
+            a, _ = model.predict(g_obs, deterministic=True)
+            assert np.array_equal(u, sac.to_physical(a, np.full(7, -0.6), np.full(7, 0.6)))
+            obs, *_ = raw.step(u)
+            g_obs, *_ = goal_env.step(a)
+    finally:
+        raw.close()
+        goal_env.close()
+
+
+def test_her_settings_are_checked():
+    assert sac.resolve_params({"her": "true"})["her"] is True
+    assert sac.resolve_params(None)["her"] is False  # Table A.5 as the thesis ran it
+    with pytest.raises(UsageError, match="her_strategy"):
+        sac.resolve_params({"her_strategy": "random"})
+    with pytest.raises(UsageError, match="bad parameter"):
+        sac.resolve_params({"her": "maybe"})

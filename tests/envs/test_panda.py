@@ -106,7 +106,8 @@ def test_spaces_and_info(env):
     obs, r, terminated, truncated, info = env.step(env.action_space.sample())
     assert env.observation_space.contains(obs)
     assert isinstance(r, float)
-    assert set(info) == {"position_error", "orientation_error", "collision"}
+    assert set(info) == {"position_error", "orientation_error", "collision", "reward_action", "reward_prev_action"}
+    assert np.array_equal(info["reward_prev_action"], np.zeros(7))  # the first step: no previous action
     assert type(info["position_error"]) is float and type(info["orientation_error"]) is float
     assert type(info["collision"]) is bool
     assert info["position_error"] == pytest.approx(
