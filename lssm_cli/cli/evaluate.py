@@ -16,6 +16,7 @@ from lssm_cli.cli.common import (
     console,
     handle_errors,
     on_bad_sample_option,
+    parse_values,
     print_json,
     progress,
     report_dropped,
@@ -59,6 +60,8 @@ def evaluate(
     seed: int = typer.Option(0, "--seed", min=0, max=SEED_MAX, help="Seed of the sampled rollouts."),
     split: Optional[str] = typer.Option(None, "--split", help="Model: which episodes of --data: val (those the model did not train on), train or all. Default: val when --data holds the model's training data, else all.", show_default=False),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write plots (PNG) into this directory; the files written are listed on stderr (and under plots in --json)."),
+    planner: Optional[str] = typer.Option(None, "--planner", help="MBAC policy: plan every action in its model (mppi: MPPI warm-started from the policy, scored by imagined rewards and the learned value)."),
+    planner_set: Optional[list[str]] = typer.Option(None, "--planner-set", help="Planner setting KEY=VALUE, repeatable: samples=256, horizon=5, iterations=4."),
     protocol: str = typer.Option("auto", "--protocol", help="Policy: episodes (fixed seeds), fly-to-marker (thesis 3.5.2, the drone's nine start/goal pairs), or auto (fly-to-marker on drone-sim)."),
     on_bad_sample: BadSample = on_bad_sample_option(),
     json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
@@ -72,13 +75,16 @@ def evaluate(
     if plots is not None:
         check_output(plots, [None if scripted else checkpoint, *(data or [])], "update", directory=True, parents=True)
     kind = "policy" if scripted else read_checkpoint(checkpoint).meta.get("kind")
+    planning = {"planner": planner, "planner_params": parse_values(planner_set, "--planner-set")}
+    if (planner is None and planner_set) or (planner is not None and kind != "mbac-policy"):
+        raise UsageError("--planner and --planner-set are for MBAC policies (--planner mppi)")
     if kind != "model":
         if data and kind != "mbac-policy":
             raise UsageError("--data is for models (and drone MBAC policies' quiver plots); a policy is evaluated in --env")
         if split is not None:
             raise UsageError("--split is for models evaluated on --data")
         check_plots_dir(plots)
-        _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol, data)
+        _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol, data, planning)
         return
     if not data:
         raise UsageError("evaluating a model needs --data")
@@ -124,7 +130,8 @@ def evaluate(
     out.print(f"filter reconstruction MSE {metrics['filter']['mse']:.4g}; calibration ideal 0.68 / 0.95")
 
 
-def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol="auto", data=None) -> None:
+def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol="auto", data=None,
+                     planning=None) -> None:
     from lssm_cli.models.checkpoint import read_checkpoint
     from lssm_cli.run.policy_eval import evaluate_policy
 
@@ -136,7 +143,7 @@ def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, succ
     else:
         meta = read_checkpoint(checkpoint).meta
         env_id = resolve_env_id(env or meta.get("env_id") or meta.get("env") or "")
-        policy = load_policy(checkpoint, deterministic=True)
+        policy = load_policy(checkpoint, deterministic=True, **(planning or {}))
     robot = getattr(policy, "robot_config", None)
     if protocol not in ("auto", "episodes", "fly-to-marker"):
         raise UsageError(f"--protocol must be auto, episodes or fly-to-marker, got {protocol!r}")
@@ -156,6 +163,8 @@ def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, succ
     finally:
         e.close()
     summary.update(policy=str(checkpoint), env=env_id)
+    if getattr(policy, "planner", None) is not None:
+        summary["planner"] = policy.planner.params()
     if plots is not None:
         from lssm_cli.evaluate.policy_plots import plot_returns, plot_trajectories
 

@@ -145,6 +145,7 @@ class MBACAgent(nn.Module):
         for q in model.parameters():
             q.requires_grad_(False)
         self.prev_actions = p.prev_actions
+        self.gamma = p.gamma
         if p.ramp and model.act_dim % p.ramp:
             raise ConfigError(f"policy ramp={p.ramp} does not divide the {model.act_dim} action dimensions")
         self.ramp = p.ramp
@@ -169,7 +170,12 @@ class MBACAgent(nn.Module):
         """The action in ``state``: the policy's output, or with ``ramp`` the ramp from the
         last sub-command of ``u_last`` (the previous action) to the policy's command,
         sub-command j of ``ramp`` at c_last + (j / ramp) (c - c_last)."""
-        c = self.command_mid + self.command_half * self.policy(state, cond, sample=sample, generator=generator)
+        return self.command_action(self.policy(state, cond, sample=sample, generator=generator), u_last)
+
+    def command_action(self, y: Tensor, u_last: Tensor) -> Tensor:
+        """The action of policy outputs ``y`` in [-1, 1]^command_dim (``act``'s mapping onto
+        the command range and its ramp; planners search in this space too)."""
+        c = self.command_mid + self.command_half * y
         if not self.ramp:
             return c
         c_last = u_last[:, -self.command_dim :]
@@ -208,12 +214,17 @@ def soft_update(target: nn.Module, source: nn.Module, rate: float) -> None:
 
 
 def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int, prev: Tensor | None = None,
-                    u_last: Tensor | None = None, reward_range: tuple[float, float] | None = None):
+                    u_last: Tensor | None = None, reward_range: tuple[float, float] | None = None,
+                    commands: Tensor | None = None, policy_noise: bool = True, model_noise: bool = True,
+                    generator: torch.Generator | None = None):
     """Roll the policy through the model for ``horizon`` steps (eq. 3.7) with reparameterised
     samples. ``prev`` (B, k * act_dim) holds the k actions before the start the policy sees
     (eq. 3.14), ``u_last`` (B, act_dim) the one action before it the reward sees (zeros if None).
     ``reward_range`` clips the predicted rewards to the range seen in the data, so the policy
-    gains nothing from driving the model where its reward head extrapolates.
+    gains nothing from driving the model where its reward head extrapolates. ``commands``
+    (B, H, command_dim) in [-1, 1] replace the policy's outputs (a planner's candidates);
+    ``policy_noise`` / ``model_noise`` false use the policy's mean and the model's mean
+    transitions; ``generator`` draws the policy's noise.
     Returns states (B, H+1, S), actions (B, H, A), rewards (B, H) and the policy conditions
     (B, H+1, C) of every state."""
     if prev is None:
@@ -221,13 +232,16 @@ def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int,
     if u_last is None:
         u_last = state.new_zeros(state.shape[0], agent.model.act_dim)
     states, actions, rewards, conds = [state], [], [], [agent.condition(goal, prev)]
-    for _ in range(horizon):
-        u = agent.act(state, conds[-1], u_last)
+    for h in range(horizon):
+        if commands is None:
+            u = agent.act(state, conds[-1], u_last, sample=policy_noise, generator=generator)
+        else:
+            u = agent.command_action(commands[:, h], u_last)
         r = agent.model.reward(state, u, goal, u_last)
         rewards.append(r if reward_range is None else r.clamp(*reward_range))
         u_last = u
         actions.append(u)
-        state = agent.model.imagine(state, u, sample=True)
+        state = agent.model.imagine(state, u, sample=model_noise)
         prev = agent.shift(prev, u)
         states.append(state)
         conds.append(agent.condition(goal, prev))
@@ -500,6 +514,7 @@ class MBACRuntime:
         self.source = source
         self.windows = StepWindows(robot)
         self._gen = torch.Generator().manual_seed(0)
+        self.planner = None  # acts instead of the policy where set (``control.planner.attach_planner``)
         self.reset(np.random.default_rng(0), None)
 
     @classmethod
@@ -512,10 +527,13 @@ class MBACRuntime:
         return cls(agent, RobotConfig.model_validate(ck.meta["robot_config"]), deterministic, str(path))
 
     def params(self) -> dict[str, Any]:
-        return {"checkpoint": self.source, "deterministic": self.deterministic}
+        planner = {"planner": self.planner.params()} if self.planner is not None else {}
+        return {"checkpoint": self.source, "deterministic": self.deterministic, **planner}
 
     def reset(self, rng: np.random.Generator, observation) -> None:
         self._gen.manual_seed(int(rng.integers(2**62)))
+        if self.planner is not None:
+            self.planner.reset(self._gen)
         self.windows.reset()
         self.belief = self.agent.model.initial_belief(1)
         self.prev = torch.zeros(1, self.agent.model.act_dim)
@@ -529,7 +547,10 @@ class MBACRuntime:
         g = torch.as_tensor(self.norm.flatten(observation, goal=True), dtype=torch.float32).reshape(1, -1) if has_goal else torch.zeros(1, 0)
         self.belief = self.agent.model.filter_step(self.belief, self.prev, x)
         cond = self.agent.condition(g, self.window)
-        u = self.agent.act(self.belief.state, cond, self.prev, sample=not self.deterministic, generator=self._gen)
+        if self.planner is not None:
+            u = self.planner.plan(self.belief.state, g, self.window, self.prev)
+        else:
+            u = self.agent.act(self.belief.state, cond, self.prev, sample=not self.deterministic, generator=self._gen)
         self.prev = u
         self.window = self.agent.shift(self.window, u)
         return self.norm.denormalise_action(u[0].numpy())

@@ -34,9 +34,10 @@ def policy_kind(path: str | Path) -> str:
     return str(read_checkpoint(path).meta.get("kind"))
 
 
-def load_policy(path: str | Path, deterministic: bool = True):
+def load_policy(path: str | Path, deterministic: bool = True, planner: str | None = None, planner_params: dict | None = None):
     """A ``CollectionPolicy`` from a policy checkpoint; ``deterministic`` acts with the
-    policy's mean, else samples (exploration while collecting)."""
+    policy's mean, else samples (exploration while collecting). ``planner`` (``mppi``) plans
+    each action in the policy's model instead (``lssm_cli.control.planner``, MBAC only)."""
     kind = policy_kind(path)
     if kind not in POLICY_KINDS:
         raise UsageError(f"{path}: holds a {kind} checkpoint, not a policy")
@@ -45,7 +46,12 @@ def load_policy(path: str | Path, deterministic: bool = True):
         runtime = getattr(importlib.import_module(module), cls)
     except ImportError as e:
         raise LssmError(f"{path}: cannot load a {kind}: {e}") from None
-    return runtime.from_checkpoint(path, deterministic=deterministic)
+    policy = runtime.from_checkpoint(path, deterministic=deterministic)
+    if planner is not None:
+        from lssm_cli.control.planner import attach_planner  # torch: only for learned policies
+
+        attach_planner(policy, planner, planner_params)
+    return policy
 
 
 def make_collection_policy(name: str, robot, params: dict | None = None):

@@ -168,3 +168,21 @@ def test_sac_with_her_fits_and_evaluates_and_needs_a_goal_env(tmp_path):
     assert m["env"] == "lssm/PandaReach-v0" and len(m["returns"]) == 1
     r = invoke("fit-policy", "--algo", "sac", "--env", "point-mass", "--env-steps", 100, *small, "--out", tmp_path / "pm")
     assert r.exit_code == 2 and r.output.strip() == "error: PointMassEnv offers no goal-env view (goal_vectors, goal_reward)"
+
+
+def test_evaluate_with_the_mppi_planner_repeats_and_is_refused_without_an_mbac_policy(pipeline):
+    d, _ = pipeline
+    args = ["evaluate", d / "p.ckpt", "--episodes", 2, "--seed", 4, "--json", "--planner", "mppi",
+            "--planner-set", "samples=32", "--planner-set", "policy_samples=4", "--planner-set", "elites=8"]
+    runs = [json.loads(invoke(*args).stdout) for _ in range(2)]
+    assert runs[0]["returns"] == runs[1]["returns"] and len(runs[0]["returns"]) == 2
+    assert runs[0]["planner"]["samples"] == 32 and runs[0]["planner"]["horizon"] == 5
+    plain = json.loads(invoke("evaluate", d / "p.ckpt", "--episodes", 2, "--seed", 4, "--json").stdout)
+    assert plain["returns"] != runs[0]["returns"] and "planner" not in plain
+    for bad in (["evaluate", d / "m.ckpt", "--data", d / "d.h5", "--planner", "mppi"],
+                ["evaluate", "random", "--env", "point-mass", "--planner", "mppi"],
+                ["evaluate", d / "p.ckpt", "--planner-set", "samples=32"]):
+        r = invoke(*bad)
+        assert r.exit_code == 2 and r.output.strip() == "error: --planner and --planner-set are for MBAC policies (--planner mppi)"
+    r = invoke("evaluate", d / "p.ckpt", "--planner", "mppi", "--planner-set", "elites=999")
+    assert r.exit_code == 2 and r.output.startswith("error: --planner-set: elites (999)")

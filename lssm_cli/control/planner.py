@@ -1,0 +1,169 @@
+"""Planning at run time in the learned model: MPPI over action sequences, warm-started
+from the policy (TD-MPC2's planner, Hansen et al. 2024, written for MBAC agents).
+
+At every control step, from the filtered state z_t:
+1. ``policy_samples`` sequences come from rolling the policy through the model (the first
+   one its mean, the others sampled), so the search starts where the policy would go.
+2. ``iterations`` rounds of MPPI: the other ``samples - policy_samples`` sequences are drawn
+   from N(mean, std) per step (clipped to [-1, 1]); every sequence is scored by eq. 3.13,
+   G = sum_{i<H} gamma^i r(z_i, u_i) + gamma^H V(z_H), in the model; the ``elites`` best
+   get weights softmax(temperature G) and give the next mean and std (std clipped to
+   [min_std, max_std]).
+3. The action is the first step of the best-scored of the final mean and the last elites
+   (``select="best"``: in the model never worse than the policy's own plan, which is always
+   among the candidates), of the final mean (``"mean"``, MPPI) or of an elite drawn by its
+   weight (``"sample"``, TD-MPC2). The plan, shifted by one step, warm-starts the next
+   control step; its last step comes from the policy.
+Sequences live in the policy's output space, [-1, 1] per command, and become actions
+through the agent's command range and ramp (``MBACAgent.command_action``). The model's
+transitions are its means unless ``model_noise``; the random draws come from the
+generator ``reset`` is given, so an evaluation on fixed seeds repeats.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from torch import Tensor
+
+from lssm_cli.config.loader import format_validation_error
+from lssm_cli.control.mbac import MBACAgent, discounted_return, imagine_rollout
+from lssm_cli.errors import ConfigError, UsageError
+
+
+class PlannerParams(BaseModel):
+    """Settings of the MPPI planner (defaults from TD-MPC2, horizon as the policy's objective)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    horizon: int = Field(5, ge=1, description="Steps of each action sequence (then the learned value).")
+    samples: int = Field(256, ge=2, description="Action sequences scored per iteration, the policy's included.")
+    policy_samples: int = Field(24, ge=0, description="Of them, rollouts of the policy (the first its mean): the warm start.")
+    iterations: int = Field(4, ge=1, description="MPPI iterations per control step.")
+    elites: int = Field(32, ge=1, description="Best sequences the next mean and std are fitted to.")
+    temperature: float = Field(0.5, gt=0, description="Elite weights softmax(temperature * return).")
+    min_std: float = Field(0.05, gt=0, description="Smallest sampling std (commands in [-1, 1]).")
+    max_std: float = Field(1.0, gt=0, description="Sampling std of the first iteration and the largest.")
+    gamma: float | None = Field(None, gt=0, le=1, description="Discount; None: the policy's.")
+    value: bool = Field(True, description="Add gamma^H V(z_H) of the learned value function (eq. 3.13); false: rewards only.")
+    model_noise: bool = Field(False, description="Sample the model's transitions instead of taking their means.")
+    select: Literal["best", "mean", "sample"] = Field("best", description="The action: the first step of the best of the final mean and the last elites (so never worse in the model than the policy's own plan), of the final mean (MPPI), or of an elite drawn by weight (TD-MPC2).")
+
+    @model_validator(mode="after")
+    def _sizes(self) -> "PlannerParams":
+        if self.policy_samples >= self.samples:
+            raise ValueError(f"policy_samples ({self.policy_samples}) must be below samples ({self.samples})")
+        if self.elites > self.samples:
+            raise ValueError(f"elites ({self.elites}) must be at most samples ({self.samples})")
+        if self.min_std > self.max_std:
+            raise ValueError("min_std must be at most max_std")
+        return self
+
+
+PLANNERS = ("mppi",)
+
+
+def planner_params(overrides: dict[str, Any] | None, source: str = "--planner-set") -> PlannerParams:
+    """``PlannerParams`` with ``overrides``, validated (errors start with ``source``)."""
+    try:
+        return PlannerParams(**(overrides or {}))
+    except ValidationError as e:
+        raise ConfigError(f"{source}: {format_validation_error(e)}") from None
+
+
+def commands_of(agent: MBACAgent, actions: Tensor) -> Tensor:
+    """The policy outputs in [-1, 1] that gave ``actions`` (..., act_dim): the inverse of
+    ``command_action`` (with a ramp, of its last sub-command)."""
+    c = actions[..., -agent.command_dim :]
+    return ((c - agent.command_mid) / agent.command_half).clamp(-1.0, 1.0)
+
+
+class MPPIPlanner:
+    """MPPI in an MBAC agent's model (see the module doc); ``plan`` gives one action."""
+
+    def __init__(self, agent: MBACAgent, params: PlannerParams, gamma: float):
+        self.agent = agent
+        self.p = params
+        self.gamma = params.gamma if params.gamma is not None else gamma
+        self.generator = torch.Generator().manual_seed(0)
+        self.mean: Tensor | None = None  # (H, command_dim), the last plan
+        self.last: dict[str, float] = {}
+
+    def params(self) -> dict[str, Any]:
+        return {"name": "mppi", **self.p.model_dump()}
+
+    def reset(self, generator: torch.Generator) -> None:
+        """A new episode: no warm start; random draws from ``generator``."""
+        self.generator = generator
+        self.mean = None
+
+    def score(self, state: Tensor, goal: Tensor, prev: Tensor, u_last: Tensor, commands: Tensor) -> Tensor:
+        """Eq. 3.13 of command sequences (N, H, C) from one state (1, S): (N,)."""
+        n = commands.shape[0]
+        grow = (lambda t: t.expand(n, *t.shape[1:]))
+        states, _, rewards, conds = imagine_rollout(self.agent, grow(state), grow(goal), commands.shape[1], grow(prev),
+                                                    grow(u_last), commands=commands, model_noise=self.p.model_noise)
+        last_v = self.agent.value(states[:, -1], conds[:, -1]) if self.p.value else None
+        return discounted_return(rewards, last_v, self.gamma).nan_to_num(nan=-torch.inf)
+
+    def _policy_sequences(self, state, goal, prev, u_last) -> Tensor:
+        """(policy_samples, H, C): the policy's mean rollout, then sampled ones."""
+        k = max(self.p.policy_samples, 1)
+        grow = (lambda t: t.expand(k, *t.shape[1:]))
+        _, actions, _, _ = imagine_rollout(self.agent, grow(state), grow(goal), self.p.horizon, grow(prev), grow(u_last),
+                                           policy_noise=False, model_noise=self.p.model_noise)
+        seqs = commands_of(self.agent, actions)
+        if k > 1:
+            _, sampled, _, _ = imagine_rollout(self.agent, grow(state)[1:], grow(goal)[1:], self.p.horizon, grow(prev)[1:],
+                                               grow(u_last)[1:], model_noise=self.p.model_noise, generator=self.generator)
+            seqs = torch.cat([seqs[:1], commands_of(self.agent, sampled)])
+        return seqs
+
+    @torch.no_grad()
+    def plan(self, state: Tensor, goal: Tensor, prev: Tensor, u_last: Tensor) -> Tensor:
+        """The action (1, act_dim) to take in belief ``state`` (1, S) for ``goal`` (1, G), with
+        the previous-action window ``prev`` (1, k * act_dim) and last action ``u_last``."""
+        p, gen = self.p, self.generator
+        if p.model_noise:  # the model draws from torch's generator: seed it from ours
+            torch.manual_seed(int(torch.randint(2**62, (1,), generator=gen)))
+        pi = self._policy_sequences(state, goal, prev, u_last)
+        mean = pi[0].clone()  # the policy's own plan
+        if self.mean is not None:  # warm start: the last plan one step on, its end from the policy
+            mean[:-1] = self.mean[1:]
+        std = torch.full_like(mean, p.max_std)
+        policy = pi[: p.policy_samples]
+        for _ in range(p.iterations):
+            noise = torch.randn((p.samples - len(policy), *mean.shape), generator=gen)
+            seqs = torch.cat([policy, (mean + std * noise).clamp(-1.0, 1.0)])
+            returns = self.score(state, goal, prev, u_last, seqs)
+            top = torch.topk(returns, p.elites).indices
+            elite, elite_ret = seqs[top], returns[top]
+            w = torch.softmax(p.temperature * (elite_ret - elite_ret.max()), 0).view(-1, 1, 1)
+            mean = (w * elite).sum(0)
+            std = ((w * (elite - mean) ** 2).sum(0)).sqrt().clamp(p.min_std, p.max_std)
+        if p.select == "sample":
+            mean = elite[int(torch.multinomial(w.flatten(), 1, generator=gen))]
+        elif p.select == "best":
+            final = self.score(state, goal, prev, u_last, mean.unsqueeze(0))
+            if final[0] < elite_ret[0]:  # topk sorts: the best elite first
+                mean = elite[0]
+        self.mean = mean
+        self.last = {"best_return": float(elite_ret.max())}
+        if p.policy_samples:  # the policy's mean rollout is sequence 0 in every iteration
+            self.last["policy_return"] = float(returns[0])
+        return self.agent.command_action(mean[:1], u_last)
+
+
+def attach_planner(policy, name: str, overrides: dict[str, Any] | None = None):
+    """``policy`` (an ``MBACRuntime``) acting through planner ``name`` with ``overrides``
+    of its ``PlannerParams``; the same object, returned."""
+    if name not in PLANNERS:
+        raise UsageError(f"unknown planner {name!r}; known: {', '.join(PLANNERS)}")
+    agent = getattr(policy, "agent", None)
+    if not isinstance(agent, MBACAgent):
+        raise UsageError(f"--planner {name} plans in a learned model: it needs an MBAC policy, not {getattr(policy, 'name', policy)}")
+    params = planner_params(overrides)
+    policy.planner = MPPIPlanner(agent, params, gamma=agent.gamma)
+    return policy
