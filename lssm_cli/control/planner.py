@@ -49,6 +49,7 @@ class PlannerParams(BaseModel):
     gamma: float | None = Field(None, gt=0, le=1, description="Discount; None: the policy's.")
     value: bool = Field(True, description="Add gamma^H V(z_H) of the learned value function (eq. 3.13); false: rewards only.")
     model_noise: bool = Field(False, description="Sample the model's transitions instead of taking their means.")
+    threads: int = Field(1, ge=0, description="torch CPU threads while planning (0: leave torch's setting): its many small operations run fastest on one.")
     select: Literal["best", "mean", "sample"] = Field("best", description="The action: the first step of the best of the final mean and the last elites (so never worse in the model than the policy's own plan), of the final mean (MPPI), or of an elite drawn by weight (TD-MPC2).")
 
     @model_validator(mode="after")
@@ -125,6 +126,15 @@ class MPPIPlanner:
     def plan(self, state: Tensor, goal: Tensor, prev: Tensor, u_last: Tensor) -> Tensor:
         """The action (1, act_dim) to take in belief ``state`` (1, S) for ``goal`` (1, G), with
         the previous-action window ``prev`` (1, k * act_dim) and last action ``u_last``."""
+        threads = torch.get_num_threads()
+        if self.p.threads:
+            torch.set_num_threads(self.p.threads)
+        try:
+            return self._plan(state, goal, prev, u_last)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _plan(self, state: Tensor, goal: Tensor, prev: Tensor, u_last: Tensor) -> Tensor:
         p, gen = self.p, self.generator
         if p.model_noise:  # the model draws from torch's generator: seed it from ours
             torch.manual_seed(int(torch.randint(2**62, (1,), generator=gen)))

@@ -115,13 +115,14 @@ def test_mppi_matches_an_exhaustive_search_of_a_tiny_problem():
 def test_the_plan_warm_starts_the_next_step_and_repeats_for_one_seed():
     agent = weak_agent()
     state, goal, prev, u_last = _inputs(-0.6, 0.6)
-    actions = []
+    threads, actions = torch.get_num_threads(), []
     for _ in range(2):
         planner = MPPIPlanner(agent, PlannerParams(horizon=3, iterations=2), gamma=1.0)
         planner.reset(torch.Generator().manual_seed(5))
         actions.append([float(planner.plan(state, goal, prev, u_last)) for _ in range(2)])
         kept = planner.mean.clone()
     assert actions[0] == actions[1]
+    assert torch.get_num_threads() == threads  # planning on one thread leaves torch's setting as it was
     planner.reset(torch.Generator().manual_seed(5))
     assert planner.mean is None and kept.shape == (3, 1)
 
