@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
@@ -22,16 +23,27 @@ from lssm_cli.cli.common import (
     report_plots,
     stderr,
 )
-from lssm_cli.config.robot import RobotConfig
-from lssm_cli.control.runtime import DRONE_POLICIES, load_policy, make_collection_policy
-from lssm_cli.control.scripted import POLICIES
-from lssm_cli.envs import DRONE_SIM_ID as DRONE_ID
-from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
 from lssm_cli.errors import UsageError
 from lssm_cli.outputs import check_output
 
 # Modules that import torch are imported inside the commands, so that `lssm --help` and the
 # commands that need no torch start in a fraction of a second.
+
+
+class Split(str, Enum):
+    """Which episodes of the data a model is evaluated on (``evaluate.split.SPLITS``)."""
+
+    val = "val"
+    train = "train"
+    all = "all"
+
+
+class Protocol(str, Enum):
+    """How a policy is evaluated (``run.evaluation.PROTOCOLS``)."""
+
+    auto = "auto"
+    episodes = "episodes"
+    fly_to_marker = "fly-to-marker"
 
 
 def _horizons(text: str) -> list[int]:
@@ -57,178 +69,80 @@ def evaluate(
     samples: int = typer.Option(20, "--samples", min=1, max=10_000, help="Sampled rollouts per window."),
     max_windows: int = typer.Option(256, "--max-windows", min=0, help="Evaluation windows at most (0: all)."),
     seed: int = typer.Option(0, "--seed", min=0, max=SEED_MAX, help="Seed of the sampled rollouts."),
-    split: Optional[str] = typer.Option(None, "--split", help="Model: which episodes of --data: val (those the model did not train on), train or all. Default: val when --data holds the model's training data, else all.", show_default=False),
+    split: Optional[Split] = typer.Option(None, "--split", help="Model: which episodes of --data: val (those the model did not train on), train or all. Default: val when --data holds the model's training data, else all.", show_default=False),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write plots (PNG) into this directory; the files written are listed on stderr (and under plots in --json)."),
-    protocol: str = typer.Option("auto", "--protocol", help="Policy: episodes (fixed seeds), fly-to-marker (thesis 3.5.2, the drone's nine start/goal pairs), or auto (fly-to-marker on drone-sim)."),
+    protocol: Protocol = typer.Option(Protocol.auto, "--protocol", help="Policy: episodes (fixed seeds), fly-to-marker (thesis 3.5.2, the drone's nine start/goal pairs), or auto (fly-to-marker on drone-sim)."),
     on_bad_sample: BadSample = on_bad_sample_option(),
     json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
     """Evaluate a model (filter K steps, predict open loop under the recorded actions: MSE/RMSE
     per horizon against the static baseline, calibration) or a policy (average return over
     fixed evaluation seeds, final errors, success rate)."""
-    from lssm_cli.models.checkpoint import read_checkpoint
+    from lssm_cli.run.evaluation import evaluate as run_evaluation, is_scripted  # torch: imported by the command, not by --help
 
-    scripted = str(checkpoint) in (*POLICIES, *DRONE_POLICIES) and not checkpoint.exists()
     if plots is not None:
-        check_output(plots, [None if scripted else checkpoint, *(data or [])], "update", directory=True, parents=True)
-    kind = "policy" if scripted else read_checkpoint(checkpoint).meta.get("kind")
-    if kind != "model":
-        if data and kind != "mbac-policy":
-            raise UsageError("--data is for models (and drone MBAC policies' quiver plots); a policy is evaluated in --env")
-        if split is not None:
-            raise UsageError("--split is for models evaluated on --data")
+        check_output(plots, [None if is_scripted(checkpoint) else checkpoint, *(data or [])], "update", directory=True, parents=True)
         check_plots_dir(plots)
-        _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol, data)
-        return
-    if not data:
-        raise UsageError("evaluating a model needs --data")
-    if env is not None:
-        raise UsageError("--env is for policies; a model is evaluated on --data")
-    from lssm_cli.data.sequences import Sequences
-    from lssm_cli.evaluate.model_eval import evaluate_model, prediction_examples
-    from lssm_cli.evaluate.split import evaluation_split
-    from lssm_cli.models.train import load_model
+    with progress() as bar:
+        tasks: dict[str, int] = {}
 
-    hs = _horizons(horizons)
-    check_plots_dir(plots)
-    model, meta = load_model(checkpoint)
-    every = Sequences.from_datasets(data, robot=RobotConfig.model_validate(meta["robot_config"]), on_bad_sample=on_bad_sample.value)
-    chosen = evaluation_split(every, meta, split)
-    seqs = chosen.data
-    metrics = evaluate_model(model, seqs, filter_steps=filter_steps, horizons=hs, samples=samples, seed=seed, max_windows=max_windows)
-    for warning in chosen.warnings:  # after the checks, so that an error stays one line
+        def on_progress(phase: str, done: int, total: int) -> None:
+            if phase not in tasks:
+                tasks[phase] = bar.add_task(phase, total=total, rate="")
+            bar.update(tasks[phase], completed=done)
+
+        result = run_evaluation(checkpoint, data or [], env, protocol.value, episodes, success_cm, success_deg, filter_steps,
+                                _horizons(horizons), samples, max_windows, seed, split.value if split else None, plots,
+                                on_bad_sample.value, on_progress)
+    for warning in result.warnings:  # after the work, so that an error stays one line
         stderr.print(f"warning: {warning}")
-    report_dropped(every.dropped)
-    stderr.print(chosen.describe())
-    metrics.update(checkpoint=str(checkpoint), model_kind=meta["model"], step=meta["step"], data=[str(p) for p in data],
-                   split=chosen.as_dict(), dropped_episodes=every.dropped)
-    if plots is not None:
-        from lssm_cli.evaluate.plots import plot_predictions
-
-        examples = prediction_examples(model, seqs, filter_steps=filter_steps, horizon=max(hs), samples=samples, seed=seed)
-        metrics["plots"] = [str(p) for p in plot_predictions(examples, plots, control_period=seqs.robot.control_period)]
-        report_plots(metrics["plots"])
+    m = result.metrics
+    if result.split is not None:
+        report_dropped(m["dropped_episodes"])
+        stderr.print(f"{result.split.describe()} (--split {result.split.name})")
+    if result.plots:
+        report_plots(result.plots)
     if json_out:
-        print_json(metrics)
-        return
+        print_json(m)
+    elif result.protocol == "prediction":
+        _print_model(m, filter_steps)
+    elif result.protocol == "episodes":
+        _print_episodes(m, episodes, seed)
+    else:
+        _print_flights(m)
+
+
+def _print_model(m: dict, filter_steps: int) -> None:
     out = console()
-    out.print(f"{checkpoint}: {meta['model']} at step {meta['step']}, {metrics['windows']} windows, filter {filter_steps} steps")
+    out.print(f"{m['checkpoint']}: {m['model_kind']} at step {m['step']}, {m['windows']} windows, filter {filter_steps} steps")
     t = Table(title="open-loop prediction error (normalised observations)", title_justify="left")
     for col in ("horizon", "model MSE", "static MSE", "model RMSE", "within 1 std", "within 2 std"):
         t.add_column(col)
-    cal = metrics["calibration"]
-    for h in map(str, hs):
-        t.add_row(h, f"{metrics['model']['mse'][h]:.4g}", f"{metrics['static']['mse'][h]:.4g}", f"{metrics['model']['rmse'][h]:.4g}",
+    cal = m["calibration"]
+    for h in m["model"]["mse"]:
+        t.add_row(h, f"{m['model']['mse'][h]:.4g}", f"{m['static']['mse'][h]:.4g}", f"{m['model']['rmse'][h]:.4g}",
                   f"{cal['within_1std'][h]:.2f}", f"{cal['within_2std'][h]:.2f}")
     out.print(t)
-    out.print(f"filter reconstruction MSE {metrics['filter']['mse']:.4g}; calibration ideal 0.68 / 0.95")
+    out.print(f"filter reconstruction MSE {m['filter']['mse']:.4g}; calibration ideal 0.68 / 0.95")
 
 
-def _evaluate_policy(checkpoint, scripted, env, episodes, seed, success_cm, success_deg, plots, json_out, protocol="auto", data=None) -> None:
-    from lssm_cli.models.checkpoint import read_checkpoint
-    from lssm_cli.run.policy_eval import evaluate_policy
-
-    if scripted:
-        if env is None:
-            raise UsageError(f"evaluating the {checkpoint} policy needs --env")
-        env_id = resolve_env_id(env)
-        policy = make_collection_policy(str(checkpoint), default_robot_config(env_id))
-    else:
-        meta = read_checkpoint(checkpoint).meta
-        env_id = resolve_env_id(env or meta.get("env_id") or meta.get("env") or "")
-        policy = load_policy(checkpoint, deterministic=True)
-    robot = getattr(policy, "robot_config", None)
-    if protocol not in ("auto", "episodes", "fly-to-marker"):
-        raise UsageError(f"--protocol must be auto, episodes or fly-to-marker, got {protocol!r}")
-    if protocol == "fly-to-marker" or (protocol == "auto" and env_id == DRONE_ID):
-        if env_id != DRONE_ID:
-            raise UsageError("--protocol fly-to-marker needs --env drone-sim")
-        _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out, data)
-        return
-    if data:
-        raise UsageError("--data with a policy is for the fly-to-marker quiver plot (--env drone-sim --plots DIR)")
-    e = make_env(env_id, robot_config=robot)
-    try:
-        with progress() as bar:
-            task = bar.add_task("evaluate", total=episodes, rate="")
-            summary, eps = evaluate_policy(policy, e, episodes=episodes, seed=seed, success_cm=success_cm, success_deg=success_deg,
-                                           on_episode=lambda done, ep: bar.update(task, completed=done))
-    finally:
-        e.close()
-    summary.update(policy=str(checkpoint), env=env_id)
-    if plots is not None:
-        from lssm_cli.evaluate.policy_plots import plot_returns, plot_trajectories
-
-        paths = plot_trajectories(eps, plots, robot=robot or default_robot_config(env_id))
-        metrics = Path(checkpoint).parent / "metrics.jsonl"
-        if not scripted and metrics.exists():
-            r = plot_returns(metrics, Path(plots) / "return_vs_env_steps.png")
-            paths += [r] if r else []
-        summary["plots"] = [str(p) for p in paths]
-        report_plots(summary["plots"])
-    if json_out:
-        print_json(summary)
-        return
-    line = f"{checkpoint} on {env_id}: return {summary['return_mean']:.2f} ± {summary['return_std']:.2f} over {episodes} episodes (seed {seed})"
-    if "final_position_error_cm" in summary:
-        line += f"; final position error {summary['final_position_error_cm']['mean']:.1f} cm"
-    if "final_orientation_error_deg" in summary:
-        line += f", orientation {summary['final_orientation_error_deg']['mean']:.1f} deg"
-    if "success" in summary:
-        line += f"; success {100 * summary['success']['rate']:.0f}%"
+def _print_episodes(m: dict, episodes: int, seed: int) -> None:
+    line = f"{m['policy']} on {m['env']}: return {m['return_mean']:.2f} ± {m['return_std']:.2f} over {episodes} episodes (seed {seed})"
+    if "final_position_error_cm" in m:
+        line += f"; final position error {m['final_position_error_cm']['mean']:.1f} cm"
+    if "final_orientation_error_deg" in m:
+        line += f", orientation {m['final_orientation_error_deg']['mean']:.1f} deg"
+    if "success" in m:
+        line += f"; success {100 * m['success']['rate']:.0f}%"
     console().print(line)
 
 
-def _quiver(policy, robot, data, out: Path):
-    """Figure 3.5b for an MBAC policy over ``data`` (or the datasets it was trained on, when
-    they are still there); None for other policies or without flights to average over."""
-    from lssm_cli.control.mbac import MBACRuntime
+def _print_flights(m: dict) -> None:
+    from lssm_cli.evaluate.protocols import format_stat  # torch: imported by the command, not by --help
 
-    if not isinstance(policy, MBACRuntime):
-        return None
-    if not data:
-        from lssm_cli.models.checkpoint import read_checkpoint
-
-        data = [Path(p) for p in read_checkpoint(policy.source).meta.get("datasets", []) if Path(p).exists()]
-        if not data:
-            return None
-    from lssm_cli.data.sequences import Sequences
-    from lssm_cli.evaluate.protocols import policy_quiver
-    from lssm_cli.evaluate.policy_plots import plot_policy_quiver
-
-    seqs = Sequences.from_datasets(data, robot=robot, keep_raw=True)
-    return plot_policy_quiver(policy_quiver(policy.agent, robot, seqs), out)
-
-
-def _fly_to_marker(checkpoint, policy, env_id, robot, seed, plots, json_out, data=None) -> None:
-    from lssm_cli.evaluate.protocols import format_stat as fmt
-    from lssm_cli.run.fly_to_marker import evaluate_fly_to_marker
-
-    from lssm_cli.evaluate.protocols import PAIRS
-
-    e = make_env(env_id, robot_config=robot)
-    try:
-        with progress() as bar:
-            task = bar.add_task("fly to marker", total=len(PAIRS), rate="")
-            summary, flights = evaluate_fly_to_marker(policy, e, seed=seed, on_flight=lambda done, f: bar.update(task, completed=done))
-    finally:
-        e.close()
-    summary.update(policy=str(checkpoint), env=env_id)
-    if plots is not None:
-        from lssm_cli.evaluate.policy_plots import plot_flights
-
-        summary["plots"] = [str(p) for p in plot_flights(flights, plots)]
-        quiver = _quiver(policy, robot, data, Path(plots) / "policy_quiver.png")
-        if quiver is not None:
-            summary["plots"].append(str(quiver))
-        report_plots(summary["plots"])
-    if json_out:
-        print_json(summary)
-        return
-
-    t = Table(title=f"fly to marker, yaw {'enabled' if summary['yaw'] else 'disabled'} ({summary['flights']} flights)", title_justify="left")
+    t = Table(title=f"fly to marker, yaw {'enabled' if m['yaw'] else 'disabled'} ({m['flights']} flights)", title_justify="left")
     for col in ("policy", "success rate", "time [s]", "final pos. [cm]", "final yaw [deg]", "closest [cm]"):
         t.add_column(col)
-    t.add_row(str(checkpoint), f"{100 * summary['success_rate']:.0f}%", fmt(summary["time_to_success_s"]),
-              fmt(summary["final_position_error_cm"]), fmt(summary["final_yaw_error_deg"]), fmt(summary["closest_approach_cm"]))
+    t.add_row(m["policy"], f"{100 * m['success_rate']:.0f}%", format_stat(m["time_to_success_s"]),
+              format_stat(m["final_position_error_cm"]), format_stat(m["final_yaw_error_deg"]), format_stat(m["closest_approach_cm"]))
     console().print(t)

@@ -84,10 +84,7 @@ def fit_model(
                 stderr.print(f"{out}: no checkpoint yet; starting a fresh fit")
             resume = False
         elif resume:
-            ck_meta = read_checkpoint(out).meta
-            if ck_meta.get("kind") != "model":
-                raise UsageError(f"{out}: holds a {ck_meta.get('kind')} checkpoint, not a model to resume")
-            start = int(ck_meta["step"])
+            start = read_checkpoint(out, kind="model").meta.step
         steps = start + extra_steps if extra_steps is not None else 1000 if steps is None else steps
         with progress(quiet) as bar:
             task = bar.add_task("fit-model", total=steps, completed=start, rate="")

@@ -100,7 +100,7 @@ def _print_policy(out: Console, d: dict) -> None:
         params = d["params"]
     else:
         ret = d.get("return_mean_last100")
-        out.print(f"SAC policy, {d['env_steps']} env steps ({d['episodes']} episodes), env {d['env']}, robot {d['robot']}, seed {d['seed']}"
+        out.print(f"SAC policy, {d['env_steps']} env steps ({d['episodes']} episodes), env {d['env_id']}, robot {d['robot']}, seed {d['seed']}"
                   + (f"; mean return of the last 100 training episodes {ret:.2f}" if ret is not None else ""))
         params = d["hyperparameters"]
     t = Table(title="hyperparameters", title_justify="left")

@@ -40,7 +40,8 @@ from lssm_cli.data.store import read_header
 from lssm_cli.envs import make_env, policy_defaults
 from lssm_cli.errors import ConfigError, LssmError, UsageError
 from lssm_cli.models.base import LatentModel
-from lssm_cli.models.checkpoint import CheckpointError, load_weights, read_checkpoint, save_checkpoint
+from lssm_cli.models.checkpoint import Checkpoint, CheckpointError, MBACPolicyMeta, load_weights, read_checkpoint, save_checkpoint
+from lssm_cli.models.deploy import online_filter
 from lssm_cli.models.nn import check_fits_in_memory
 from lssm_cli.models.train import load_model, recorded_model
 from lssm_cli.outputs import MetricsLog, locks_output
@@ -333,15 +334,19 @@ def data_command_range(actions: Sequence[np.ndarray], ramp: int = 0, tail: float
     return [low.tolist(), high.tolist()]
 
 
-def build_agent(meta: dict[str, Any], path: str | Path) -> MBACAgent:
+def build_agent(meta: MBACPolicyMeta, path: str | Path) -> MBACAgent:
     """An agent with the architecture the metadata of the policy checkpoint at ``path``
     describes (random weights)."""
-    model = recorded_model(meta, path, "model_fit_config", "model_dims")
+    model = recorded_model(meta.model_fit_config, meta.model_dims, path, "model_fit_config")
+    return MBACAgent(model, recorded_params(meta, path), meta.command_range)
+
+
+def recorded_params(meta: MBACPolicyMeta, path: str | Path) -> MBACParams:
+    """The ``MBACParams`` a policy checkpoint records; one line where they are damaged."""
     try:
-        params = MBACParams(**meta["params"])
+        return MBACParams(**meta.params)
     except ValidationError as e:
         raise CheckpointError(f"{path}: damaged checkpoint metadata: params: {format_validation_error(e)}") from None
-    return MBACAgent(model, params, meta.get("command_range"))
 
 
 @locks_output("out")
@@ -369,52 +374,42 @@ def fit_policy(
     out = Path(out)
     start_step, opt_state = 0, None
     if resume:
-        ck = read_checkpoint(out)
+        ck = read_checkpoint(out, kind="mbac-policy")
         meta = ck.meta
-        if meta.get("kind") != "mbac-policy":
-            raise UsageError(f"{out}: holds a {meta.get('kind')} checkpoint, not an MBAC policy to resume")
         agent = build_agent(meta, out)
-        params = MBACParams(**meta["params"])
+        params = recorded_params(meta, out)
         load_weights(agent, ck.model_state, out)
         if refresh_model:
             model, model_meta = load_model(model_path)
             load_weights(agent.model, model.state_dict(), model_path, into=f"the model inside {out}")
-            meta["model_step"] = model_meta["step"]
-        start_step, seed = int(meta["step"]), int(meta["seed"])
+            meta.model_step = model_meta.step
+        start_step, seed = meta.step, meta.seed
         opt_state = ck.optimizer_state
     else:
         defaults = policy_defaults(read_header(datasets[0]).env_id) if datasets else {}
         params = resolve_params(preset, {**defaults, **(overrides or {})})
         model, model_meta = load_model(model_path)
         agent = None  # built once the data are read (``action_range``)
-        meta = {
-            "kind": "mbac-policy",
-            "params": params.model_dump(),
-            "model_checkpoint": str(model_path),
-            "model_kind": model_meta["model"],
-            "model_fit_config": model_meta["fit_config"],
-            "model_dims": model_meta["dims"],
-            "model_step": model_meta["step"],
-            "robot_config": model_meta["robot_config"],
-            "seed": seed,
-        }
+        meta = MBACPolicyMeta(params=params.model_dump(), model_checkpoint=str(model_path), model_kind=model_meta.model,
+                              model_fit_config=model_meta.fit_config, model_dims=model_meta.dims, model_step=model_meta.step,
+                              robot_config=model_meta.robot_config, seed=seed, step=0, env_id=read_header(datasets[0]).env_id)
     if params.threads:
         torch.set_num_threads(params.threads)
     if data is None:  # read through the model's robot config (it may use a subset of the streams)
-        data = Sequences.from_datasets(datasets, robot=RobotConfig.model_validate(meta["robot_config"]),
+        data = Sequences.from_datasets(datasets, robot=meta.robot,
                                        keep_raw=params.hindsight_goals > 0, on_bad_sample=on_bad_sample)
-    if json.loads(data.robot.to_json()) != meta["robot_config"]:
+    if json.loads(data.robot.to_json()) != meta.robot_config:
         raise UsageError(f"{datasets[0]}: recorded with another robot config than the model was trained on")
-    meta.update(datasets=[str(p) for p in datasets], env_id=read_header(datasets[0]).env_id)
+    meta = meta.model_copy(update={"datasets": [str(p) for p in datasets], "env_id": read_header(datasets[0]).env_id})
     if agent is None:
         if params.action_range == "data":
-            meta["command_range"] = data_command_range(data.u, params.ramp)
-        check_fits_in_memory(lambda: MBACAgent(model, params, meta.get("command_range")), "the MBAC policy and value networks")
-        agent = MBACAgent(model, params, meta.get("command_range"))
+            meta.command_range = data_command_range(data.u, params.ramp)
+        check_fits_in_memory(lambda: MBACAgent(model, params, meta.command_range), "the MBAC policy and value networks")
+        agent = MBACAgent(model, params, meta.command_range)
     agent.model.eval()
     pool_states, pool_goals, pool_prev, pool_last = filtered_start_states(agent.model, data, params.prev_actions)
     if params.hindsight_goals > 0:
-        ach_goals, ach_ends = achieved_goal_pool(data, _achieved_goal_fn(meta["env_id"], data), getattr(agent.model.params, "init_steps", 1))
+        ach_goals, ach_ends = achieved_goal_pool(data, _achieved_goal_fn(meta.env_id, data), getattr(agent.model.params, "init_steps", 1))
     rewards_seen = np.concatenate(data.r)
     seen = (float(rewards_seen.min()), float(rewards_seen.max()))
     reward_range = seen if params.clip_reward else None
@@ -474,41 +469,45 @@ def fit_policy(
         if done % params.log_every == 0 or done == steps:
             metrics_log.append({"time": time.time(), "checkpoint": out.name, "algo": "mbac", "step": done, **last})
         if done % params.checkpoint_every == 0 or done == steps:
-            save_checkpoint(out, {**meta, "step": done, "metrics": last}, agent, _Opts())
+            save_checkpoint(out, meta.model_copy(update={"step": done, "metrics": last}), agent, _Opts())
             saved = done
     if steps <= start_step:
         if not resume:
-            save_checkpoint(out, {**meta, "step": start_step, "metrics": {}}, agent, _Opts())
+            save_checkpoint(out, meta.model_copy(update={"step": start_step, "metrics": {}}), agent, _Opts())
         elif refresh_model:  # new model weights, no policy steps: save the refreshed agent
-            save_checkpoint(out, {**meta, "step": start_step}, agent, _Opts())
-        last = dict(meta.get("metrics") or {})
+            save_checkpoint(out, meta.model_copy(update={"step": start_step}), agent, _Opts())
+        last = dict(meta.metrics)
     return PolicyFitResult(str(out), max(steps, start_step), start_step, time.perf_counter() - t0, last, data.dropped)
 
 
 class MBACRuntime:
     """An MBAC policy acting in an environment: the model's online filter gives the belief,
-    the policy acts on [belief state, goal] (collector ``CollectionPolicy`` protocol)."""
+    the policy acts on [belief state, goal] (collector ``CollectionPolicy`` protocol). The
+    filter is ``online_filter``'s: ``FastFilter`` for an SLDS-DVBF, the model's own
+    ``filter_step`` for the others or with ``fast_filter=False`` (the same states, slower)."""
 
     name = "mbac"
 
-    def __init__(self, agent: MBACAgent, robot: RobotConfig, deterministic: bool, source: str):
+    def __init__(self, agent: MBACAgent, robot: RobotConfig, deterministic: bool, source: str,
+                 meta: MBACPolicyMeta | None = None, fast_filter: bool = True):
         self.agent = agent.eval()
         self.robot_config = robot
         self.norm = Normaliser(robot)
         self.deterministic = deterministic
         self.source = source
+        self.meta = meta
+        self.filter = online_filter(agent.model, fast=fast_filter)
         self.windows = StepWindows(robot)
         self._gen = torch.Generator().manual_seed(0)
         self.reset(np.random.default_rng(0), None)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, deterministic: bool = True) -> "MBACRuntime":
-        ck = read_checkpoint(path)
-        if ck.meta.get("kind") != "mbac-policy":
-            raise UsageError(f"{path}: not an MBAC policy checkpoint")
-        agent = build_agent(ck.meta, path)
-        load_weights(agent, ck.model_state, path)
-        return cls(agent, RobotConfig.model_validate(ck.meta["robot_config"]), deterministic, str(path))
+    def from_checkpoint(cls, source: str | Path | Checkpoint, deterministic: bool = True, fast_filter: bool = True) -> "MBACRuntime":
+        """The policy of a checkpoint file, or of one already read."""
+        ck = source.expect("mbac-policy") if isinstance(source, Checkpoint) else read_checkpoint(source, kind="mbac-policy")
+        agent = build_agent(ck.meta, ck.path)
+        load_weights(agent, ck.model_state, ck.path)
+        return cls(agent, ck.meta.robot, deterministic, str(ck.path), ck.meta, fast_filter)
 
     def params(self) -> dict[str, Any]:
         return {"checkpoint": self.source, "deterministic": self.deterministic}
@@ -516,19 +515,19 @@ class MBACRuntime:
     def reset(self, rng: np.random.Generator, observation) -> None:
         self._gen.manual_seed(int(rng.integers(2**62)))
         self.windows.reset()
-        self.belief = self.agent.model.initial_belief(1)
+        self.filter.reset()
         self.prev = torch.zeros(1, self.agent.model.act_dim)
         self.window = torch.zeros(1, self.agent.prev_actions * self.agent.model.act_dim)
 
     @torch.inference_mode()
     def act(self, observation) -> np.ndarray:
         observation = self.windows(observation)
-        x = torch.as_tensor(self.norm.flatten(observation, goal=False), dtype=torch.float32).reshape(1, -1)
+        x = self.norm.flatten(observation, goal=False)
         has_goal = any(s.goal for s in self.norm.config.streams)
         g = torch.as_tensor(self.norm.flatten(observation, goal=True), dtype=torch.float32).reshape(1, -1) if has_goal else torch.zeros(1, 0)
-        self.belief = self.agent.model.filter_step(self.belief, self.prev, x)
+        state = torch.as_tensor(self.filter.step(self.prev[0].numpy(), x), dtype=torch.float32).reshape(1, -1)
         cond = self.agent.condition(g, self.window)
-        u = self.agent.act(self.belief.state, cond, self.prev, sample=not self.deterministic, generator=self._gen)
+        u = self.agent.act(state, cond, self.prev, sample=not self.deterministic, generator=self._gen)
         self.prev = u
         self.window = self.agent.shift(self.window, u)
         return self.norm.denormalise_action(u[0].numpy())

@@ -5,7 +5,7 @@ Every policy kind implements the collector's ``CollectionPolicy`` protocol
 ``act(observation) -> action`` on raw observations and physical actions, so `lssm collect
 --policy policy.ckpt` and `lssm evaluate policy.ckpt --env ...` treat them alike.
 
-Checkpoint kinds (``meta["kind"]``): ``mbac-policy`` (model-based actor-critic, carries its
+Checkpoint kinds (``meta.kind``): ``mbac-policy`` (model-based actor-critic, carries its
 filter) and ``sac-policy`` (stable-baselines3 SAC actor weights, no pickle).
 """
 
@@ -27,25 +27,20 @@ POLICY_KINDS = {
 }
 
 
-def policy_kind(path: str | Path) -> str:
-    """The kind of the checkpoint at ``path`` (``model``, ``mbac-policy``, ``sac-policy``)."""
-    from lssm_cli.models.checkpoint import read_checkpoint  # torch: only for learned policies
+def load_policy(source, deterministic: bool = True):
+    """A ``CollectionPolicy`` from a policy checkpoint (a path, or a ``Checkpoint`` already
+    read); ``deterministic`` acts with the policy's mean, else samples (exploration while
+    collecting)."""
+    from lssm_cli.models.checkpoint import Checkpoint, read_checkpoint  # torch: only for learned policies
 
-    return str(read_checkpoint(path).meta.get("kind"))
-
-
-def load_policy(path: str | Path, deterministic: bool = True):
-    """A ``CollectionPolicy`` from a policy checkpoint; ``deterministic`` acts with the
-    policy's mean, else samples (exploration while collecting)."""
-    kind = policy_kind(path)
-    if kind not in POLICY_KINDS:
-        raise UsageError(f"{path}: holds a {kind} checkpoint, not a policy")
-    module, cls = POLICY_KINDS[kind].split(":")
+    kinds = tuple(POLICY_KINDS)
+    ck = source.expect(kinds) if isinstance(source, Checkpoint) else read_checkpoint(source, kind=kinds)
+    module, cls = POLICY_KINDS[ck.meta.kind].split(":")
     try:
         runtime = getattr(importlib.import_module(module), cls)
     except ImportError as e:
-        raise LssmError(f"{path}: cannot load a {kind}: {e}") from None
-    return runtime.from_checkpoint(path, deterministic=deterministic)
+        raise LssmError(f"{ck.path}: cannot load a {ck.meta.kind}: {e}") from None
+    return runtime.from_checkpoint(ck, deterministic=deterministic)
 
 
 def make_collection_policy(name: str, robot, params: dict | None = None):

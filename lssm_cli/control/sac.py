@@ -35,7 +35,15 @@ from gymnasium import spaces
 from lssm_cli.config import Normaliser, RobotConfig
 from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
 from lssm_cli.errors import LssmError, MissingExtraError, UsageError
-from lssm_cli.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from lssm_cli.models.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    SACAction,
+    SACActor,
+    SACPolicyMeta,
+    read_checkpoint,
+    save_checkpoint,
+)
 
 KIND = "sac-policy"
 FRAME_STACK = 3
@@ -341,19 +349,17 @@ def learn_sac(
 
     actor = model.policy.actor
     returns = cb.returns
-    meta = {
-        "kind": KIND,
-        "algo": "sac",
-        "env": env_id,
-        "robot_config": json.loads(robot.to_json()),
-        "hyperparameters": hp,
-        "seed": int(seed),
-        "env_steps": trained,
-        "episodes": len(returns),
-        "return_mean_last100": float(np.mean(returns[-100:])) if returns else None,
-        "wall_time_s": wall,
-        "frame_stack": hp["frame_stack"],
-        "observation": {
+    meta = SACPolicyMeta(
+        env_id=env_id,
+        robot_config=json.loads(robot.to_json()),
+        hyperparameters=hp,
+        seed=int(seed),
+        env_steps=trained,
+        episodes=len(returns),
+        return_mean_last100=float(np.mean(returns[-100:])) if returns else None,
+        wall_time_s=wall,
+        frame_stack=hp["frame_stack"],
+        observation={
             "streams": [s.name for s in robot.streams],
             "feature_dim": venv.feature_dim,
             "dim": venv.feature_dim * hp["frame_stack"],
@@ -361,35 +367,35 @@ def learn_sac(
             "layout": "Normaliser.flatten of all streams (goal included) per frame, "
             "frames concatenated oldest first; reset fills the stack with the first frame",
         },
-        "action": {
-            "dim": int(venv.action_low.size),
-            "low": venv.action_low.tolist(),
-            "high": venv.action_high.tolist(),
-            "layout": "policy acts in [-1, 1]; physical = low + (a + 1) / 2 * (high - low)",
-        },
-        "actor": {
-            "library": "stable_baselines3",
-            "class": "stable_baselines3.sac.policies.Actor",
-            "policy": "stable_baselines3.sac.policies.SACPolicy",
-            "net_arch": list(actor.net_arch),
-            "activation": hp["activation"],
-            "obs_dim": int(venv.observation_space.shape[0]),
-            "act_dim": int(venv.action_space.shape[0]),
-            "use_sde": bool(actor.use_sde),
-            "log_std_init": float(actor.log_std_init),
-            "clip_mean": float(actor.clip_mean),
-        },
-        "library_versions": {
+        action=SACAction(
+            dim=int(venv.action_low.size),
+            low=venv.action_low.tolist(),
+            high=venv.action_high.tolist(),
+            layout="policy acts in [-1, 1]; physical = low + (a + 1) / 2 * (high - low)",
+        ),
+        actor=SACActor(
+            library="stable_baselines3",
+            class_="stable_baselines3.sac.policies.Actor",
+            policy="stable_baselines3.sac.policies.SACPolicy",
+            net_arch=list(actor.net_arch),
+            activation=hp["activation"],
+            obs_dim=int(venv.observation_space.shape[0]),
+            act_dim=int(venv.action_space.shape[0]),
+            use_sde=bool(actor.use_sde),
+            log_std_init=float(actor.log_std_init),
+            clip_mean=float(actor.clip_mean),
+        ),
+        library_versions={
             "stable_baselines3": stable_baselines3.__version__,
             "gymnasium": gymnasium.__version__,
         },
-    }
+    )
     save_checkpoint(out, meta, actor)
     return model, {
         "path": str(out),
         "env_steps": trained,
         "episodes": len(returns),
-        "return_mean": meta["return_mean_last100"],
+        "return_mean": meta.return_mean_last100,
         "wall_time_s": wall,
         "steps_per_s": trained / wall if wall > 0 else math.inf,
     }
@@ -398,23 +404,23 @@ def learn_sac(
 # ---------------------------------------------------------------------------- runtime
 
 
-def build_policy(meta: Mapping[str, Any]):
+def build_policy(meta: SACPolicyMeta):
     """An SB3 ``SACPolicy`` (eval mode, random weights) with the spaces and architecture
     of a ``sac-policy`` checkpoint's meta."""
     require_sb3()
     from stable_baselines3.sac.policies import SACPolicy
 
-    a = meta["actor"]
-    if a.get("use_sde"):
+    a = meta.actor
+    if a.use_sde:
         raise LssmError("sac-policy checkpoints with gSDE are not supported")
     policy = SACPolicy(
-        _obs_space(int(a["obs_dim"])),
-        _act_space(int(a["act_dim"])),
+        _obs_space(a.obs_dim),
+        _act_space(a.act_dim),
         lr_schedule=lambda _: 0.0,
-        net_arch=[int(n) for n in a["net_arch"]],
-        activation_fn=ACTIVATIONS[a["activation"]],
-        log_std_init=float(a["log_std_init"]),
-        clip_mean=float(a["clip_mean"]),
+        net_arch=a.net_arch,
+        activation_fn=ACTIVATIONS[a.activation],
+        log_std_init=a.log_std_init,
+        clip_mean=a.clip_mean,
     )
     policy.set_training_mode(False)
     return policy
@@ -431,29 +437,28 @@ class SACRuntime:
 
     name = "sac"
 
-    def __init__(self, policy, meta: Mapping[str, Any], deterministic: bool = True,
+    def __init__(self, policy, meta: SACPolicyMeta, deterministic: bool = True,
                  path: str | None = None):
         self.policy = policy
         self.actor = policy.actor
-        self.meta = dict(meta)
+        self.meta = meta
         self.deterministic = bool(deterministic)
         self.path = path
-        self.robot_config = RobotConfig.model_validate(meta["robot_config"])
+        self.robot_config = meta.robot
         self.normaliser = Normaliser(self.robot_config)
-        self.stack = FrameStack(int(meta["frame_stack"]))
-        self.action_low = np.asarray(meta["action"]["low"], dtype=np.float64)
-        self.action_high = np.asarray(meta["action"]["high"], dtype=np.float64)
+        self.stack = FrameStack(meta.frame_stack)
+        self.action_low = np.asarray(meta.action.low, dtype=np.float64)
+        self.action_high = np.asarray(meta.action.high, dtype=np.float64)
         self._gen = torch.Generator().manual_seed(0)
         self.last_stacked: np.ndarray | None = None
         self._fresh = False
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, deterministic: bool = True) -> "SACRuntime":
-        """Rebuild the SB3 actor from the meta and load its weights (no unpickling)."""
-        ck = read_checkpoint(path)
-        meta = ck.meta
-        if meta.get("kind") != KIND:
-            raise LssmError(f"{path}: holds a {meta.get('kind')} checkpoint, not a {KIND}")
+    def from_checkpoint(cls, source: str | Path | Checkpoint, deterministic: bool = True) -> "SACRuntime":
+        """Rebuild the SB3 actor from the meta of a checkpoint (a file, or one already read)
+        and load its weights (no unpickling)."""
+        ck = source.expect(KIND) if isinstance(source, Checkpoint) else read_checkpoint(source, kind=KIND)
+        meta, path = ck.meta, ck.path
         try:
             policy = build_policy(meta)
             policy.actor.load_state_dict(ck.model_state, strict=True)
@@ -466,7 +471,7 @@ class SACRuntime:
         return {
             "checkpoint": self.path,
             "deterministic": self.deterministic,
-            "env_steps": self.meta.get("env_steps"),
+            "env_steps": self.meta.env_steps,
         }
 
     def reset(self, rng: np.random.Generator, observation: Mapping[str, np.ndarray]) -> None:

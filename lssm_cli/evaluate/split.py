@@ -2,7 +2,7 @@
 
 A model checkpoint records its train/validation split (``sequences.split_record``: per file
 its resolved path, fingerprint, episode count and the episode numbers on each side). When
-``--data`` includes a file the model trained on (same path, or a copy: same fingerprint),
+the data include a file the model trained on (same path, or a copy: same fingerprint),
 ``val`` takes that file's validation episodes and any it gained since, ``train`` its
 training episodes; a file the model never read counts as held out whole. ``all`` takes
 every episode.
@@ -16,6 +16,7 @@ from typing import Any
 
 from lssm_cli.data.sequences import Sequences, Source
 from lssm_cli.errors import UsageError
+from lssm_cli.models.checkpoint import ModelMeta
 
 SPLITS = ("val", "train", "all")
 
@@ -35,7 +36,7 @@ class EvaluationSplit:
 
     def describe(self) -> str:
         what = {"val": "held-out (validation) episodes", "train": "training episodes", "all": "all episodes"}[self.name]
-        return f"evaluating on {what}: {self.episodes} of {self.total_episodes} (--split {self.name})"
+        return f"evaluating on {what}: {self.episodes} of {self.total_episodes}"
 
 
 def _same_file(a: str, b: str) -> bool:
@@ -52,19 +53,19 @@ def _recorded(src: Source, files: list[dict[str, Any]]) -> dict[str, Any] | None
     return None
 
 
-def evaluation_split(data: Sequences, meta: dict[str, Any], split: str | None = None) -> EvaluationSplit:
+def evaluation_split(data: Sequences, meta: ModelMeta, split: str | None = None) -> EvaluationSplit:
     """The episodes of ``data`` (``Sequences.from_datasets``) to evaluate the model of
     checkpoint metadata ``meta`` on. ``split`` None: ``val`` when ``data`` holds episodes the
     model trained on and others, else ``all`` (with a warning when it trained on them all,
     or when the checkpoint predates split records and ``data`` is its training data)."""
     if split is not None and split not in SPLITS:
-        raise UsageError(f"--split must be val, train or all, got {split!r}")
+        raise UsageError(f"split must be val, train or all, got {split!r}")
     total = len(data)
-    files = (meta.get("split") or {}).get("files")
+    files = (meta.split or {}).get("files")
     if files is None:  # a checkpoint from before split records
-        trained = [s.path for s in data.sources or [] if any(_same_file(s.path, p) for p in meta.get("datasets", []))]
+        trained = [s.path for s in data.sources or [] if any(_same_file(s.path, p) for p in meta.datasets)]
         if split in ("val", "train"):
-            raise UsageError(f"--split {split}: the checkpoint records no train/validation split (it predates them); use --split all")
+            raise UsageError(f"split {split!r}: the checkpoint records no train/validation split (it predates them); use split 'all'")
         warnings = [f"the checkpoint records no train/validation split (it predates them), so the episodes of {', '.join(trained)} "
                     "include the ones it trained on"] if trained else []
         return EvaluationSplit(data, "all", total, total, warnings)
@@ -83,11 +84,11 @@ def evaluation_split(data: Sequences, meta: dict[str, Any], split: str | None = 
     if split is None:
         split = "val" if keep["val"] and keep["train"] else "all"
         if not keep["val"]:
-            warnings.append("the model trained on every episode of --data (none held out); evaluating on all of them")
+            warnings.append("the model trained on every episode of the data (none held out); evaluating on all of them")
     if split == "all":
         return EvaluationSplit(data, "all", total, total, warnings)
     chosen = sorted(set(keep[split]))
     if not chosen:
-        raise UsageError(f"--split {split}: --data holds no {'held-out' if split == 'val' else 'training'} episodes of this model; "
-                         "use --split all")
+        raise UsageError(f"split {split!r}: the data hold no {'held-out' if split == 'val' else 'training'} episodes of this model; "
+                         "use split 'all'")
     return EvaluationSplit(data.subset(chosen), split, len(chosen), total, warnings)

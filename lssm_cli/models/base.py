@@ -34,11 +34,15 @@ class Belief:
         state: (B, state_dim) the latent state (posterior mean when filtering without noise).
         memory: model-specific recurrent tensors (LSTM cells, buffered first observations).
         t: observations consumed so far.
+        std: (B, state_dim) posterior standard deviations of the state where the model
+            computes them (SLDS-DVBF from step init_steps on: q(z_t), and q(s_t) for
+            Gaussian switching, NaN for Concrete), else None.
     """
 
     state: Tensor
     memory: tuple[Tensor, ...] = field(default_factory=tuple)
     t: int = 0
+    std: Tensor | None = None
 
 
 class ModelParams(BaseModel):

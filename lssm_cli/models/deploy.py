@@ -1,4 +1,5 @@
-"""A fast online filter for deploying a trained SLDS-DVBF on a robot.
+"""The online filter a policy runs in an environment: fast for an SLDS-DVBF, the model's
+own ``filter_step`` otherwise (``online_filter``).
 
 ``SLDSDVBF.filter_step`` at batch 1 spends almost all of its time in per-call overhead of
 small torch ops (about 340 us per step for the small preset on one CPU core). ``FastFilter``
@@ -22,10 +23,14 @@ the torch model, whose belief is then taken over.
 Usage::
 
     model, _ = load_model("model.pt")
-    filt = FastFilter.from_model(model)
+    filt = online_filter(model)          # FastFilter, or ReferenceFilter for an RSSM / LSTM
     filt.reset()
     state = filt.step(None, x0)          # [z, s] after the first observation
     state = filt.step(u0, x1)            # u0: the action applied after observing x0
+
+Three filter steps exist, one per purpose: the reference recursion (``SLDSDVBF.fuse_step``
+in ``filter`` / ``filter_step``), the fused batched loops of training and batched filtering
+(``slds_fused``), and this runtime one; the tests hold them equal.
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ import numpy as np
 import torch
 
 from lssm_cli.errors import UsageError
-from lssm_cli.models.base import Belief
+from lssm_cli.models.base import Belief, LatentModel
 from lssm_cli.models.slds import MIN_VAR, SLDSDVBF
 
 
@@ -276,6 +281,18 @@ class FastFilter:
         """Forget the episode: the next ``step`` is the first observation."""
         self.t = 0
         self._belief: Belief | None = self.model.initial_belief(1)
+        self._steady = False  # whether the last step ran here (and left its variances)
+
+    @property
+    def posterior_std(self) -> np.ndarray | None:
+        """Standard deviations of q(z_t) and (Gaussian switching) q(s_t) after the last step,
+        NaN for Concrete s, as ``Belief.std``; None in the buffer phase. The fused posterior
+        variance is v_meas v / (v_meas + v) = v_meas k with the gain k of the last step."""
+        if not self._steady:
+            return None
+        z_std = np.sqrt(self.z_meas_var * self.tmp_z2)
+        s_std = np.full(self.dims["s"], np.nan, self.dtype) if self.concrete else np.sqrt(self.sw_v_meas * self.tmp_s2)
+        return np.concatenate([z_std, s_std])
 
     @property
     def state(self) -> np.ndarray:
@@ -304,6 +321,7 @@ class FastFilter:
         self._s_posterior()
         self._z_posterior()
         self.t += 1
+        self._steady = True
         return self.v_state.copy()
 
     # -- the steps of one filter step ----------------------------------------------------
@@ -316,6 +334,7 @@ class FastFilter:
         with torch.inference_mode():
             self._belief = m.filter_step(self._belief, u_t, x_t, sample=False)
         self.t = self._belief.t
+        self._steady = False
         state = self._belief.state[0].numpy().astype(self.dtype)
         if self.t == self.k:  # steady state from now on: the belief moves into the buffers
             h, c = self._belief.memory
@@ -420,3 +439,45 @@ def _softmax(logits: np.ndarray, out: np.ndarray) -> None:
     np.subtract(logits, logits.max(), out=out)
     np.exp(out, out=out)
     out /= np.add.reduce(out)
+
+
+class ReferenceFilter:
+    """The model's own noise-free ``filter_step`` at batch 1 behind ``FastFilter``'s
+    interface (``reset``, ``step(u_prev, x) -> state``, ``state``, ``posterior_std``): the
+    online filter of the models ``FastFilter`` does not cover (RSSM, LSTM)."""
+
+    def __init__(self, model: LatentModel):
+        self.model = model.eval()
+        self.reset()
+
+    def reset(self) -> None:
+        self._belief = self.model.initial_belief(1)
+
+    @property
+    def t(self) -> int:
+        return self._belief.t
+
+    @property
+    def state(self) -> np.ndarray:
+        return self._belief.state[0].numpy()
+
+    @property
+    def posterior_std(self) -> np.ndarray | None:
+        return None if self._belief.std is None else self._belief.std[0].numpy()
+
+    def step(self, u_prev, x) -> np.ndarray:
+        m = self.model
+        x_t = torch.as_tensor(np.asarray(x, np.float32)).view(1, m.obs_dim)
+        u_t = torch.zeros(1, m.act_dim) if u_prev is None else torch.as_tensor(np.asarray(u_prev, np.float32)).view(1, m.act_dim)
+        with torch.inference_mode():
+            self._belief = m.filter_step(self._belief, u_t, x_t, sample=False)
+        return self.state
+
+
+def online_filter(model: LatentModel, fast: bool = True) -> FastFilter | ReferenceFilter:
+    """The filter a policy acting in an environment runs: ``FastFilter`` for an SLDS-DVBF
+    with a forward q_meas(s) (about 23 us a step instead of 280-320), ``ReferenceFilter``
+    for every other model (RSSM, LSTM) or with ``fast=False``."""
+    if fast and isinstance(model, SLDSDVBF) and model.params.s_meas == "forward":
+        return FastFilter(model)
+    return ReferenceFilter(model)

@@ -381,11 +381,12 @@ class SLDSDVBF(LatentModel):
         consts = self.window_constants()
         g_u = self.action_term(u_prev, consts)
         noise = (self._noise(s.shape, s), torch.randn_like(z)) if sample else (None, None)
-        z, s, _ = self.fuse_step(
+        z, s, stats = self.fuse_step(
             z, s, u_prev, (z_meas[0][:, 0], z_meas[1][:, 0]), (s_meas[0][:, 0], s_meas[1][:, 0]), g_u, consts,
             first=t == 1, s_noise=noise[0], z_noise=noise[1],
         )
-        return Belief(state=torch.cat([z, s], -1), memory=(h, c), t=t + 1)
+        s_std = torch.full_like(s, math.nan) if self.concrete else stats[5][1].sqrt()
+        return Belief(state=torch.cat([z, s], -1), memory=(h, c), t=t + 1, std=torch.cat([stats[1].sqrt(), s_std], -1))
 
     def imagine(self, state: Tensor, u: Tensor, sample: bool = True) -> Tensor:
         """Prior step: s_{t+1} ~ p(s | s_t, z_t, u_t), z_{t+1} ~ N(A(s) z + B(s) u, Q_gen(s))."""

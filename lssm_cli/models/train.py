@@ -27,7 +27,15 @@ from lssm_cli.data.sequences import Sequences, split_record
 from lssm_cli.errors import ConfigError, LssmError, MissingExtraError, UsageError
 from lssm_cli.models import model_class
 from lssm_cli.models.base import LatentModel
-from lssm_cli.models.checkpoint import CheckpointError, load_weights, read_checkpoint, save_checkpoint
+from lssm_cli.models.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    ModelDims,
+    ModelMeta,
+    load_weights,
+    read_checkpoint,
+    save_checkpoint,
+)
 from lssm_cli.models.nn import check_fits_in_memory
 from lssm_cli.outputs import MetricsLog, locks_output
 
@@ -135,53 +143,43 @@ def build_model(config: FitConfig, obs_dim: int, act_dim: int, goal_dim: int) ->
     return cls(params, obs_dim, act_dim, goal_dim)
 
 
-def model_meta(config: FitConfig, robot: RobotConfig, model: LatentModel) -> dict[str, Any]:
+def model_meta(config: FitConfig, robot: RobotConfig, model: LatentModel, **fields: Any) -> ModelMeta:
+    """The checkpoint metadata of ``model`` fitted with ``config``; ``fields``: the rest of
+    ``ModelMeta`` (seed, step, datasets, ...)."""
     params, train = config.resolve()
-    return {
-        "kind": "model",
-        "model": config.model,
-        "fit_config": config.model_dump(),
-        "params": params.model_dump(),
-        "train": train.model_dump(),
-        "dims": {"obs": model.obs_dim, "act": model.act_dim, "goal": model.goal_dim, "state": model.state_dim},
-        "robot_config": json.loads(robot.to_json()),
-    }
+    dims = ModelDims(obs=model.obs_dim, act=model.act_dim, goal=model.goal_dim, state=model.state_dim)
+    return ModelMeta(model=config.model, fit_config=config.model_dump(), params=params.model_dump(), train=train.model_dump(),
+                     dims=dims, robot_config=json.loads(robot.to_json()), **fields)
 
 
-def recorded_fit_config(meta: dict[str, Any], path: str | Path, key: str = "fit_config") -> FitConfig:
-    """The ``FitConfig`` a checkpoint's metadata records under ``key``, validated; one line
-    where it does not describe a model."""
+def recorded_fit_config(recorded: dict[str, Any], path: str | Path, what: str = "fit_config") -> FitConfig:
+    """The ``FitConfig`` a checkpoint records (``recorded``, under ``what``), validated; one
+    line where it does not describe a model."""
     try:
-        config = FitConfig(**meta[key])
+        config = FitConfig(**recorded)
         config.resolve()
     except ValidationError as e:
-        raise CheckpointError(f"{path}: damaged checkpoint metadata: {key}: {format_validation_error(e)}") from None
+        raise CheckpointError(f"{path}: damaged checkpoint metadata: {what}: {format_validation_error(e)}") from None
     except (UsageError, TypeError) as e:
-        raise CheckpointError(f"{path}: damaged checkpoint metadata: {key}: {e}") from None
+        raise CheckpointError(f"{path}: damaged checkpoint metadata: {what}: {e}") from None
     return config
 
 
-def recorded_model(meta: dict[str, Any], path: str | Path, key: str = "fit_config", dims: str = "dims") -> LatentModel:
-    """The model (random weights) whose architecture a checkpoint's metadata records under
-    ``key`` and ``dims``; one line where they do not describe one."""
-    config = recorded_fit_config(meta, path, key)
-    d = meta[dims]
-    try:
-        return build_model(config, int(d["obs"]), int(d["act"]), int(d["goal"]))
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: damaged checkpoint metadata: {dims}: {type(e).__name__}: {e}") from None
+def recorded_model(recorded: dict[str, Any], dims: ModelDims, path: str | Path, what: str = "fit_config") -> LatentModel:
+    """The model (random weights) of the ``FitConfig`` a checkpoint records (``recorded``,
+    under ``what``) for ``dims``; one line where they do not describe one."""
+    config = recorded_fit_config(recorded, path, what)
+    return build_model(config, dims.obs, dims.act, dims.goal)
 
 
-def load_model(path: str | Path) -> tuple[LatentModel, dict[str, Any]]:
-    """A trained model (eval mode) and its checkpoint metadata."""
-    ck = read_checkpoint(path)
-    meta = ck.meta
-    if meta.get("kind") != "model":
-        raise UsageError(f"{path}: holds a {meta.get('kind')} checkpoint, not a model")
-    model = recorded_model(meta, path)
-    load_weights(model, ck.model_state, path)
+def load_model(source: str | Path | Checkpoint) -> tuple[LatentModel, ModelMeta]:
+    """A trained model (eval mode) and its checkpoint metadata, from a checkpoint file or
+    one already read."""
+    ck = source.expect("model") if isinstance(source, Checkpoint) else read_checkpoint(source, kind="model")
+    model = recorded_model(ck.meta.fit_config, ck.meta.dims, ck.path)
+    load_weights(model, ck.model_state, ck.path)
     model.eval()
-    return model, meta
+    return model, ck.meta
 
 
 @dataclass
@@ -261,15 +259,12 @@ def fit(
     out = Path(out)
     start_step, optimizer_state, rng_state, np_state = 0, None, None, None
     if resume:
-        ck = read_checkpoint(out)
-        if ck.meta.get("kind") != "model":
-            raise UsageError(f"{out}: holds a {ck.meta.get('kind')} checkpoint, not a model to resume")
-        config = recorded_fit_config(ck.meta, out)
-        start_step = int(ck.meta["step"])
-        seed = int(ck.meta["seed"])
+        ck = read_checkpoint(out, kind="model")
+        config = recorded_fit_config(ck.meta.fit_config, out)
+        start_step, seed = ck.meta.step, ck.meta.seed
         optimizer_state, rng_state = ck.optimizer_state, ck.rng_state
-        np_state = ck.meta.get("numpy_rng")
-        robot = RobotConfig.model_validate(ck.meta["robot_config"])
+        np_state = ck.meta.numpy_rng
+        robot = ck.meta.robot
     params, train = config.resolve()
     if data is None:  # the raw episodes too when relabelling recomputes rewards from them
         data = Sequences.from_datasets(datasets, robot=robot, keep_raw=train.relabel_goals > 0, on_bad_sample=on_bad_sample)
@@ -291,9 +286,8 @@ def fit(
             torch.set_rng_state(rng_state)
         if np_state is not None:
             rng.bit_generator.state = np_state
-    meta = model_meta(config, data.robot, model)
-    meta.update(seed=seed, datasets=[str(p) for p in datasets], train_episodes=len(train_data), val_episodes=len(val_data),
-                split=split_record(train_data, val_data))
+    meta = model_meta(config, data.robot, model, seed=seed, step=start_step, datasets=[str(p) for p in datasets],
+                      train_episodes=len(train_data), val_episodes=len(val_data), split=split_record(train_data, val_data))
     writer = _tensorboard(tensorboard)
     if steps < start_step:
         raise UsageError(f"--steps {steps} is below the checkpoint's step {start_step}")
@@ -306,7 +300,7 @@ def fit(
     saved = [start_step if resume else None]  # the step of this fit's checkpoint at ``out``
 
     def checkpoint(step: int, val: dict[str, float]) -> None:
-        save_checkpoint(out, {**meta, "step": step, "val": val, "numpy_rng": rng.bit_generator.state}, model, opt)
+        save_checkpoint(out, meta.model_copy(update={"step": step, "val": val, "numpy_rng": rng.bit_generator.state}), model, opt)
         saved[0] = step
 
     if train.relabel_goals > 0 and make_relabeller is None:
@@ -355,7 +349,7 @@ def fit(
     if steps == start_step and not resume:
         checkpoint(steps, val)
     if steps == start_step and resume:  # nothing to train: keep the checkpoint as it is
-        val = ck.meta.get("val") or {}
+        val = ck.meta.val
         last = {}
     if writer is not None:
         writer.close()

@@ -188,7 +188,7 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
             steps_now = read_header(data).total_steps
             buffer = seqs.latest(params.buffer_capacity)
             model_target = params.initial_model_steps + (cycle + 1) * params.iterations
-            model_step = int(read_checkpoint(model_ckpt).meta["step"]) if model_ckpt.exists() else 0
+            model_step = read_checkpoint(model_ckpt, kind="model").meta.step if model_ckpt.exists() else 0
             if model_step < model_target:
                 fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists(), data=buffer,
                     on_step=progress(f"cycle {cycle}: fit model", model_target), make_relabeller=env_relabeller)

@@ -47,8 +47,8 @@ def test_config_file_and_overrides(tmp_path, dataset):
     r = invoke("fit-model", dataset, "--out", out, "--steps", 3, "--config", cfg, "--set", "num_systems=3", "-q")
     assert r.exit_code == 0, r.output
     meta = read_checkpoint(out).meta
-    assert meta["params"]["switching"] == "concrete" and meta["params"]["z_dim"] == 6 and meta["params"]["num_systems"] == 3
-    assert meta["train"]["batch_size"] == 4
+    assert meta.params["switching"] == "concrete" and meta.params["z_dim"] == 6 and meta.params["num_systems"] == 3
+    assert meta.train["batch_size"] == 4
 
 
 @pytest.mark.parametrize(
@@ -133,13 +133,13 @@ def test_resume_after_sigkill(tmp_path, dataset):
         time.sleep(0.1)
         if out.exists():
             try:
-                step = read_checkpoint(out).meta["step"]
+                step = read_checkpoint(out).meta.step
             except Exception:  # noqa: BLE001
                 pass
     p.send_signal(signal.SIGKILL)
     p.wait(10)
     assert step >= 10, p.stderr.read().decode()
-    last = read_checkpoint(out).meta["step"]
+    last = read_checkpoint(out).meta.step
     assert last >= step and last % 5 == 0
     r = subprocess.run([sys.executable, "-m", "lssm_cli", "fit-model", str(dataset), "--out", str(out), "--resume",
                         "--extra-steps", "5", "--json"], env=env, capture_output=True, text=True)
@@ -232,7 +232,7 @@ def test_resume_without_a_checkpoint_starts_a_fresh_fit(tmp_path, dataset):
     assert json.loads(r.stdout)["steps"] == 3 and json.loads(r.stdout)["resumed_from"] == 0
     r = invoke("fit-model", dataset, "--out", out, "--resume", "--extra-steps", 3, "--json")
     assert r.exit_code == 0, r.output
-    assert "fresh" not in r.stderr and json.loads(r.stdout)["resumed_from"] == 3 and read_checkpoint(out).meta["step"] == 6
+    assert "fresh" not in r.stderr and json.loads(r.stdout)["resumed_from"] == 3 and read_checkpoint(out).meta.step == 6
 
 
 def test_an_unwritable_directory_is_refused_before_training(tmp_path, dataset, monkeypatch):

@@ -135,7 +135,7 @@ def test_info_text_on_policy_checkpoints_and_wrong_kinds(pipeline, tmp_path):
     r = invoke("fit-policy", d / "p.ckpt", "--data", d / "d.h5", "--out", tmp_path / "q.ckpt", "--steps", 1)
     assert r.exit_code == 2 and "not a model" in r.output
     r = invoke("evaluate", d / "p.ckpt", "--data", d / "d.h5")
-    assert r.exit_code == 2 and "--data with a policy is for the fly-to-marker quiver" in r.output
+    assert r.exit_code == 2 and "datasets with a policy are for the fly-to-marker quiver" in r.output
     r = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", tmp_path / "no" / "q.ckpt", "--steps", 1)
     assert r.exit_code == 2 and "does not exist" in r.output
     r = invoke("train", "--env", "point-mass", "--out", d / "d.h5")

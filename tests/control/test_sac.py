@@ -54,7 +54,7 @@ def test_train_uses_table_a5_and_exact_budget(trained):
     assert model.policy.actor.net_arch == [32, 32]
     assert model.observation_space.shape == (3 * FEATURES,)
     assert np.all(model.action_space.low == -1) and np.all(model.action_space.high == 1)
-    hp = read_checkpoint(path).meta["hyperparameters"]
+    hp = read_checkpoint(path).meta.hyperparameters
     assert hp["train_freq"] == 200 and hp["gradient_steps"] == 100
     # the last, shorter round (100 steps) got proportionally fewer updates
     assert model.train_freq.unit == TrainFrequencyUnit.STEP
@@ -78,16 +78,16 @@ def test_defaults_are_table_a5():
 
 def test_checkpoint_meta(trained):
     _, _, path, _ = trained
-    meta = read_checkpoint(path).meta
-    assert meta["kind"] == "sac-policy"
-    assert meta["env"] == "lssm/PandaReach-v0"
-    assert meta["robot_config"] == json.loads(default_robot_config("panda-sim").to_json())
-    assert meta["frame_stack"] == 3 and meta["env_steps"] == STEPS
-    assert meta["observation"]["dim"] == 3 * meta["observation"]["feature_dim"] == 3 * FEATURES
-    assert meta["action"]["low"] == [-0.6] * 7 and meta["action"]["high"] == [0.6] * 7
-    assert meta["actor"]["net_arch"] == [32, 32] and meta["actor"]["obs_dim"] == 75
-    assert meta["wall_time_s"] > 0
-    json.dumps(meta)  # plain JSON
+    meta = read_checkpoint(path, kind="sac-policy").meta
+    assert meta.kind == "sac-policy"
+    assert meta.env_id == "lssm/PandaReach-v0"
+    assert meta.robot_config == json.loads(default_robot_config("panda-sim").to_json())
+    assert meta.frame_stack == 3 and meta.env_steps == STEPS
+    assert meta.observation["dim"] == 3 * meta.observation["feature_dim"] == 3 * FEATURES
+    assert meta.action.low == [-0.6] * 7 and meta.action.high == [0.6] * 7
+    assert meta.actor.net_arch == [32, 32] and meta.actor.obs_dim == 75
+    assert meta.wall_time_s > 0
+    json.dumps(meta.model_dump(by_alias=True))  # plain JSON
 
 
 def test_wrapper_stacks_and_scales(one_thread):
@@ -187,14 +187,14 @@ def test_pickled_payloads_are_refused(trained, tmp_path):
     model, _, path, _ = trained
     meta = read_checkpoint(path).meta
     evil = tmp_path / "evil.ckpt"
-    torch.save({"meta": json.dumps(meta), "model": {"w": _Payload()}, "optimizer": None}, evil)
+    torch.save({"meta": json.dumps(meta.model_dump(by_alias=True)), "model": {"w": _Payload()}, "optimizer": None}, evil)
     with pytest.raises(CheckpointError, match="pickled"):
         read_checkpoint(evil)
     with pytest.raises(CheckpointError):
         load_policy(evil)
     # a whole pickled SB3 actor module instead of its state dict
     whole = tmp_path / "module.ckpt"
-    torch.save({"meta": json.dumps(meta), "model": model.policy.actor}, whole)
+    torch.save({"meta": json.dumps(meta.model_dump(by_alias=True)), "model": model.policy.actor}, whole)
     with pytest.raises(CheckpointError, match="pickled"):
         read_checkpoint(whole)
     # SB3's own cloudpickle zip
@@ -207,7 +207,7 @@ def test_pickled_payloads_are_refused(trained, tmp_path):
 def test_architecture_mismatch_is_a_checkpoint_error(trained, tmp_path):
     model, _, path, _ = trained
     meta = read_checkpoint(path).meta
-    meta["actor"]["net_arch"] = [64, 64]
+    meta.actor.net_arch = [64, 64]
     bad = tmp_path / "bad.ckpt"
     save_checkpoint(bad, meta, model.policy.actor)
     with pytest.raises(CheckpointError, match="damaged sac-policy"):

@@ -71,8 +71,8 @@ def test_model_policy_and_fly_to_marker_through_the_cli(drone_data, tmp_path):
     from lssm_cli.models.checkpoint import read_checkpoint
 
     meta = read_checkpoint(policy).meta
-    assert meta["params"]["prev_actions"] == 2  # eq. 3.14 by the env's default
-    assert meta["robot_config"]["name"] == "drone-mocapvel"
+    assert meta.params["prev_actions"] == 2  # eq. 3.14 by the env's default
+    assert meta.robot.name == "drone-mocapvel"
     from lssm_cli.control.runtime import load_policy
     from lssm_cli.run.fly_to_marker import PAIRS, evaluate_fly_to_marker
 

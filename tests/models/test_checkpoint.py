@@ -1,11 +1,23 @@
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from pydantic import ValidationError
 
-from lssm_cli.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from lssm_cli.models.checkpoint import (
+    FORMAT_VERSION,
+    CheckpointError,
+    CheckpointKindError,
+    MBACPolicyMeta,
+    ModelDims,
+    ModelMeta,
+    SACPolicyMeta,
+    read_checkpoint,
+    save_checkpoint,
+)
 from lssm_cli.models.train import FitConfig, fit, load_model
 
 torch.set_num_threads(1)
@@ -28,13 +40,18 @@ def test_malicious_pickle_is_refused(tmp_path):
     assert not target.exists()
 
 
-def test_not_a_checkpoint_and_newer_version(tmp_path):
+def _model_meta(robot, **over) -> ModelMeta:
+    return ModelMeta(model="slds-dvbf", fit_config={}, dims=ModelDims(obs=2, act=2, goal=0, state=2), step=0, seed=0,
+                     robot_config=json.loads(robot.to_json()), **over)
+
+
+def test_not_a_checkpoint_and_newer_version(tmp_path, panda_config):
     p = tmp_path / "x.ckpt"
     p.write_bytes(b"garbage")
     with pytest.raises(CheckpointError, match="not an lssm checkpoint"):
         read_checkpoint(p)
     model = torch.nn.Linear(2, 2)
-    save_checkpoint(p, {"kind": "model"}, model)
+    save_checkpoint(p, _model_meta(panda_config), model)
     blob = torch.load(p, weights_only=True)
     meta = json.loads(blob["meta"])
     meta["format_version"] = 99
@@ -44,6 +61,68 @@ def test_not_a_checkpoint_and_newer_version(tmp_path):
         read_checkpoint(p)
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         read_checkpoint(tmp_path / "missing.ckpt")
+
+
+V1 = Path(__file__).parent / "data"
+"""Metadata of checkpoints written by lssm 0.1.0 in format version 1 (a 2-step point-mass
+fit-model, fit-policy and SAC run), as they were stored."""
+
+
+def _old_checkpoint(path: Path, kind: str, weights=None) -> Path:
+    """A checkpoint file as format version 1 wrote it, with the recorded v1 metadata."""
+    torch.save({"meta": (V1 / f"v1-{kind}.json").read_text(), "model": weights or {}, "optimizer": None,
+                "rng": torch.get_rng_state()}, path)
+    return path
+
+
+@pytest.mark.parametrize("kind, typ", [("model", ModelMeta), ("mbac-policy", MBACPolicyMeta), ("sac-policy", SACPolicyMeta)])
+def test_version_1_checkpoints_are_read_in_the_current_layout(tmp_path, kind, typ):
+    ck = read_checkpoint(_old_checkpoint(tmp_path / "old.ckpt", kind), kind=kind)
+    meta = ck.meta
+    assert type(meta) is typ and meta.kind == kind and meta.format_version == 1 < FORMAT_VERSION
+    assert meta.robot.name == "point-mass" and meta.seed == 0
+    if kind != "model":  # v1 sac-policy checkpoints named it "env"
+        assert meta.env_id == "lssm/PointMass-v0"
+    if kind == "sac-policy":
+        assert meta.actor.obs_dim == 6 and meta.actor.class_ == "stable_baselines3.sac.policies.Actor"
+        assert "env" not in meta.model_dump()
+
+
+def test_a_checkpoint_of_another_kind_is_refused_in_one_line(tmp_path):
+    for kind, wanted, what in [("mbac-policy", "model", "a model"), ("model", "mbac-policy", "an MBAC policy"),
+                               ("model", ("mbac-policy", "sac-policy"), "a policy"), ("sac-policy", "mbac-policy", "an MBAC policy")]:
+        path = _old_checkpoint(tmp_path / "m.ckpt", kind)
+        with pytest.raises(CheckpointKindError) as e:
+            read_checkpoint(path, kind=wanted)
+        assert str(e.value) == f"{path}: holds a {kind} checkpoint, not {what}"
+        assert e.value.exit_code == 2
+        assert read_checkpoint(path).expect(kind).meta.kind == kind
+        with pytest.raises(CheckpointKindError, match=f"not {what}"):
+            read_checkpoint(path).expect(wanted)
+
+
+@pytest.mark.filterwarnings("ignore:Pydantic serializer warnings")
+def test_metadata_is_typed_on_both_sides(tmp_path, panda_config):
+    p = tmp_path / "m.ckpt"
+    model = torch.nn.Linear(2, 2)
+    save_checkpoint(p, _model_meta(panda_config, val={"elbo": float("nan")}), model)
+    meta = read_checkpoint(p).meta
+    assert isinstance(meta, ModelMeta) and meta.format_version == FORMAT_VERSION and meta.saved_at and meta.torch_version
+    assert np.isnan(meta.val["elbo"])  # NaN survives as in version 1 (not turned into null)
+    with pytest.raises(ValidationError):  # a typo while building the metadata is caught before writing
+        save_checkpoint(p, _model_meta(panda_config).model_copy(update={"step": "3"}), model)
+    with pytest.raises(ValidationError):
+        ModelMeta(**_model_meta(panda_config).model_dump(), stepp=3)
+    blob = torch.load(p, weights_only=True)
+    raw = json.loads(blob["meta"])
+    for change, message in [({"unknown": 1}, "unexpected key 'unknown'"), ({"kind": "explorer"}, "unknown checkpoint kind 'explorer'"),
+                            ({"dims": {**raw["dims"], "obs": 2.5}}, "'dims.obs' is not a JSON int"),
+                            ({"robot_config": {**raw["robot_config"], "control_period": 0}}, "robot_config: control_period"),
+                            ({"format_version": "2"}, "no 'format_version'")]:
+        torch.save({**blob, "meta": json.dumps({**raw, **change})}, p)
+        with pytest.raises(CheckpointError) as e:
+            read_checkpoint(p)
+        assert message in str(e.value) and "\n" not in str(e.value)
 
 
 @pytest.fixture
@@ -58,7 +137,7 @@ def test_fit_save_load_round_trip(tmp_path, tiny_dataset, kind):
     r = fit([tiny_dataset], out, cfg, steps=10, seed=0)
     assert r.steps == 10 and r.train_episodes == 5 and r.val_episodes == 1
     model, meta = load_model(out)
-    assert meta["step"] == 10 and meta["model"] == kind and meta["robot_config"]["name"] == "panda-sim"
+    assert meta.step == 10 and meta.model == kind and meta.robot.name == "panda-sim"
     lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == [5, 10] and "val_elbo" in lines[-1]
     # resuming to the same total is a no-op that keeps the weights
@@ -96,7 +175,7 @@ def test_a_resumed_fit_logs_each_step_once(tmp_path, tiny_dataset):
 
     with pytest.raises(KeyboardInterrupt):
         fit([tiny_dataset], out, cfg, steps=20, seed=0, on_step=kill_at_9)
-    assert read_checkpoint(out).meta["step"] == 5
+    assert read_checkpoint(out).meta.step == 5
     log = tmp_path / "metrics.jsonl"
     assert [json.loads(x)["step"] for x in log.read_text().splitlines()] == [2, 4, 6, 8]
     with open(log, "a") as f:  # another checkpoint's records in the same folder stay

@@ -91,7 +91,7 @@ def test_train_fits_on_a_replay_buffer_of_the_latest_steps(tmp_path):
     meta = read_checkpoint(out / "model.ckpt").meta  # the last fit ran on the final dataset
     buffer = seqs.latest(60)
     assert len(buffer) < len(seqs) and buffer.num_steps <= 60
-    assert meta["train_episodes"] + meta["val_episodes"] == len(buffer)
+    assert meta.train_episodes + meta.val_episodes == len(buffer)
 
 
 def test_train_passes_policy_settings_and_refuses_bad_ones(tmp_path):
@@ -101,7 +101,7 @@ def test_train_passes_policy_settings_and_refuses_bad_ones(tmp_path):
     r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "100", "-q",
                             *SETTINGS, "--set", 'policy={"horizon": 3, "gamma": 0.9}'])
     assert r.exit_code == 0, r.output
-    params = read_checkpoint(out / "policy.ckpt").meta["params"]
+    params = read_checkpoint(out / "policy.ckpt").meta.params
     assert params["horizon"] == 3 and params["gamma"] == 0.9
     r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(tmp_path / "bad"), "--env-steps", "100",
                             *SETTINGS, "--set", 'policy={"horizon": 0}'])
@@ -124,8 +124,8 @@ def test_train_on_drone_sim_starts_from_pid_flights_and_reads_through_a_config(t
     h = read_header(out / "data.h5")
     assert [c["policy"] for c in h.collections] == ["pid", "mbac"] and h.total_steps == 2 * 833
     meta = read_checkpoint(out / "model.ckpt").meta
-    assert meta["robot_config"]["name"] == "drone-mocap" and meta["fit_config"]["params"]["z_dim"] == 4
-    assert read_checkpoint(out / "policy.ckpt").meta["params"]["prev_actions"] == 2
+    assert meta.robot.name == "drone-mocap" and meta.fit_config["params"]["z_dim"] == 4
+    assert read_checkpoint(out / "policy.ckpt").meta.params["prev_actions"] == 2
 
 
 def test_train_keeps_to_its_budget_and_ends_with_a_summary(tmp_path):
