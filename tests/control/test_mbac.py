@@ -18,6 +18,7 @@ from lssm_cli.envs import default_robot_config, make_env
 from lssm_cli.models.slds import SLDSDVBF, SLDSParams
 from lssm_cli.models.train import FitConfig, fit
 from lssm_cli.run.collect import CollectSpec, collect, episode_seeds, run_episode
+from lssm_cli.run.policy_eval import evaluate_policy
 
 torch.set_num_threads(1)
 
@@ -263,3 +264,62 @@ def test_clipped_rollout_rewards_stay_in_the_range_seen():
     _, _, clipped, _ = imagine_rollout(agent, z0, goal, horizon=4, reward_range=(lo, hi))
     assert float(clipped.detach().min()) >= lo and float(clipped.detach().max()) <= hi
     torch.testing.assert_close(clipped, free.clamp(lo, hi))
+
+
+@pytest.mark.parametrize("over", [{}, {"switching": "concrete", "init_steps": 3}], ids=["gaussian", "concrete-init3"])
+def test_a_policy_acts_through_the_fast_filter_as_through_the_reference_filter(tmp_path, mbac_checkpoint, over):
+    """collect --policy -p deterministic=1 and evaluate: the same actions as filter_step's."""
+    from lssm_cli.control.runtime import make_collection_policy
+    from lssm_cli.models.deploy import FastFilter, ReferenceFilter
+
+    path = mbac_checkpoint(tmp_path / "p.ckpt", **over)
+    fast = make_collection_policy(str(path), default_robot_config("panda-sim"), {"deterministic": "1"})
+    ref = MBACRuntime.from_checkpoint(path, deterministic=True, fast_filter=False)
+    assert isinstance(fast.filter, FastFilter) and isinstance(ref.filter, ReferenceFilter)
+    env = make_env("panda-sim")
+    worst, moved = 0.0, 0.0
+    for i in range(2):
+        seed, _ = episode_seeds(0, i)
+        obs, _ = env.reset(seed=seed)
+        fast.reset(np.random.default_rng(i), obs)
+        ref.reset(np.random.default_rng(i), obs)
+        for _ in range(30):
+            a, b = fast.act(obs), ref.act(obs)
+            worst, moved = max(worst, float(np.abs(a - b).max())), max(moved, float(np.abs(a).max()))
+            obs, *_ = env.step(a.astype(np.float32))
+    env.close()
+    assert worst < 1e-5 and moved > 1e-2, (worst, moved)
+
+
+@pytest.mark.parametrize("model", ["rssm", "lstm"])
+def test_models_without_a_fast_filter_act_through_filter_step(tmp_path, mbac_checkpoint, model):
+    from lssm_cli.control.runtime import load_policy
+    from lssm_cli.models.deploy import ReferenceFilter
+
+    policy = load_policy(mbac_checkpoint(tmp_path / "p.ckpt", model=model))
+    assert isinstance(policy.filter, ReferenceFilter)
+    summary, _ = evaluate_policy(policy, make_env("panda-sim"), episodes=1)
+    assert np.isfinite(summary["return_mean"])
+
+
+def test_a_version_1_policy_checkpoint_loads_and_acts(tmp_path):
+    """A policy checkpoint as format version 1 wrote it (recorded metadata, weights of the
+    architecture it describes) loads through the migration."""
+    import json
+    from pathlib import Path
+
+    from lssm_cli.control.mbac import build_agent
+    from lssm_cli.control.runtime import load_policy
+    from lssm_cli.models.checkpoint import parse_meta
+
+    text = (Path(__file__).parents[1] / "models" / "data" / "v1-mbac-policy.json").read_text()
+    torch.manual_seed(0)
+    weights = build_agent(parse_meta(json.loads(text)), "v1").state_dict()
+    path = tmp_path / "old.ckpt"
+    torch.save({"meta": text, "model": weights, "optimizer": None, "rng": torch.get_rng_state()}, path)
+    policy = load_policy(path)
+    assert policy.meta.env_id == "lssm/PointMass-v0" and policy.meta.format_version == 1
+    env = make_env("point-mass")
+    obs, _ = env.reset(seed=0)
+    policy.reset(np.random.default_rng(0), obs)
+    assert -1 <= policy.act(obs)[0] <= 1

@@ -114,3 +114,45 @@ def test_filter_latency_is_seconds_per_call():
     calls = []
     sec = filter_latency(lambda: calls.append(1), 10, repeats=3)
     assert len(calls) == 30 and 0 < sec < 0.01
+
+
+@pytest.mark.parametrize("over", VARIANTS.values(), ids=VARIANTS.keys())
+def test_posterior_stds_equal_filter_step(over):
+    """The fused posterior's standard deviations (q(z_t), Gaussian q(s_t)) step by step."""
+    m = _model(**over)
+    x, u = _sequence()
+    f = FastFilter.from_model(m)
+    belief = m.initial_belief(1)
+    k = m.params.init_steps
+    for t in range(T):
+        u_prev = u[0, t - 1].numpy() if t else None
+        with torch.no_grad():
+            belief = m.filter_step(belief, u[:, t - 1] if t else torch.zeros(1, ACT), x[:, t], sample=False)
+        f.step(u_prev, x[0, t].numpy())
+        if t < k:  # the buffer phase: the initial network's state, no fused posterior
+            assert f.posterior_std is None and belief.std is None
+            continue
+        np.testing.assert_allclose(f.posterior_std, belief.std[0].numpy(), rtol=1e-5, atol=1e-7, equal_nan=True)
+    std = f.posterior_std
+    assert np.all(std[: m.z_dim] > 0) and np.isnan(std[m.z_dim :]).all() == m.concrete
+
+
+def test_online_filter_is_fast_for_the_slds_and_the_reference_filter_elsewhere():
+    from lssm_cli.models.deploy import ReferenceFilter, online_filter
+    from lssm_cli.models.lstm import LSTMModel, LSTMParams
+
+    assert isinstance(online_filter(_model()), FastFilter)
+    assert isinstance(online_filter(_model(), fast=False), ReferenceFilter)
+    torch.manual_seed(0)
+    x, u = _sequence()
+    for m in (RSSM(RSSMParams(**RSSM.presets["small"]), OBS, ACT, GOAL), LSTMModel(LSTMParams(**LSTMModel.presets["small"]), OBS, ACT, GOAL),
+              _model(switching="concrete", init_steps=2)):
+        f = online_filter(m.eval())
+        assert isinstance(f, FastFilter) == isinstance(m, SLDSDVBF)
+        states = _run_fast(f, x, u)
+        with torch.no_grad():
+            want = m.filter(x, u, sample=False)[0].numpy()
+        k = getattr(m.params, "init_steps", 1)
+        np.testing.assert_allclose(states[k - 1 :], want[k - 1 :], atol=1e-5, rtol=1e-5)
+        f.reset()
+        assert f.t == 0
