@@ -91,9 +91,10 @@ def evaluate(
                 tasks[phase] = bar.add_task(phase, total=total, rate="")
             bar.update(tasks[phase], completed=done)
 
-        result = run_evaluation(checkpoint, data or [], env, protocol.value, episodes, success_cm, success_deg, filter_steps,
-                                _horizons(horizons), samples, max_windows, seed, split.value if split else None, plots,
-                                on_bad_sample.value, on_progress)
+        result = run_evaluation(
+            checkpoint, data or [], env, protocol=protocol.value, episodes=episodes, success_cm=success_cm, success_deg=success_deg,
+            filter_steps=filter_steps, horizons=_horizons(horizons), samples=samples, max_windows=max_windows, seed=seed,
+            split=split.value if split else None, plots=plots, on_bad_sample=on_bad_sample.value, on_progress=on_progress)
     for warning in result.warnings:  # after the work, so that an error stays one line
         stderr.print(f"warning: {warning}")
     m = result.metrics

@@ -189,6 +189,8 @@ def parse_meta(meta: dict[str, Any], path: str | Path = "checkpoint", kind: str 
         raise CheckpointError(f"{path}: damaged checkpoint metadata: no 'format_version'")
     if version > FORMAT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format version {version} is newer than this lssm reads ({FORMAT_VERSION}); upgrade lssm")
+    if version < min(MIGRATIONS, default=FORMAT_VERSION):
+        raise CheckpointError(f"{path}: damaged checkpoint metadata: format version {version} never existed")
     for v in range(version, FORMAT_VERSION):
         meta = MIGRATIONS[v](meta)
     found = meta.get("kind")

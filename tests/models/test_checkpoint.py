@@ -118,7 +118,7 @@ def test_metadata_is_typed_on_both_sides(tmp_path, panda_config):
     for change, message in [({"unknown": 1}, "unexpected key 'unknown'"), ({"kind": "explorer"}, "unknown checkpoint kind 'explorer'"),
                             ({"dims": {**raw["dims"], "obs": 2.5}}, "'dims.obs' is not a JSON int"),
                             ({"robot_config": {**raw["robot_config"], "control_period": 0}}, "robot_config: control_period"),
-                            ({"format_version": "2"}, "no 'format_version'")]:
+                            ({"format_version": "2"}, "no 'format_version'"), ({"format_version": 0}, "format version 0 never existed")]:
         torch.save({**blob, "meta": json.dumps({**raw, **change})}, p)
         with pytest.raises(CheckpointError) as e:
             read_checkpoint(p)
