@@ -39,7 +39,8 @@ from lssm_cli.data.store import read_header
 from lssm_cli.envs import make_env, policy_defaults
 from lssm_cli.errors import ConfigError, UsageError
 from lssm_cli.models.base import LatentModel
-from lssm_cli.models.checkpoint import CheckpointError, load_weights, read_checkpoint
+from lssm_cli.models.checkpoint import Checkpoint, CheckpointError, MBACPolicyMeta, load_weights, read_checkpoint
+from lssm_cli.models.deploy import online_filter
 from lssm_cli.models.nn import check_fits_in_memory
 from lssm_cli.models.train import load_model, recorded_model
 from lssm_cli.models.trainer import Diverged, OnStep, Optimizers, Trainer, restore
@@ -347,15 +348,19 @@ def data_command_range(actions: Sequence[np.ndarray], ramp: int = 0, tail: float
     return [low.tolist(), high.tolist()]
 
 
-def build_agent(meta: dict[str, Any], path: str | Path) -> MBACAgent:
+def build_agent(meta: MBACPolicyMeta, path: str | Path) -> MBACAgent:
     """An agent with the architecture the metadata of the policy checkpoint at ``path``
     describes (random weights)."""
-    model = recorded_model(meta, path, "model_fit_config", "model_dims")
+    model = recorded_model(meta.model_fit_config, meta.model_dims, path, "model_fit_config")
+    return MBACAgent(model, recorded_params(meta, path), meta.command_range)
+
+
+def recorded_params(meta: MBACPolicyMeta, path: str | Path) -> MBACParams:
+    """The ``MBACParams`` a policy checkpoint records; one line where they are damaged."""
     try:
-        params = MBACParams(**meta["params"])
+        return MBACParams(**meta.params)
     except ValidationError as e:
         raise CheckpointError(f"{path}: damaged checkpoint metadata: params: {format_validation_error(e)}") from None
-    return MBACAgent(model, params, meta.get("command_range"))
 
 
 class MBACUpdate:
@@ -365,7 +370,7 @@ class MBACUpdate:
 
     def __init__(self, agent: MBACAgent, params: MBACParams, pool: tuple[Tensor, Tensor, Tensor, Tensor],
                  hindsight: tuple[Tensor, Tensor] | None, reward_range: tuple[float, float] | None,
-                 value_range: tuple[float, float], rng: np.random.Generator, meta: dict[str, Any], last: dict[str, float]):
+                 value_range: tuple[float, float], rng: np.random.Generator, meta: MBACPolicyMeta, last: dict[str, float]):
         self.agent, self.params, self.pool, self.hindsight = agent, params, pool, hindsight
         self.reward_range, self.value_range, self.rng, self.meta, self.last = reward_range, value_range, rng, meta, last
         self.opts = Optimizers(policy=torch.optim.Adam(agent.policy.parameters(), lr=params.policy_lr),
@@ -409,7 +414,7 @@ class MBACUpdate:
         return dict(metrics)
 
     def state(self, done: int):
-        return {**self.meta, "step": done, "metrics": self.last}, self.agent, self.opts
+        return self.meta.model_copy(update={"step": done, "metrics": self.last}), self.agent, self.opts
 
     def close(self) -> None:
         pass
@@ -441,53 +446,43 @@ def fit_policy(
     out = Path(out)
     start_step = 0
     if resume:
-        ck = read_checkpoint(out)
+        ck = read_checkpoint(out, kind="mbac-policy")
         meta = ck.meta
-        if meta.get("kind") != "mbac-policy":
-            raise UsageError(f"{out}: holds a {meta.get('kind')} checkpoint, not an MBAC policy to resume")
         agent = build_agent(meta, out)
-        params = MBACParams(**meta["params"])
+        params = recorded_params(meta, out)
         load_weights(agent, ck.model_state, out)
         if refresh_model:
             model, model_meta = load_model(model_path)
             load_weights(agent.model, model.state_dict(), model_path, into=f"the model inside {out}")
-            meta["model_step"] = model_meta["step"]
-        start_step, seed = int(meta["step"]), int(meta["seed"])
+            meta.model_step = model_meta.step
+        start_step, seed = meta.step, meta.seed
     else:
         defaults = policy_defaults(read_header(datasets[0]).env_id) if datasets else {}
         params = resolve_params(preset, {**defaults, **(overrides or {})})
         model, model_meta = load_model(model_path)
         agent = None  # built once the data are read (``action_range``)
-        meta = {
-            "kind": "mbac-policy",
-            "params": params.model_dump(),
-            "model_checkpoint": str(model_path),
-            "model_kind": model_meta["model"],
-            "model_fit_config": model_meta["fit_config"],
-            "model_dims": model_meta["dims"],
-            "model_step": model_meta["step"],
-            "robot_config": model_meta["robot_config"],
-            "seed": seed,
-        }
+        meta = MBACPolicyMeta(params=params.model_dump(), model_checkpoint=str(model_path), model_kind=model_meta.model,
+                              model_fit_config=model_meta.fit_config, model_dims=model_meta.dims, model_step=model_meta.step,
+                              robot_config=model_meta.robot_config, seed=seed, step=0, env_id=read_header(datasets[0]).env_id)
     if params.threads:
         torch.set_num_threads(params.threads)
     if data is None:  # read through the model's robot config (it may use a subset of the streams)
-        data = Sequences.from_datasets(datasets, robot=RobotConfig.model_validate(meta["robot_config"]),
+        data = Sequences.from_datasets(datasets, robot=meta.robot,
                                        keep_raw=params.hindsight_goals > 0, on_bad_sample=on_bad_sample)
-    if json.loads(data.robot.to_json()) != meta["robot_config"]:
+    if json.loads(data.robot.to_json()) != meta.robot_config:
         raise UsageError(f"{datasets[0]}: recorded with another robot config than the model was trained on")
-    meta.update(datasets=[str(p) for p in datasets], env_id=read_header(datasets[0]).env_id)
+    meta = meta.model_copy(update={"datasets": [str(p) for p in datasets], "env_id": read_header(datasets[0]).env_id})
     if agent is None:
         if params.action_range == "data":
-            meta["command_range"] = data_command_range(data.u, params.ramp)
-        check_fits_in_memory(lambda: MBACAgent(model, params, meta.get("command_range")), "the MBAC policy and value networks")
+            meta.command_range = data_command_range(data.u, params.ramp)
+        check_fits_in_memory(lambda: MBACAgent(model, params, meta.command_range), "the MBAC policy and value networks")
         torch.manual_seed(seed)  # the initial weights: torch's own seed differs per process
-        agent = MBACAgent(model, params, meta.get("command_range"))
+        agent = MBACAgent(model, params, meta.command_range)
     agent.model.eval()
     pool = filtered_start_states(agent.model, data, params.prev_actions)
     hindsight = None
     if params.hindsight_goals > 0:
-        hindsight = achieved_goal_pool(data, _achieved_goal_fn(meta["env_id"], data), getattr(agent.model.params, "init_steps", 1))
+        hindsight = achieved_goal_pool(data, _achieved_goal_fn(meta.env_id, data), getattr(agent.model.params, "init_steps", 1))
     rewards_seen = np.concatenate(data.r)
     seen = (float(rewards_seen.min()), float(rewards_seen.max()))
     reward_range = seen if params.clip_reward else None
@@ -496,7 +491,7 @@ def fit_policy(
     torch.manual_seed(seed + start_step)  # MBAC's resume rule: the random streams start from (seed, step)
     rng = np.random.default_rng([seed, start_step])
     update = MBACUpdate(agent, params, pool, hindsight, reward_range, value_range, rng, meta,
-                        dict(meta.get("metrics") or {}) if resume else {})
+                        dict(meta.metrics or {}) if resume else {})
     if resume:
         restore(ck, update.opts, rng_streams=False)
     trainer = Trainer(out, start_step, resume, params.log_every, params.checkpoint_every, {"algo": "mbac"}, on_step=on_step)
@@ -508,29 +503,33 @@ def fit_policy(
 
 class MBACRuntime:
     """An MBAC policy acting in an environment: the model's online filter gives the belief,
-    the policy acts on [belief state, goal] (collector ``CollectionPolicy`` protocol)."""
+    the policy acts on [belief state, goal] (collector ``CollectionPolicy`` protocol). The
+    filter is ``online_filter``'s: ``FastFilter`` for an SLDS-DVBF, the model's own
+    ``filter_step`` for the others or with ``fast_filter=False`` (the same states, slower)."""
 
     name = "mbac"
 
-    def __init__(self, agent: MBACAgent, robot: RobotConfig, deterministic: bool, source: str):
+    def __init__(self, agent: MBACAgent, robot: RobotConfig, deterministic: bool, source: str,
+                 meta: MBACPolicyMeta | None = None, fast_filter: bool = True):
         self.agent = agent.eval()
         self.robot_config = robot
         self.norm = Normaliser(robot)
         self.deterministic = deterministic
         self.source = source
+        self.meta = meta
+        self.filter = online_filter(agent.model, fast=fast_filter)
         self.windows = StepWindows(robot)
         self._gen = torch.Generator().manual_seed(0)
         self.planner = None  # acts instead of the policy where set (``control.planner.attach_planner``)
         self.reset(np.random.default_rng(0), None)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, deterministic: bool = True) -> "MBACRuntime":
-        ck = read_checkpoint(path)
-        if ck.meta.get("kind") != "mbac-policy":
-            raise UsageError(f"{path}: not an MBAC policy checkpoint")
-        agent = build_agent(ck.meta, path)
-        load_weights(agent, ck.model_state, path)
-        return cls(agent, RobotConfig.model_validate(ck.meta["robot_config"]), deterministic, str(path))
+    def from_checkpoint(cls, source: str | Path | Checkpoint, deterministic: bool = True, fast_filter: bool = True) -> "MBACRuntime":
+        """The policy of a checkpoint file, or of one already read."""
+        ck = source.expect("mbac-policy") if isinstance(source, Checkpoint) else read_checkpoint(source, kind="mbac-policy")
+        agent = build_agent(ck.meta, ck.path)
+        load_weights(agent, ck.model_state, ck.path)
+        return cls(agent, ck.meta.robot, deterministic, str(ck.path), ck.meta, fast_filter)
 
     def params(self) -> dict[str, Any]:
         planner = {"planner": self.planner.params()} if self.planner is not None else {}
@@ -541,22 +540,22 @@ class MBACRuntime:
         if self.planner is not None:
             self.planner.reset(self._gen)
         self.windows.reset()
-        self.belief = self.agent.model.initial_belief(1)
+        self.filter.reset()
         self.prev = torch.zeros(1, self.agent.model.act_dim)
         self.window = torch.zeros(1, self.agent.prev_actions * self.agent.model.act_dim)
 
     @torch.inference_mode()
     def act(self, observation) -> np.ndarray:
         observation = self.windows(observation)
-        x = torch.as_tensor(self.norm.flatten(observation, goal=False), dtype=torch.float32).reshape(1, -1)
+        x = self.norm.flatten(observation, goal=False)
         has_goal = any(s.goal for s in self.norm.config.streams)
         g = torch.as_tensor(self.norm.flatten(observation, goal=True), dtype=torch.float32).reshape(1, -1) if has_goal else torch.zeros(1, 0)
-        self.belief = self.agent.model.filter_step(self.belief, self.prev, x)
+        state = torch.as_tensor(self.filter.step(self.prev[0].numpy(), x), dtype=torch.float32).reshape(1, -1)
         cond = self.agent.condition(g, self.window)
         if self.planner is not None:
-            u = self.planner.plan(self.belief.state, g, self.window, self.prev)
+            u = self.planner.plan(state, g, self.window, self.prev)
         else:
-            u = self.agent.act(self.belief.state, cond, self.prev, sample=not self.deterministic, generator=self._gen)
+            u = self.agent.act(state, cond, self.prev, sample=not self.deterministic, generator=self._gen)
         self.prev = u
         self.window = self.agent.shift(self.window, u)
         return self.norm.denormalise_action(u[0].numpy())

@@ -102,8 +102,9 @@ def restore(ck: Checkpoint, optimizer: Any, rng: np.random.Generator | None = No
         return
     if ck.rng_state is not None:
         torch.set_rng_state(ck.rng_state)
-    if rng is not None and ck.meta.get("numpy_rng") is not None:
-        rng.bit_generator.state = ck.meta["numpy_rng"]
+    numpy_rng = getattr(ck.meta, "numpy_rng", None)
+    if rng is not None and numpy_rng is not None:
+        rng.bit_generator.state = numpy_rng
 
 
 def open_tensorboard(logdir: str | Path | None):

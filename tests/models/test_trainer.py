@@ -8,10 +8,12 @@ import torch
 
 from lssm_cli.errors import LssmError
 from lssm_cli.models import trainer as trainer_module
-from lssm_cli.models.checkpoint import read_checkpoint
+from lssm_cli.config import builtin_robot_config
+from lssm_cli.models.checkpoint import ModelDims, ModelMeta, read_checkpoint
 from lssm_cli.models.trainer import Diverged, Optimizers, Trainer, restore
 
 torch.set_num_threads(1)
+ROBOT = json.loads(builtin_robot_config("point-mass").to_json())
 
 
 class Toy:
@@ -40,7 +42,9 @@ class Toy:
         return {"steps_per_s": steps_per_s, **metrics}
 
     def state(self, done):
-        return {"kind": "toy", "step": done, "numpy_rng": self.rng.bit_generator.state}, self.net, self.opt
+        meta = ModelMeta(model="toy", fit_config={}, dims=ModelDims(obs=3, act=0, goal=0, state=1), step=done, seed=0,
+                         robot_config=ROBOT, numpy_rng=self.rng.bit_generator.state)
+        return meta, self.net, self.opt
 
     def close(self):
         self.closed = True
@@ -52,7 +56,7 @@ def fit_toy(out, steps, resume=False, on_step=None, rng_streams=True, save_if_id
         ck = read_checkpoint(out)
         toy.net.load_state_dict(ck.model_state)
         restore(ck, toy.opt, toy.rng, rng_streams=rng_streams)
-        start = ck.meta["step"]
+        start = ck.meta.step
     t = Trainer(out, start, resume, log_every=2, checkpoint_every=3, tag={"algo": "toy"}, on_step=on_step)
     t.run(toy, steps, save_if_idle=not resume if save_if_idle is None else save_if_idle)
     return toy
@@ -81,7 +85,7 @@ def test_a_resumed_run_takes_the_steps_an_uninterrupted_one_would(tmp_path):
     fit_toy(full, 10)
     with pytest.raises(KeyboardInterrupt):
         fit_toy(part, 10, on_step=stop_at(8))
-    assert read_checkpoint(part).meta["step"] == 6
+    assert read_checkpoint(part).meta.step == 6
     fit_toy(part, 10, resume=True)
     a, b = read_checkpoint(full), read_checkpoint(part)
     assert all(torch.equal(a.model_state[k], b.model_state[k]) for k in a.model_state)
@@ -110,7 +114,7 @@ def test_an_interrupt_leaves_the_last_checkpoint_and_closes_everything(tmp_path,
                 on_step=stop_at(5))
     with pytest.raises(KeyboardInterrupt):
         t.run(toy, 10, save_if_idle=True)
-    assert read_checkpoint(out).meta["step"] == 3 and t.saved == 3
+    assert read_checkpoint(out).meta.step == 3 and t.saved == 3
     assert [r["step"] for r in records(tmp_path)] == [2, 4]
     assert toy.closed and closed == [True]
     assert ("loss", 2) in written and ("steps_per_s", 4) in written and not [k for k, _ in written if k in ("time", "step")]
@@ -128,7 +132,7 @@ def test_a_non_finite_objective_names_its_cause_and_the_checkpoint_left(tmp_path
     with pytest.raises(LssmError, match=f"^loss became nan at step 4: {cause}; the checkpoint at {out} keeps step 3; try less$"):
         toy = Toy(diverge_at=4, data_finite=finite)
         Trainer(out, 0, False, 2, 3, {"algo": "toy"}).run(toy, 10, save_if_idle=True)
-    assert toy.closed and read_checkpoint(out).meta["step"] == 3
+    assert toy.closed and read_checkpoint(out).meta.step == 3
     with pytest.raises(LssmError, match=f"at step 3: {cause}; the checkpoint at {out} keeps step 3;"):
         fit_toy(out, 10, resume=True, diverge_at=3, data_finite=finite)  # resumed: the checkpoint it started from
 
@@ -137,7 +141,7 @@ def test_each_step_is_logged_once_whatever_was_resumed(tmp_path):
     out = tmp_path / "t.ckpt"
     with pytest.raises(KeyboardInterrupt):
         fit_toy(out, 20, on_step=stop_at(7))  # logged 2, 4, 6; checkpoints 3, 6
-    assert read_checkpoint(out).meta["step"] == 6
+    assert read_checkpoint(out).meta.step == 6
     with pytest.raises(KeyboardInterrupt):
         fit_toy(out, 20, resume=True, on_step=stop_at(11))  # logged 8, 10; keeps 9
     with open(tmp_path / "metrics.jsonl", "a") as f:  # another checkpoint's records in the folder stay
@@ -154,13 +158,13 @@ def test_each_step_is_logged_once_whatever_was_resumed(tmp_path):
 def test_with_no_step_left_a_fresh_fit_saves_and_a_resumed_one_keeps_its_checkpoint(tmp_path):
     out = tmp_path / "t.ckpt"
     fit_toy(out, 0)
-    assert read_checkpoint(out).meta["step"] == 0 and not (tmp_path / "metrics.jsonl").exists()
+    assert read_checkpoint(out).meta.step == 0 and not (tmp_path / "metrics.jsonl").exists()
     fit_toy(out, 4)
     before = out.stat().st_ino  # a save replaces the file
     fit_toy(out, 4, resume=True)
     assert out.stat().st_ino == before
     fit_toy(out, 4, resume=True, save_if_idle=True)  # state changed on resume (MBAC's refreshed model)
-    assert out.stat().st_ino != before and read_checkpoint(out).meta["step"] == 4
+    assert out.stat().st_ino != before and read_checkpoint(out).meta.step == 4
 
 
 def test_optimizers_save_and_restore_as_one():

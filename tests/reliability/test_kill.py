@@ -129,7 +129,7 @@ def _fit_policy_prepare(folder: Path) -> list[str]:
 
 
 def _policy_step(folder: Path) -> int:
-    return int(read_checkpoint(folder / "p.ckpt").meta["step"]) if (folder / "p.ckpt").exists() else 0
+    return int(read_checkpoint(folder / "p.ckpt").meta.step) if (folder / "p.ckpt").exists() else 0
 
 
 def _resume_policy(folder: Path) -> list[str]:
