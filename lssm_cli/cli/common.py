@@ -14,8 +14,11 @@ from enum import Enum
 from pathlib import Path
 from typing import Any, Optional, TypeVar
 
+import annotated_types
 import numpy as np
 import typer
+import yaml
+from pydantic.fields import FieldInfo
 from rich.console import Console, ConsoleDimensions
 from rich.progress import (
     BarColumn,
@@ -203,24 +206,48 @@ class StepRate:
         return f"{(step - s) / max(now - t, 1e-9):.1f} steps/s" if step > s else ""
 
 
-def parse_values(items: list[str] | None, what: str) -> dict[str, Any]:
-    """``parse_assignments`` with values parsed as JSON where they parse (``3``, ``[32, 32]``,
-    ``true``), kept as strings otherwise."""
-    out: dict[str, Any] = {}
-    for key, raw in parse_assignments(items, what).items():
-        try:
-            out[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            out[key] = raw
-    return out
+def set_option(examples: str) -> Any:
+    """``--set section.field=value``, the one override syntax of every command."""
+    return typer.Option(
+        None, "--set", metavar="SECTION.FIELD=VALUE",
+        help=f"Override a setting, repeatable: {examples}. Lists and dicts as JSON ([64, 64]); "
+             "--print-config shows every setting.",
+    )
 
 
-def parse_assignments(items: list[str] | None, what: str) -> dict[str, str]:
-    """``["k=v", ...]`` to a dict; a malformed item is a usage error."""
-    out: dict[str, str] = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise UsageError(f"{what} must look like KEY=VALUE, got {item!r}")
-        out[key.strip()] = value.strip()
-    return out
+def print_config_option() -> Any:
+    """``--print-config``: show the resolved settings and exit without running."""
+    return typer.Option(
+        False, "--print-config", help="Print the resolved settings (YAML; JSON with --json) and exit without running."
+    )
+
+
+def field_option(field: FieldInfo, *decls: str, note: str = "", **kwargs: Any) -> Any:
+    """A Typer option for a config field: its help is the field's description (and
+    ``note``), the default shown is the field's, and its bounds are the field's. The value
+    is None when the option is not given (a flag: the field's default), so that a config
+    file or preset keeps its own."""
+    help_text = field.description + (f" {note}" if note else "")
+    if field.annotation is bool:
+        return typer.Option(field.default, *decls, help=help_text, **kwargs)
+    for m in field.metadata:
+        if isinstance(m, annotated_types.Ge):
+            kwargs.setdefault("min", m.ge)
+        if isinstance(m, annotated_types.Le):
+            kwargs.setdefault("max", m.le)
+    kwargs.setdefault("show_default", False if field.default is None else str(field.default))
+    return typer.Option(None, *decls, help=help_text, **kwargs)
+
+
+def warn(message: str) -> None:
+    """``warning: message`` on one line to stderr (deprecated spellings)."""
+    typer.echo(f"warning: {' '.join(str(message).split())}", err=True)
+
+
+def print_config(settings: dict[str, Any], json_out: bool = False) -> None:
+    """Resolved settings on stdout: YAML, or JSON with ``json_out``."""
+    if json_out:
+        print_json(settings)
+        return
+    sys.stdout.write(yaml.safe_dump(_finite(settings), sort_keys=False, default_flow_style=False))
+    sys.stdout.flush()

@@ -9,7 +9,17 @@ from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import SEED_MAX, handle_errors, print_json, progress, stderr
+from lssm_cli.cli.common import (
+    field_option,
+    handle_errors,
+    print_config,
+    print_config_option,
+    print_json,
+    progress,
+    set_option,
+    stderr,
+)
+from lssm_cli.config import tree
 from lssm_cli.errors import UsageError
 from lssm_cli.explore.grid import load_grid
 from lssm_cli.outputs import check_output, output_lock
@@ -23,28 +33,22 @@ from lssm_cli.explore.run import (
 )
 
 
+F = ExploreConfig.model_fields
+
+
 @handle_errors
 def explore(
     env: Path = typer.Option(..., "--env", help="Grid layout file (format: examples/grids/README.md)."),
-    criterion: str = typer.Option(
-        "eg", "--criterion", help="eg (empowerment gain), ig (information gain), novelty or surprise."
-    ),
-    horizon: int = typer.Option(1, "--horizon", "-T", min=1, help="Empowerment horizon T (eg only)."),
-    steps: int = typer.Option(50_000, "--steps", "-n", min=1, max=10_000_000, help="Steps of the single rollout (thesis: 50,000; chain 10,000)."),
-    seed: Optional[int] = typer.Option(
-        None, "--seed", min=0, max=SEED_MAX, help="Seed of every random draw. Drawn at random and recorded when omitted (resume: the file's)."
-    ),
+    criterion: Optional[str] = field_option(F["criterion"], "--criterion"),
+    horizon: Optional[int] = field_option(F["horizon"], "--horizon", "-T"),
+    steps: Optional[int] = field_option(F["steps"], "--steps", "-n"),
+    seed: Optional[int] = field_option(F["seed"], "--seed", show_default=False, note="Drawn at random and recorded when omitted (resume: the file's)."),
     out: Path = typer.Option(..., "--out", "-o", help="Run file to write (HDF5)."),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Directory for visitation heatmaps and action counts (PNG)."),
-    samples: Optional[int] = typer.Option(
-        None, "--samples", min=1, max=10_000, help="Outcomes sampled per tried action. Default: 10 in stochastic layouts, 1 in deterministic ones."
-    ),
-    sequences: bool = typer.Option(
-        False, "--sequences", help="EG over whole action sequences of length T (appendix A.3.4); costs A^T models per decision."
-    ),
-    warm_start: bool = typer.Option(
-        False, "--warm-start", help="EG: start Blahut-Arimoto from earlier solutions instead of the uniform input (much faster; values differ within the stopping rule's error)."
-    ),
+    samples: Optional[int] = field_option(F["samples"], "--samples"),
+    sequences: bool = field_option(F["sequences"], "--sequences"),
+    warm_start: bool = field_option(F["warm_start"], "--warm-start"),
+    set_: Optional[list[str]] = set_option("explorer.samples=5, explorer.alpha=0.5, explorer.ba_tol=1e-8"),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing run file."),
     resume: bool = typer.Option(
         False, "--resume", help="Continue the interrupted (or shorter) run in --out up to --steps; starts afresh when it is missing."
@@ -52,6 +56,7 @@ def explore(
     checkpoint_every: float = typer.Option(
         300.0, "--checkpoint-every", min=1.0, help="Seconds between checkpoints written to --out during the run."
     ),
+    print_config_: bool = print_config_option(),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or messages."),
 ) -> None:
@@ -60,6 +65,18 @@ def explore(
     Lava layouts also run the information-gain explorer with the same seed and steps, for
     the lava-visit ratio of thesis figure 4.2f.
     """
+    options = dict(criterion=criterion, horizon=horizon, steps=steps, seed=seed, samples=samples,
+                   sequences=sequences or None, warm_start=warm_start or None)
+    values = {k: v for k, v in options.items() if v is not None}
+    values.update(tree.parse(set_, {"explorer": ExploreConfig}).get("explorer", {}))
+    checked = ExploreConfig.of(**values)  # before any output
+    if print_config_:
+        shown = checked.model_dump()
+        if "seed" not in values:
+            stored = read_config(out) if resume and out.exists() else None
+            shown["seed"] = stored.seed if stored is not None else None  # None: drawn when the run starts
+        print_config({"explorer": shown}, json_out)
+        return
     world = load_grid(env)
     if overwrite and resume:
         raise UsageError("--overwrite and --resume exclude each other")
@@ -71,11 +88,9 @@ def explore(
         stored = read_config(out) if resume and out.exists() else None
         if resume and stored is None and not quiet:
             stderr.print(f"{out}: no run to resume yet; starting a fresh one")
-        if seed is None:
-            seed = stored.seed if stored is not None else secrets.randbits(31)
-        config = ExploreConfig(
-            criterion=criterion, horizon=horizon, steps=steps, seed=seed, samples=samples, sequences=sequences, warm_start=warm_start
-        )
+        if "seed" not in values:
+            values["seed"] = stored.seed if stored is not None else secrets.randbits(31)
+        config = ExploreConfig.of(**values)
         run = start_or_resume(world, config, out, resume, layout_path=str(env))
         with progress(quiet) as bar:
             task = bar.add_task("explore", total=run.config.steps, completed=run.t, rate="")

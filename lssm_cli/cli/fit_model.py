@@ -12,27 +12,34 @@ from lssm_cli.cli.common import (
     SEED_MAX,
     StepRate,
     BadSample,
+    field_option,
     handle_errors,
     on_bad_sample_option,
-    parse_assignments,
+    print_config,
+    print_config_option,
     print_json,
     progress,
     report_dropped,
+    set_option,
     stderr,
+    warn,
 )
-from lssm_cli.config import load_robot_config
+from lssm_cli.config import load_model as load_config, load_robot_config, tree
 from lssm_cli.errors import UsageError
+from lssm_cli.models.settings import FitConfig, fit_legacy, fit_tree
 from lssm_cli.outputs import check_output, output_lock
+
+FIELDS = FitConfig.model_fields
 
 
 @handle_errors
 def fit_model(
     data: list[Path] = typer.Argument(..., help="Dataset files (.h5) of one robot."),
     out: Path = typer.Option(..., "--out", "-o", help="Checkpoint to write (metrics.jsonl goes beside it)."),
-    model: Optional[str] = typer.Option(None, "--model", "-m", help="slds-dvbf (default), rssm or lstm."),
-    preset: Optional[str] = typer.Option(None, "--preset", help="Sizes: small (default; CPU demo) or thesis (Table A.4)."),
+    model: Optional[str] = field_option(FIELDS["model"], "--model", "-m"),
+    preset: Optional[str] = field_option(FIELDS["preset"], "--preset"),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="Model config file (YAML, TOML or JSON): model, preset, params, train."),
-    set_: Optional[list[str]] = typer.Option(None, "--set", help="Override KEY=VALUE, repeatable: z_dim=32, switching=concrete, train.batch_size=64."),
+    set_: Optional[list[str]] = set_option("model.z_dim=32, model.switching=concrete, train.batch_size=64"),
     steps: Optional[int] = typer.Option(None, "--steps", "-n", min=0, max=COUNT_MAX, show_default="1000", help="Total training steps (with --resume: the total to reach)."),
     extra_steps: Optional[int] = typer.Option(None, "--extra-steps", min=1, max=COUNT_MAX, help="With --resume: train this many steps beyond the checkpoint."),
     robot: Optional[Path] = typer.Option(None, "--robot", "-r", help="Robot config file to read the datasets through (e.g. a subset of their streams: examples/robots/drone-mocap.yaml); default: the datasets' own."),
@@ -41,6 +48,7 @@ def fit_model(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing checkpoint at --out."),
     tensorboard: Optional[Path] = typer.Option(None, "--tensorboard", help="Also log to TensorBoard in this directory."),
     on_bad_sample: BadSample = on_bad_sample_option(),
+    print_config_: bool = print_config_option(),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -50,7 +58,7 @@ def fit_model(
     reconstruction negative log-likelihood (recon NLL, lower is better; negative once the
     decoder's density of the normalised observations exceeds 1) and the KL terms."""
     from lssm_cli.models.checkpoint import read_checkpoint  # torch: imported by the command, not by --help
-    from lssm_cli.models.train import FitConfig, apply_overrides, fit, load_fit_config
+    from lssm_cli.models.train import fit, recorded_fit_config
     from lssm_cli.run.relabel import env_relabeller
 
     if resume and overwrite:
@@ -63,13 +71,21 @@ def fit_model(
     elif extra_steps is not None:
         raise UsageError("--extra-steps needs --resume")
     mode = "update" if resume else "overwrite" if overwrite else "create"
-    check_output(out, [*data, config, robot], mode, what="checkpoint", hint="pass --resume or --overwrite")
     fit_config = FitConfig()
-    if not resume:
-        fit_config = load_fit_config(config) if config else fit_config
-        top = {k: v for k, v in (("model", model), ("preset", preset)) if v is not None}
-        fit_config = apply_overrides(fit_config, {**{k: f'"{v}"' for k, v in top.items()}, **parse_assignments(set_, "--set")})
-        fit_config.resolve(source="--model/--preset/--set")  # validate before reading data
+    if not resume:  # validated before reading data
+        base = load_config(FitConfig, config) if config else fit_config
+        given = [str(config)] * bool(config) + ["--model"] * bool(model) + ["--preset"] * bool(preset) + ["--set"] * bool(set_)
+        source = " and ".join(given) or "model config"
+        sets = tree.assignments(set_, fit_tree(None), legacy=fit_legacy, on_deprecated=warn)
+        kind = tree.peek(sets, "kind", FIELDS["model"]) or model or base.model
+        values = {"kind": model or base.model, "preset": preset or base.preset, **tree.overrides(sets, fit_tree(kind, source))}
+        fit_config = base.updated(values, source)
+    if print_config_:
+        if resume and out.exists():
+            fit_config = recorded_fit_config(read_checkpoint(out).meta, out)
+        print_config(fit_config.tree(), json_out)
+        return
+    check_output(out, [*data, config, robot], mode, what="checkpoint", hint="pass --resume or --overwrite")
     for p in data:
         if not p.exists():
             raise UsageError(f"{p}: no such dataset")

@@ -9,6 +9,8 @@ from rich.console import Console
 from rich.table import Table
 
 from lssm_cli.cli.common import console, handle_errors, print_json
+from lssm_cli.config.tree import flatten
+from lssm_cli.explore.run import describe_run as describe_explore_run, is_run_file
 
 
 def _fmt(values) -> str:
@@ -21,18 +23,27 @@ def _fmt(values) -> str:
 
 @handle_errors
 def info(
-    path: Path = typer.Argument(..., help="An lssm dataset (.h5) or checkpoint (.ckpt)."),
+    path: Path = typer.Argument(..., help="An lssm dataset (.h5), checkpoint (.ckpt), exploration run (.h5) or train run folder."),
     json_out: bool = typer.Option(False, "--json", help="Print the description as JSON on stdout."),
 ) -> None:
     """Describe a dataset (episodes, steps, streams with shapes and ranges, robot, policy,
-    seeds) or a checkpoint (model, hyperparameters, training progress, data)."""
+    seeds), a checkpoint (model, hyperparameters, training progress, data), an exploration
+    run or a train run folder (progress and resolved settings)."""
     from lssm_cli.models.describe import describe  # torch: imported by the command, not by --help
 
-    d = describe(path)
+    if path.is_dir() and (path / "loop.json").is_file():
+        from lssm_cli.run.loop import describe_run  # torch: imported by the command, not by --help
+
+        d = describe_run(path)
+    else:
+        d = describe_explore_run(path) if is_run_file(path) else describe(path)
     if json_out:
         print_json(d)
         return
     out = console()
+    if d["kind"] in ("train-run", "explore-run"):
+        _print_run(out, d)
+        return
     if d["kind"] != "dataset":
         _print_checkpoint(out, d)
         return
@@ -73,6 +84,27 @@ def info(
     out.print(actions)
 
 
+def _print_run(out: Console, d: dict) -> None:
+    if d["kind"] == "train-run":
+        last = d.get("last") or {}
+        ev = f", last evaluation return {last['eval_return_mean']:.2f}" if "eval_return_mean" in last else ""
+        out.print(f"[bold]{d['dir']}[/bold]: lssm train run on {d['env']}, seed {d['seed']}, cycle {d['cycle']}"
+                  + (f", {last['env_steps']} env steps" if "env_steps" in last else "") + ev)
+    else:
+        out.print(f"[bold]{d['file']}[/bold]: lssm exploration run v{d['format_version']} on {d['env']}, "
+                  f"{d['completed_steps']} steps{'' if d['complete'] else ' (incomplete)'}, created {d['created_at']} by lssm {d['lssm_version']}")
+    _print_settings(out, d["config"])
+
+
+def _print_settings(out: Console, settings: dict, title: str = "settings (--set names)") -> None:
+    t = Table(title=title, title_justify="left")
+    t.add_column("name")
+    t.add_column("value")
+    for k, v in flatten(settings).items():
+        t.add_row(k, str(v))
+    out.print(t)
+
+
 def _print_checkpoint(out: Console, d: dict) -> None:
     if d["kind"] != "model":
         _print_policy(out, d)
@@ -82,12 +114,7 @@ def _print_checkpoint(out: Console, d: dict) -> None:
     out.print(f"data: {', '.join(d['datasets'])} ({d['train_episodes']} train / {d['val_episodes']} validation episodes)")
     if d.get("val"):
         out.print("validation: " + ", ".join(f"{k} {v:.4g}" for k, v in d["val"].items()))
-    t = Table(title="hyperparameters", title_justify="left")
-    t.add_column("name")
-    t.add_column("value")
-    for k, v in {**d["params"], **{f"train.{k}": v for k, v in d["train"].items()}}.items():
-        t.add_row(k, str(v))
-    out.print(t)
+    _print_settings(out, {"model": d["params"], "train": d["train"]}, "hyperparameters (--set names)")
 
 
 def _print_policy(out: Console, d: dict) -> None:
@@ -97,15 +124,10 @@ def _print_policy(out: Console, d: dict) -> None:
         out.print(f"model {d['model_kind']} from {d['model_checkpoint']} (step {d['model_step']}); data: {', '.join(d['datasets'] or [])}")
         if d.get("metrics"):
             out.print("last update: " + ", ".join(f"{k} {v:.4g}" for k, v in d["metrics"].items()))
-        params = d["params"]
+        settings = {"mbac": d["params"] or {}}
     else:
         ret = d.get("return_mean_last100")
         out.print(f"SAC policy, {d['env_steps']} env steps ({d['episodes']} episodes), env {d['env']}, robot {d['robot']}, seed {d['seed']}"
                   + (f"; mean return of the last 100 training episodes {ret:.2f}" if ret is not None else ""))
-        params = d["hyperparameters"]
-    t = Table(title="hyperparameters", title_justify="left")
-    t.add_column("name")
-    t.add_column("value")
-    for k, v in (params or {}).items():
-        t.add_row(k, str(v))
-    out.print(t)
+        settings = {"sac": d["hyperparameters"] or {}}
+    _print_settings(out, settings, "hyperparameters (--set names)")

@@ -5,37 +5,61 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Optional
 
-import typer
-from pydantic import ValidationError
+import json
 
-from lssm_cli.cli.common import COUNT_MAX, SEED_MAX, handle_errors, parse_values, print_json, progress, stderr
-from lssm_cli.config.loader import format_validation_error
-from lssm_cli.errors import ConfigError, UsageError
+import typer
+
+from lssm_cli.cli.common import (
+    COUNT_MAX,
+    SEED_MAX,
+    field_option,
+    handle_errors,
+    print_config,
+    print_config_option,
+    print_json,
+    progress,
+    set_option,
+    stderr,
+    warn,
+)
+from lssm_cli.config import tree
+from lssm_cli.envs import resolve_env_id
+from lssm_cli.errors import LssmError, UsageError
+from lssm_cli.run.settings import LoopParams, loop_legacy, loop_tree
 
 
 @handle_errors
 def train(
     out: Path = typer.Option(..., "--out", "-o", help="Run folder (data.h5, model.ckpt, policy.ckpt, metrics.jsonl); rerun to resume."),
     env: str = typer.Option("panda-sim", "--env", help="Environment."),
-    env_steps: Optional[int] = typer.Option(None, "--env-steps", min=1, max=COUNT_MAX, show_default="60000; a resumed run: its own", help="Environment steps in total (thesis: 60,000); a resumed run may raise its budget."),
-    set_: Optional[list[str]] = typer.Option(None, "--set", help="Loop setting KEY=VALUE, repeatable: collect_steps=200, iterations=100, eval_every=5000, buffer_capacity=60000, policy={\"horizon\": 10} (MBAC overrides), initial_policy=\"pid\", robot=\"config.yaml\", model_params={...}, model_train={...}."),
+    env_steps: Optional[int] = field_option(LoopParams.model_fields["env_steps"], "--env-steps", max=COUNT_MAX, note="A resumed run keeps its own unless given (it may raise its budget)."),
+    set_: Optional[list[str]] = set_option("loop.collect_steps=200, loop.iterations=100, loop.initial_policy=pid, loop.robot=config.yaml, mbac.horizon=10, model.z_dim=16, train.relabel_goals=0.5"),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=SEED_MAX, show_default="0", help="Seed of every random draw (a resumed run keeps its own)."),
+    print_config_: bool = print_config_option(),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout: the last cycle's metrics line (env_steps, model_step, policy_step, eval_return_mean), budget, seconds and files."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, per-cycle messages or summary."),
 ) -> None:
     """Collect with a random policy, then alternate model fitting, policy fitting and
     collection with the current policy, evaluating on fixed seeds as it goes. Rerunning on
     the same --out resumes (with its saved settings; --env-steps raises the budget)."""
-    from lssm_cli.run.loop import LoopParams, run_loop  # torch: imported by the command, not by --help
-
-    values = parse_values(set_, "--set")
-    try:
-        params = LoopParams(**values)
-    except ValidationError as e:
-        raise ConfigError(f"loop settings: {format_validation_error(e)}") from None
-
-    if (out / "loop.json").exists() and (values or seed is not None):
+    sets = tree.assignments(set_, loop_tree(None), legacy=loop_legacy, on_deprecated=warn)
+    kind = tree.peek(sets, "loop.model", LoopParams.model_fields["model"]) or LoopParams().model
+    params = LoopParams().updated(tree.overrides(sets, loop_tree(kind)))
+    state = out / "loop.json"
+    if state.exists() and (sets or seed is not None):
         raise UsageError(f"{out}: resuming keeps the run's own settings and seed; drop --set/--seed (--env-steps may raise the budget)")
+    if print_config_:
+        env_id = resolve_env_id(env)
+        if state.exists():
+            try:
+                params = LoopParams(**json.loads(state.read_text())["params"])
+            except (ValueError, KeyError, TypeError):
+                raise LssmError(f"{state}: damaged loop state") from None
+        if env_steps is not None:
+            params = params.model_copy(update={"env_steps": env_steps})
+        print_config(params.tree(env_id), json_out)
+        return
+    from lssm_cli.run.loop import run_loop  # torch: imported by the command, not by --help
 
     with progress(quiet) as bar:
         task = bar.add_task("train", total=None, rate="")

@@ -24,11 +24,11 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 from torch import Tensor, nn
 
 from lssm_cli.config.loader import format_validation_error
@@ -37,7 +37,8 @@ from lssm_cli.config.robot import RobotConfig
 from lssm_cli.data.multirate import StepWindows
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.data.store import read_header
-from lssm_cli.envs import make_env, policy_defaults
+from lssm_cli.control.settings import MBACParams, resolve_params  # noqa: F401 (the fit's settings)
+from lssm_cli.envs import make_env
 from lssm_cli.errors import ConfigError, LssmError, UsageError
 from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import CheckpointError, load_weights, read_checkpoint, save_checkpoint
@@ -46,51 +47,6 @@ from lssm_cli.models.train import load_model, recorded_model
 from lssm_cli.outputs import MetricsLog, locks_output
 
 FILTER_BATCH = 256  # episodes per batched filter pass of ``filtered_start_states``
-
-
-class MBACParams(BaseModel):
-    """Hyperparameters of the actor-critic (Table A.4, Panda column by default)."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    hidden: int = Field(256, ge=1, description="Width of the policy and value networks.")
-    layers: int = Field(2, ge=1, description="Hidden layers of the policy and value networks (tanh).")
-    batch_size: int = Field(256, ge=1, description="Imagined rollouts per update.")
-    horizon: int = Field(10, ge=1, description="Imagined rollout horizon H (policy and value).")
-    gamma: float = Field(0.99, gt=0, le=1, description="Discount factor.")
-    policy_lr: float = Field(1e-4, gt=0, description="Adam learning rate of the policy.")
-    value_lr: float = Field(3e-4, gt=0, description="Adam learning rate of the value function.")
-    target_rate: float = Field(5e-3, gt=0, le=1, description="Target network rate alpha in eq. 3.10.")
-    critic: Literal["value", "mc"] = Field("value", description="value: eq. 3.13 with V; mc: Monte Carlo sum over the horizon.")
-    prev_actions: int = Field(0, ge=0, description="Previous actions the policy and value also see (eq. 3.14); 0: pi(u | z, goal).")
-    action_range: Literal["full", "data"] = Field("full", description="Range of the policy's commands: full: [-1, 1]; data: per command the 0.5-99.5 percent range of the data's actions (sub-commands pooled with ramp), so the policy cannot pick actions where the model never saw any.")
-    ramp: int = Field(0, ge=0, description="Actions made of this many sub-commands (the drone: 8 of 9 ms per 72 ms step, figure 3.4): the policy emits one command and the action ramps linearly from the last sub-command of the previous action to it, as the exploration data do; 0: the policy emits the whole action.")
-    clip_reward: bool = Field(True, description="Clip imagined rewards to the range seen in the data, so the policy gains nothing where the reward head extrapolates.")
-    clip_value: bool = Field(True, description="Clip bootstrapped values to the discounted sums of that range.")
-    hindsight_goals: float = Field(0.0, ge=0, le=1, description="Share of imagined rollouts whose goal is one the recorded robot reached within hindsight_steps after the rollout's start state (the env's achieved_goal) instead of the recorded goal: goals at every reachable distance, holding position included.")
-    hindsight_steps: int = Field(40, ge=0, description="How far after the start state (env steps) a hindsight goal may lie.")
-    init_std: float = Field(0.5, gt=0, description="Initial policy standard deviation (before tanh).")
-    min_std: float = Field(0.01, gt=0, description="Smallest policy standard deviation.")
-    log_every: int = Field(50, ge=1, description="Steps between metrics lines.")
-    checkpoint_every: int = Field(200, ge=1, description="Steps between checkpoints.")
-    threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default).")
-
-
-MBAC_PRESETS: dict[str, dict[str, Any]] = {
-    "small": dict(hidden=64, batch_size=64, horizon=5, gamma=0.95, policy_lr=1e-3, value_lr=1e-3, target_rate=0.01, log_every=25, checkpoint_every=100, threads=1),
-    "thesis": dict(),
-}
-
-
-def resolve_params(preset: str, overrides: dict[str, Any], source: str = "policy config") -> MBACParams:
-    """The preset's parameters updated by ``overrides``, validated; errors start with
-    ``source`` (what the overrides came from)."""
-    if preset not in MBAC_PRESETS:
-        raise UsageError(f"unknown preset {preset!r}; known: {', '.join(MBAC_PRESETS)}")
-    try:
-        return MBACParams(**{**MBAC_PRESETS[preset], **overrides})
-    except ValidationError as e:
-        raise ConfigError(f"{source}: {format_validation_error(e)}") from None
 
 
 def mlp(inp: int, out: int, hidden: int, layers: int) -> nn.Sequential:
@@ -383,8 +339,7 @@ def fit_policy(
         start_step, seed = int(meta["step"]), int(meta["seed"])
         opt_state = ck.optimizer_state
     else:
-        defaults = policy_defaults(read_header(datasets[0]).env_id) if datasets else {}
-        params = resolve_params(preset, {**defaults, **(overrides or {})})
+        params = resolve_params(preset, overrides or {}, env_id=read_header(datasets[0]).env_id if datasets else None)
         model, model_meta = load_model(model_path)
         agent = None  # built once the data are read (``action_range``)
         meta = {

@@ -32,8 +32,10 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from lssm_cli.config.rotations import wrap_angle, yaw_of_quaternion
+from lssm_cli.control.scripted import policy_params
 from lssm_cli.envs.drone import (
     G, GOAL_XY, GOAL_Z, PITCH_LIMIT, ROLL_LIMIT, STEP, TICK_MS, TICKS_PER_STEP,
     YAW_RATE_LIMIT, Z_LIMIT,
@@ -63,30 +65,44 @@ NOISE_TIME = 0.2
 """Correlation time (s) of the command noise."""
 
 
+class PIDParams(BaseModel):
+    """Parameters of the exploration PID (thesis 3.5.1)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    mean_interval: float = Field(1.0, gt=0, description="Mean time (s) before a target component is redrawn (thesis: about 1 s).")
+    max_speed: float = Field(1.5, gt=0, description="Largest horizontal speed the controller asks for (m/s).")
+    max_tilt: float = Field(0.25, gt=0, le=ROLL_LIMIT, description="Largest roll or pitch the controller asks for (rad).")
+    noise: float = Field(0.05, ge=0, description="Stationary std of the Ornstein-Uhlenbeck noise on each tick's command (normalised).")
+    land_prob: float = Field(0.2, ge=0, le=1, description="Share of height targets that land the craft (below the floor) until the next height target.")
+    ceiling_prob: float = Field(0.1, ge=0, le=1, description="Share of height targets above the height limit, so the data show the craft held there (at most 1 - land_prob).")
+
+    @model_validator(mode="after")
+    def _shares(self) -> "PIDParams":
+        if self.ceiling_prob > 1 - self.land_prob:
+            raise ValueError(f"ceiling_prob {self.ceiling_prob} exceeds 1 - land_prob ({1 - self.land_prob:g})")
+        return self
+
+
+class PIDGoalParams(PIDParams):
+    """Parameters of ``pid-goal``, the PID flying to the observed marker: no noise unless given."""
+
+    noise: float = Field(0.0, ge=0, description="Stationary std of the Ornstein-Uhlenbeck noise on each tick's command (normalised); none by default.")
+
+
 class PIDExplorer:
     """Position PID flying to independently resampled random targets (thesis 3.5.1)."""
 
     name = "pid"
 
-    def __init__(self, action_dim: int = 24, mean_interval: float = 1.0, max_speed: float = 1.5,
-                 max_tilt: float = 0.25, noise: float = 0.05, goal: bool = False, land_prob: float = 0.2,
-                 ceiling_prob: float = 0.1):
+    def __init__(self, action_dim: int = 24, params: PIDParams | None = None, goal: bool = False):
         if action_dim not in (3 * TICKS_PER_STEP, 4 * TICKS_PER_STEP):
             raise UsageError(f"pid policy: drone actions are 24 or 32 commands, got {action_dim}")
-        for key, value, ok in (
-            ("mean_interval", mean_interval, mean_interval > 0),
-            ("max_speed", max_speed, max_speed > 0),
-            ("max_tilt", max_tilt, 0 < max_tilt <= ROLL_LIMIT),
-            ("noise", noise, noise >= 0),
-            ("land_prob", land_prob, 0 <= land_prob <= 1),
-            ("ceiling_prob", ceiling_prob, 0 <= ceiling_prob <= 1 - land_prob),
-        ):
-            if not ok:
-                raise UsageError(f"pid policy: invalid {key} {value}")
+        p = params or (PIDGoalParams() if goal else PIDParams())
         self.commands = action_dim // TICKS_PER_STEP
-        self.mean_interval, self.max_speed = float(mean_interval), float(max_speed)
-        self.max_tilt, self.noise = float(max_tilt), float(noise)
-        self.land_prob, self.ceiling_prob = float(land_prob), float(ceiling_prob)
+        self.mean_interval, self.max_speed = float(p.mean_interval), float(p.max_speed)
+        self.max_tilt, self.noise = float(p.max_tilt), float(p.noise)
+        self.land_prob, self.ceiling_prob = float(p.land_prob), float(p.ceiling_prob)
         self.goal = bool(goal)
         if self.goal:
             self.name = "pid-goal"
@@ -166,17 +182,7 @@ def _limit(x: np.ndarray, bound: float) -> np.ndarray:
 
 
 def make_pid_explorer(robot, params: Mapping[str, Any] | None = None, goal: bool = False) -> PIDExplorer:
-    """``PIDExplorer`` for ``robot`` (a drone ``RobotConfig``) with numeric ``params``;
-    ``goal``: the ``pid-goal`` reference (noise 0 unless given)."""
-    allowed = ("mean_interval", "max_speed", "max_tilt", "noise", "land_prob", "ceiling_prob")
-    params = dict(params or {})
-    unknown = sorted(set(params) - set(allowed))
-    if unknown:
-        raise UsageError(f"policy 'pid' has no parameter {unknown[0]!r} (parameters: {', '.join(allowed)})")
-    try:
-        values = {k: float(v) for k, v in params.items()}
-    except (TypeError, ValueError):
-        raise UsageError(f"policy 'pid': parameters must be numbers, got {params}") from None
-    if goal:
-        values.setdefault("noise", 0.0)
-    return PIDExplorer(robot.action_dim, goal=goal, **values)
+    """``PIDExplorer`` for ``robot`` (a drone ``RobotConfig``) with ``params``
+    (``PIDParams``; ``goal``: the ``pid-goal`` reference, ``PIDGoalParams``)."""
+    name = "pid-goal" if goal else "pid"
+    return PIDExplorer(robot.action_dim, policy_params(name, PIDGoalParams if goal else PIDParams, params), goal=goal)

@@ -14,8 +14,10 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
-from lssm_cli.control.pid import make_pid_explorer
-from lssm_cli.control.scripted import POLICIES, make_policy
+from pydantic import BaseModel, ConfigDict, Field
+
+from lssm_cli.control.pid import PIDGoalParams, PIDParams, make_pid_explorer
+from lssm_cli.control.scripted import POLICIES, make_policy, policy_params
 from lssm_cli.errors import LssmError, UsageError
 
 DRONE_POLICIES = ("pid", "pid-goal")
@@ -25,6 +27,26 @@ POLICY_KINDS = {
     "mbac-policy": "lssm_cli.control.mbac:MBACRuntime",
     "sac-policy": "lssm_cli.control.sac:SACRuntime",
 }
+
+
+class LearnedPolicyParams(BaseModel):
+    """Parameters of a learned policy (a checkpoint) while it collects."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    deterministic: bool = Field(False, description="Act with the policy's mean instead of sampling from it.")
+
+
+def collection_params_model(name: str) -> type[BaseModel]:
+    """The parameters (pydantic model) of the collection policy ``name``: a scripted one's
+    or, for a checkpoint file, ``LearnedPolicyParams``; an unknown name is a usage error."""
+    if name in DRONE_POLICIES:
+        return PIDGoalParams if name == "pid-goal" else PIDParams
+    if name in POLICIES:
+        return POLICIES[name].Params
+    if not Path(name).is_file():
+        raise UsageError(f"unknown policy {name!r}; known: {', '.join([*POLICIES, *DRONE_POLICIES])}, or a policy checkpoint file")
+    return LearnedPolicyParams
 
 
 def policy_kind(path: str | Path) -> str:
@@ -51,20 +73,14 @@ def load_policy(path: str | Path, deterministic: bool = True):
 def make_collection_policy(name: str, robot, params: dict | None = None):
     """A scripted policy by name (``random``, ``ou``) or a learned one from a checkpoint
     path. Learned policies sample from their action distribution while collecting unless
-    ``params`` sets ``deterministic=1``."""
+    ``params`` sets ``deterministic`` (``LearnedPolicyParams``)."""
     params = dict(params or {})
     if name in DRONE_POLICIES:
         return make_pid_explorer(robot, params, goal=name == "pid-goal")
     if name in POLICIES:
         return make_policy(name, robot.action_low, robot.action_high, params)
     path = Path(name)
-    if not path.is_file():
-        raise UsageError(f"unknown policy {name!r}; known: {', '.join([*POLICIES, *DRONE_POLICIES])}, or a policy checkpoint file")
-    unknown = sorted(set(params) - {"deterministic"})
-    if unknown:
-        raise UsageError(f"learned policies take only the parameter 'deterministic', not {unknown[0]!r}")
-    deterministic = str(params.get("deterministic", "0")).lower() in ("1", "true", "yes")
-    policy = load_policy(path, deterministic=deterministic)
+    policy = load_policy(path, deterministic=policy_params(name, collection_params_model(name), params).deterministic)
     expected = getattr(policy, "robot_config", None)
     if expected is not None and not reads_from(expected, robot):
         raise UsageError(f"{path}: the policy was trained for another robot config")

@@ -33,29 +33,13 @@ import torch
 from gymnasium import spaces
 
 from lssm_cli.config import Normaliser, RobotConfig
+from lssm_cli.control.settings import SACParams, resolve_sac
 from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
 from lssm_cli.errors import LssmError, MissingExtraError, UsageError
 from lssm_cli.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 
 KIND = "sac-policy"
-FRAME_STACK = 3
-
-DEFAULT_PARAMS: dict[str, Any] = {
-    "batch_size": 256,
-    "net_arch": [512, 512],
-    "gamma": 0.99,
-    "ent_coef": 0.001,
-    "learning_rate": 3e-4,
-    "tau": 5e-3,
-    "learning_starts": 1000,
-    "buffer_size": 60_000,
-    "train_freq": 200,
-    "gradient_steps": 100,
-    "frame_stack": FRAME_STACK,
-    "activation": "relu",
-}
-"""Table A.5 (Panda). ``net_arch`` is used for the policy and both critics; ``train_freq``
-is in env steps; ``activation`` is SB3's default (the thesis does not state one)."""
+FRAME_STACK = SACParams.model_fields["frame_stack"].default
 
 ACTIVATIONS = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
 
@@ -151,48 +135,8 @@ class StackedFeatures(gymnasium.Wrapper):
 
 
 def resolve_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
-    """Table A.5 defaults updated by ``params``, checked; unknown names are usage errors."""
-    out = dict(DEFAULT_PARAMS)
-    params = dict(params or {})
-    unknown = sorted(set(params) - set(out))
-    if unknown:
-        raise UsageError(
-            f"sac has no parameter {unknown[0]!r} (parameters: {', '.join(DEFAULT_PARAMS)})"
-        )
-    out.update(params)
-    try:
-        arch = out["net_arch"]
-        if isinstance(arch, (int, float)):
-            arch = [arch]
-        out["net_arch"] = [int(n) for n in arch]
-        for k in ("batch_size", "learning_starts", "buffer_size", "train_freq",
-                  "gradient_steps", "frame_stack"):
-            out[k] = int(out[k])
-        for k in ("gamma", "ent_coef", "learning_rate", "tau"):
-            out[k] = float(out[k])
-        out["activation"] = str(out["activation"]).lower()
-    except (TypeError, ValueError):
-        raise UsageError(f"sac: bad parameter values {params}") from None
-    checks = [
-        (all(n >= 1 for n in out["net_arch"]), "net_arch: layer sizes must be >= 1"),
-        (out["batch_size"] >= 1, "batch_size must be >= 1"),
-        (out["learning_starts"] >= 0, "learning_starts must be >= 0"),
-        (out["buffer_size"] >= 1, "buffer_size must be >= 1"),
-        (out["train_freq"] >= 1, "train_freq must be >= 1"),
-        (out["gradient_steps"] >= 0, "gradient_steps must be >= 0"),
-        (out["frame_stack"] >= 1, "frame_stack must be >= 1"),
-        (all(math.isfinite(out[k]) for k in ("gamma", "ent_coef", "learning_rate", "tau")),
-         "gamma, ent_coef, learning_rate and tau must be finite numbers"),
-        (0.0 <= out["gamma"] <= 1.0, "gamma must be in [0, 1]"),
-        (out["ent_coef"] >= 0.0, "ent_coef must be >= 0"),
-        (out["learning_rate"] > 0.0, "learning_rate must be > 0"),
-        (0.0 < out["tau"] <= 1.0, "tau must be in (0, 1]"),
-        (out["activation"] in ACTIVATIONS, f"activation must be one of {', '.join(ACTIVATIONS)}"),
-    ]
-    for ok, msg in checks:
-        if not ok:
-            raise UsageError(f"sac: {msg}")
-    return out
+    """``resolve_sac`` as a plain dict (what the checkpoint records)."""
+    return resolve_sac(dict(params or {})).model_dump()
 
 
 # ---------------------------------------------------------------------------- training

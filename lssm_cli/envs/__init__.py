@@ -7,8 +7,6 @@ pybullet is imported only when an env is built, so importing ``lssm_cli`` stays 
 
 from __future__ import annotations
 
-import importlib
-
 import gymnasium
 
 from lssm_cli.config import RobotConfig, builtin_robot_config
@@ -54,17 +52,6 @@ def make_env(name: str, robot_config=None, **kwargs) -> gymnasium.Env:
     if robot_config is not None:
         kwargs["robot_config"] = robot_config
     return gymnasium.make(env_id, **kwargs)
-
-
-def policy_defaults(name: str) -> dict:
-    """MBAC settings an env asks for (its class attribute ``POLICY_DEFAULTS``, e.g. the
-    drone's previous actions, eq. 3.14); {} for unknown envs (real-robot logs)."""
-    try:
-        env_id = resolve_env_id(name)
-    except Exception:
-        return {}
-    module, cls = _ENTRY_POINTS[env_id].split(":")
-    return dict(getattr(getattr(importlib.import_module(module), cls), "POLICY_DEFAULTS", {}))
 
 
 def default_robot_config(name: str) -> RobotConfig:

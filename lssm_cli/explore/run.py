@@ -29,14 +29,16 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
 import h5py
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from lssm_cli._version import __version__
+from lssm_cli.config.loader import format_validation_error
 from lssm_cli.errors import DatasetError, UsageError
 from lssm_cli.explore.empowerment import BA_MAX_ITER, BA_TOL
 from lssm_cli.explore.explorers import CRITERIA, make_explorer
@@ -50,49 +52,43 @@ STOCHASTIC_SAMPLES = 10
 """Outcomes sampled per tried action in stochastic worlds (section 4.3)."""
 
 
-@dataclass(frozen=True)
-class ExploreConfig:
-    """Settings of one exploration run.
+class ExploreConfig(BaseModel):
+    """Settings of one exploration run (the ``explorer`` section of ``lssm explore``)."""
 
-    Attributes:
-        criterion: eg, ig, novelty or surprise.
-        horizon: empowerment horizon T (eg only).
-        steps: environment steps of the single rollout.
-        seed: seed of the one RNG behind every random draw (noise, resets).
-        samples: outcomes sampled per tried action; None: 1 in deterministic worlds, 10 else.
-        sequences: eg over action sequences (appendix A.3.4) instead of single actions.
-        alpha: Dirichlet prior concentration of the forward model.
-        ba_tol, ba_max_iter: Blahut-Arimoto stopping rule.
-        warm_start: start Blahut-Arimoto from earlier solutions (eg only; faster, not the
-            thesis's uniform start).
-    """
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    criterion: str = "eg"
-    horizon: int = 1
-    steps: int = 50_000
-    seed: int = 0
-    samples: Optional[int] = None
-    sequences: bool = False
-    alpha: float = DEFAULT_ALPHA
-    ba_tol: float = BA_TOL
-    ba_max_iter: int = BA_MAX_ITER
-    warm_start: bool = False
+    criterion: str = Field("eg", description="eg (empowerment gain), ig (information gain), novelty or surprise.")
+    horizon: int = Field(1, ge=1, description="Empowerment horizon T (eg only).")
+    steps: int = Field(50_000, ge=1, le=10_000_000, description="Steps of the single rollout (thesis: 50,000; chain 10,000).")
+    seed: int = Field(0, ge=0, le=2**63 - 1, description="Seed of the one RNG behind every random draw (noise, resets).")
+    samples: Optional[int] = Field(None, ge=1, le=10_000, description="Outcomes sampled per tried action. Default: 10 in stochastic layouts, 1 in deterministic ones.")
+    sequences: bool = Field(False, description="EG over whole action sequences of length T (appendix A.3.4); costs A^T models per decision.")
+    alpha: float = Field(DEFAULT_ALPHA, gt=0, description="Dirichlet prior concentration of the forward model.")
+    ba_tol: float = Field(BA_TOL, gt=0, description="Blahut-Arimoto stopping rule: the bound on the capacity's error.")
+    ba_max_iter: int = Field(BA_MAX_ITER, ge=1, description="Blahut-Arimoto stopping rule: the most iterations.")
+    warm_start: bool = Field(False, description="EG: start Blahut-Arimoto from earlier solutions instead of the uniform input (much faster; values differ within the stopping rule's error).")
 
-    def validate(self) -> None:
-        if self.criterion not in CRITERIA:
-            raise UsageError(f"unknown criterion {self.criterion!r} (known: {', '.join(CRITERIA)})")
-        if self.horizon < 1:
-            raise UsageError(f"horizon must be at least 1, got {self.horizon}")
-        if self.steps < 1:
-            raise UsageError(f"steps must be at least 1, got {self.steps}")
-        if self.samples is not None and self.samples < 1:
-            raise UsageError(f"samples must be at least 1, got {self.samples}")
-        if self.sequences and self.criterion != "eg":
-            raise UsageError("--sequences applies to --criterion eg only")
-        if self.warm_start and self.criterion != "eg":
-            raise UsageError("--warm-start applies to --criterion eg only")
-        if not self.alpha > 0:
-            raise UsageError(f"alpha must be positive, got {self.alpha}")
+    @field_validator("criterion")
+    @classmethod
+    def _known(cls, v: str) -> str:
+        if v not in CRITERIA:
+            raise ValueError(f"unknown criterion {v!r} (known: {', '.join(CRITERIA)})")
+        return v
+
+    @model_validator(mode="after")
+    def _eg_only(self) -> "ExploreConfig":
+        for name in ("sequences", "warm_start"):
+            if getattr(self, name) and self.criterion != "eg":
+                raise ValueError(f"{name} applies to criterion eg only")
+        return self
+
+    @classmethod
+    def of(cls, **values: Any) -> "ExploreConfig":
+        """``ExploreConfig(**values)`` with a usage error naming the first bad setting."""
+        try:
+            return cls(**values)
+        except ValidationError as e:
+            raise UsageError(f"explorer: {format_validation_error(e)}") from None
 
     def resolved_samples(self, world: GridWorld) -> int:
         if self.samples is not None:
@@ -101,9 +97,7 @@ class ExploreConfig:
 
     def identity(self) -> dict[str, Any]:
         """The fields a resumed run must share with the file it continues (all but steps)."""
-        d = asdict(self)
-        d.pop("steps")
-        return d
+        return self.model_dump(exclude={"steps"})
 
 
 def _now() -> str:
@@ -130,7 +124,6 @@ class ExplorationRun:
     """
 
     def __init__(self, world: GridWorld, config: ExploreConfig, layout_path: str = ""):
-        config.validate()
         self.world, self.config, self.layout_path = world, config, str(layout_path)
         s_n, a_n = world.num_states, world.num_actions
         self.samples = config.resolved_samples(world)
@@ -177,7 +170,7 @@ class ExplorationRun:
                 setattr(self, name, pad(getattr(self, name)))
         if steps != self.config.steps:
             self.reference_ig_visits = None  # the reference must match the step count
-        self.config = ExploreConfig(**{**asdict(self.config), "steps": int(steps)})
+        self.config = self.config.model_copy(update={"steps": int(steps)})
 
     def advance(
         self,
@@ -273,8 +266,8 @@ class ExplorationRun:
                 a = f.attrs
                 a["format"] = FORMAT_NAME
                 a["format_version"] = FORMAT_VERSION
-                a["config"] = json.dumps(asdict(self.config), sort_keys=True)
-                for k, v in asdict(self.config).items():
+                a["config"] = json.dumps(self.config.model_dump(), sort_keys=True)
+                for k, v in self.config.model_dump().items():
                     a[k] = -1 if v is None else v
                 a["samples_used"] = self.samples
                 a["log_base"] = "e"
@@ -357,9 +350,7 @@ class ExplorationRun:
         if self.config.criterion == "ig" and not self.config.sequences:
             self.reference_ig_visits = self.visit_counts()
         else:
-            cfg = ExploreConfig(
-                **{**asdict(self.config), "criterion": "ig", "horizon": 1, "sequences": False, "warm_start": False}
-            )
+            cfg = self.config.model_copy(update={"criterion": "ig", "horizon": 1, "sequences": False, "warm_start": False})
             ref = ExplorationRun(self.world, cfg, self.layout_path)
             ref.advance(on_progress=on_progress)
             self.reference_ig_visits = ref.visit_counts()
@@ -380,6 +371,33 @@ def _open(path: Path) -> h5py.File:
         f.close()
         raise DatasetError(f"{path}: exploration format version is newer than this lssm reads; upgrade lssm")
     return f
+
+
+def is_run_file(path: str | Path) -> bool:
+    """Whether ``path`` is an exploration run file (HDF5 with this format's attribute)."""
+    path = Path(path)
+    if not path.is_file() or not h5py.is_hdf5(path):
+        return False
+    with h5py.File(path, "r") as f:
+        return f.attrs.get("format") == FORMAT_NAME
+
+
+def describe_run(path: str | Path) -> dict[str, Any]:
+    """``lssm info`` of a run file: layout, progress, versions and the resolved settings
+    (``config``, the ``explorer`` section as ``lssm explore --set`` names it)."""
+    path = Path(path)
+    with _open(path) as f:
+        a = f.attrs
+        try:
+            return {
+                "kind": "explore-run", "file": str(path), "format_version": int(a["format_version"]),
+                "env": str(a["env_name"]), "layout": str(a["layout_path"]), "completed_steps": int(a["completed_steps"]),
+                "complete": bool(a["complete"]), "seconds": float(a["seconds"]), "created_at": str(a["created_at"]),
+                "updated_at": str(a["updated_at"]), "lssm_version": str(a["lssm_version"]),
+                "config": {"explorer": json.loads(a["config"])},
+            }
+        except (KeyError, ValueError, TypeError) as e:
+            raise DatasetError(f"{path}: damaged exploration run: {e}") from None
 
 
 def lava_visit_ratio(world: GridWorld, visits: np.ndarray) -> float:
@@ -436,7 +454,6 @@ def start_or_resume(
 ) -> ExplorationRun:
     """A fresh run, or (``resume`` and ``out`` exists) the run stored in ``out``, checked to
     have the same layout and settings and extended to ``config.steps``."""
-    config.validate()
     if not (resume and out.exists()):
         return ExplorationRun(world, config, layout_path)
     run = ExplorationRun.load(out)

@@ -26,6 +26,7 @@ import torch
 from pydantic import Field
 from torch import Tensor, nn
 
+from lssm_cli.config.presets import MODEL_PRESETS
 from lssm_cli.models.base import Batch, Belief, LatentModel, ModelParams
 from lssm_cli.models.nn import ResMLP, gaussian_nll
 
@@ -53,10 +54,7 @@ class LSTMModel(LatentModel):
 
     name = "lstm"
     Params = LSTMParams
-    presets = {
-        "small": dict(h_dim=32, hidden=32, blocks=1, open_loop=5),
-        "thesis": dict(h_dim=256, hidden=256, blocks=2, open_loop=10),
-    }
+    presets = MODEL_PRESETS["lstm"]
 
     def __init__(self, params: LSTMParams, obs_dim: int, act_dim: int, goal_dim: int):
         super().__init__(params, obs_dim, act_dim, goal_dim)

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from pydantic import Field
 from torch import Tensor, nn
 
+from lssm_cli.config.presets import MODEL_PRESETS
 from lssm_cli.models.base import Batch, Belief, LatentModel, ModelParams
 from lssm_cli.models.nn import ResMLP, gaussian_nll, kl_normal
 
@@ -49,10 +50,7 @@ class RSSM(LatentModel):
 
     name = "rssm"
     Params = RSSMParams
-    presets = {
-        "small": dict(z_dim=8, h_dim=32, hidden=32, blocks=1),
-        "thesis": dict(z_dim=64, h_dim=256, hidden=256, blocks=2),
-    }
+    presets = MODEL_PRESETS["rssm"]
 
     def __init__(self, params: RSSMParams, obs_dim: int, act_dim: int, goal_dim: int):
         super().__init__(params, obs_dim, act_dim, goal_dim)

@@ -31,6 +31,7 @@ from pydantic import Field
 from torch import Tensor, nn
 from torch.distributions.relaxed_categorical import ExpRelaxedCategorical
 
+from lssm_cli.config.presets import MODEL_PRESETS
 from lssm_cli.errors import UsageError
 from lssm_cli.models.base import Batch, Belief, LatentModel, ModelParams
 from lssm_cli.models.nn import ResMLP, fusion_precision, gaussian_nll, kl_normal
@@ -80,11 +81,7 @@ class SLDSDVBF(LatentModel):
 
     name = "slds-dvbf"
     Params = SLDSParams
-    presets = {
-        "small": dict(z_dim=8, s_dim=4, num_systems=4, hidden=32, blocks=1, lstm_hidden=32,
-                      temp_init=2.0, temp_anneal_steps=20, kl_samples=4),
-        "thesis": dict(z_dim=64, s_dim=64, num_systems=64, hidden=256, blocks=2, lstm_hidden=256),
-    }
+    presets = MODEL_PRESETS["slds-dvbf"]
 
     def __init__(self, params: SLDSParams, obs_dim: int, act_dim: int, goal_dim: int):
         super().__init__(params, obs_dim, act_dim, goal_dim)

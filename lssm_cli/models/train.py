@@ -1,4 +1,5 @@
-"""Fitting a latent model on datasets: config presets, the training loop, resumption.
+"""Fitting a latent model on datasets: the training loop, resumption (its settings:
+``lssm_cli.models.settings``).
 
 Adam with exponential learning-rate decay (appendix A.1.2), random sliding windows of
 40-80 steps (section 3.5.1), train/validation split by episode. Checkpoints are written
@@ -18,112 +19,24 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import ValidationError
 
-from lssm_cli.config.loader import format_validation_error, load_model as load_config
+from lssm_cli.config.loader import format_validation_error
 from lssm_cli.config.robot import RobotConfig
 from lssm_cli.data.relabel import GoalRelabeller
 from lssm_cli.data.sequences import Sequences, split_record
-from lssm_cli.errors import ConfigError, LssmError, MissingExtraError, UsageError
+from lssm_cli.errors import LssmError, MissingExtraError, UsageError
 from lssm_cli.models import model_class
 from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import CheckpointError, load_weights, read_checkpoint, save_checkpoint
 from lssm_cli.models.nn import check_fits_in_memory
+from lssm_cli.models.settings import FitConfig, TrainParams, load_fit_config  # noqa: F401 (the fit's settings)
 from lssm_cli.outputs import MetricsLog, locks_output
-
-
-class TrainParams(BaseModel):
-    """Optimisation settings (Table A.4)."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    batch_size: int = Field(256, ge=1, description="Windows per batch.")
-    lr: float = Field(3e-4, gt=0, description="Adam learning rate.")
-    lr_decay_rate: float = Field(0.97, gt=0, le=1, description="Learning-rate factor every lr_decay_steps.")
-    lr_decay_steps: int = Field(2000, ge=1, description="Steps between learning-rate decays.")
-    min_window: int = Field(40, ge=1, description="Shortest training window (steps).")
-    max_window: int = Field(80, ge=1, description="Longest training window (steps); clipped to the episodes.")
-    val_fraction: float = Field(0.1, ge=0, lt=1, description="Share of episodes held out for validation.")
-    val_windows: int = Field(64, ge=1, description="Validation windows evaluated at each log step.")
-    log_every: int = Field(50, ge=1, description="Steps between metrics lines (and validation).")
-    checkpoint_every: int = Field(200, ge=1, description="Steps between checkpoints.")
-    grad_clip: float = Field(100.0, gt=0, description="Gradient norm clip.")
-    threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default). Small models run fastest on 1.")
-    relabel_goals: float = Field(0.0, ge=0, le=1, description="Share of training windows whose goal is replaced by one recorded elsewhere in the data, rewards recomputed by the env's compute_reward (thesis 3.5.1).")
-    relabel_hindsight: float = Field(0.0, ge=0, le=1, description="Of the relabelled windows, the share whose goal is the one the robot achieves at a random step of the same window (the env's achieved_goal) instead of one recorded elsewhere: steps at and near the goal, which random goals rarely give.")
-
-    @model_validator(mode="after")
-    def _windows_in_order(self) -> "TrainParams":
-        if self.max_window < self.min_window:
-            raise ValueError(f"max_window ({self.max_window}) is below min_window ({self.min_window})")
-        return self
 
 
 RelabellerFactory = Callable[[Sequence[Any], Sequences, float, float], tuple[GoalRelabeller, Any]]
 """(datasets, sequences, share, hindsight share) -> (the relabeller, a resource with ``close()``
 to release after training); see ``lssm_cli.run.relabel.env_relabeller``."""
-
-
-TRAIN_PRESETS: dict[str, dict[str, Any]] = {
-    "small": dict(batch_size=16, min_window=16, max_window=24, lr=1e-3, lr_decay_steps=500, log_every=25, checkpoint_every=100, val_windows=32, threads=1),
-    "thesis": dict(batch_size=256, min_window=40, max_window=80, lr=3e-4),
-}
-
-
-class FitConfig(BaseModel):
-    """What ``lssm fit-model`` fits: model kind, preset, overrides and training settings."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    model: str = Field("slds-dvbf", description="Model kind: slds-dvbf, rssm or lstm.")
-    preset: str = Field("small", description="Named sizes: small (tests, CPU demo) or thesis (Table A.4).")
-    params: dict[str, Any] = Field(default_factory=dict, description="Model hyperparameters overriding the preset.")
-    train: dict[str, Any] = Field(default_factory=dict, description="Training settings overriding the preset.")
-
-    def resolve(self, source: str = "model config") -> tuple[Any, TrainParams]:
-        """Validated (model params, train params): preset, then overrides; errors start
-        with ``source`` (what the settings came from)."""
-        try:
-            cls = model_class(self.model)
-        except UsageError as e:
-            raise ConfigError(f"{source}: {e}") from None
-        if self.preset not in cls.presets or self.preset not in TRAIN_PRESETS:
-            raise ConfigError(f"{source}: unknown preset {self.preset!r}; known: {', '.join(cls.presets)}")
-        try:
-            params = cls.Params(**{**cls.presets[self.preset], **self.params})
-            train = TrainParams(**{**TRAIN_PRESETS[self.preset], **self.train})
-        except ValidationError as e:
-            raise ConfigError(f"{source}: {format_validation_error(e)}") from None
-        return params, train
-
-
-def load_fit_config(path: str | Path) -> FitConfig:
-    """A model config file (``FitConfig``: model, preset, params, train), validated through
-    to the model's and the trainer's settings; every error names the file."""
-    config = load_config(FitConfig, path)
-    config.resolve(source=str(path))
-    return config
-
-
-def apply_overrides(config: FitConfig, items: dict[str, str]) -> FitConfig:
-    """``--set`` overrides: ``model=rssm``, ``preset=thesis``, ``z_dim=32`` (a model
-    parameter) or ``train.batch_size=64``; values parsed as JSON where they parse."""
-    data = config.model_dump()
-    for key, raw in items.items():
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        if key in ("model", "preset"):
-            data[key] = value
-        elif key.startswith("train."):
-            data["train"][key[6:]] = value
-        else:
-            data["params"][key.removeprefix("params.")] = value
-    try:
-        return FitConfig(**data)
-    except ValidationError as e:
-        raise ConfigError(f"--set: {format_validation_error(e)}") from None
 
 
 def build_model(config: FitConfig, obs_dim: int, act_dim: int, goal_dim: int) -> LatentModel:
@@ -140,7 +53,7 @@ def model_meta(config: FitConfig, robot: RobotConfig, model: LatentModel) -> dic
     return {
         "kind": "model",
         "model": config.model,
-        "fit_config": config.model_dump(),
+        "fit_config": config.resolved().model_dump(),
         "params": params.model_dump(),
         "train": train.model_dump(),
         "dims": {"obs": model.obs_dim, "act": model.act_dim, "goal": model.goal_dim, "state": model.state_dim},

@@ -14,7 +14,8 @@ The dataset is read once and then extended in memory by each collection's new ep
 Everything lives in the run folder: ``data.h5`` (the growing dataset), ``model.ckpt``,
 ``policy.ckpt``, ``metrics.jsonl`` (one line per cycle with ``env_steps`` and, at
 evaluations, ``eval_return_mean``, beside the fits' own lines) and ``loop.json`` (the
-resolved settings, the completed cycles and the last cycle's record, replaced atomically).
+settings, ``params``, and their resolved tree, ``config``; the completed cycles and the
+last cycle's record; replaced atomically).
 Episodes and checkpoints commit atomically too, so a killed run restarts where it stopped:
 an interrupted collection is completed, and fitting resumes each checkpoint to its cycle's
 target step. Whatever was resumed, ``metrics.jsonl`` keeps one record per cycle and per
@@ -28,51 +29,36 @@ import os
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal, Optional
-
-from pydantic import BaseModel, ConfigDict, Field
+from typing import Any
 
 from lssm_cli.config import load_robot_config
-from lssm_cli.control.mbac import MBACRuntime, fit_policy, resolve_params
+from lssm_cli.control.mbac import MBACRuntime, fit_policy
 from lssm_cli.control.runtime import make_collection_policy
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.data.store import DatasetWriter, read_header
-from lssm_cli.envs import default_robot_config, make_env, policy_defaults, resolve_env_id
+from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
 from lssm_cli.errors import LssmError, UsageError
 from lssm_cli.models.checkpoint import read_checkpoint
-from lssm_cli.models.train import FitConfig, fit
+from lssm_cli.models.train import fit
 from lssm_cli.outputs import MetricsLog, output_lock
 from lssm_cli.run.collect import CollectSpec, collect
 from lssm_cli.run.policy_eval import evaluate_policy
 from lssm_cli.run.relabel import env_relabeller
+from lssm_cli.run.settings import LoopParams
 
 
-class LoopParams(BaseModel):
-    """Settings of the learn-to-control loop (Table A.4, Panda column by default)."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    env_steps: int = Field(60000, ge=1, description="Environment steps in total (thesis: 60,000).")
-    initial_steps: int = Field(1000, ge=1, description="Env steps of the initial random-policy dataset.")
-    collect_steps: int = Field(200, ge=1, description="Env steps per collection with the current policy.")
-    iterations: int = Field(100, ge=1, description="Model and policy updates between collections.")
-    initial_model_steps: int = Field(1000, ge=0, description="Model updates on the initial dataset before the loop.")
-    eval_every: int = Field(5000, ge=1, description="Env steps between evaluations.")
-    eval_episodes: int = Field(10, ge=1, description="Episodes per evaluation (fixed seeds).")
-    buffer_capacity: int = Field(60000, ge=1, description="Replay buffer: fits use the latest episodes holding at most this many env steps.")
-    model: Literal["slds-dvbf", "rssm", "lstm"] = Field("slds-dvbf", description="Model kind.")
-    model_preset: Literal["small", "thesis"] = Field("small", description="Model preset.")
-    policy_preset: Literal["small", "thesis"] = Field("small", description="MBAC preset.")
-    critic: Literal["value", "mc"] = Field("value", description="value or mc.")
-    policy: dict[str, Any] = Field(default_factory=dict, description='MBAC parameter overrides on the preset, e.g. {"horizon": 10, "gamma": 0.99} (Table A.4, Panda).')
-    initial_policy: str = Field("random", description="Policy of the initial dataset: random, ou, or pid on drone-sim (thesis 3.5.1: a PID explores, the learned policy collects the rest).")
-    robot: Optional[str] = Field(None, description="Robot config file the model reads the data through (e.g. examples/robots/drone-mocapvel.yaml); default: the env's own, which also records the data.")
-    model_params: dict[str, Any] = Field(default_factory=dict, description="Model hyperparameter overrides on the preset, e.g. {\"z_dim\": 32}.")
-    model_train: dict[str, Any] = Field(default_factory=dict, description="Model training overrides, e.g. {\"relabel_goals\": 0.5}.")
-
-    def fit_config(self) -> FitConfig:
-        """The model fit the loop runs."""
-        return FitConfig(model=self.model, preset=self.model_preset, params=self.model_params, train=self.model_train)
+def describe_run(out_dir: str | Path) -> dict[str, Any]:
+    """``lssm info`` of a run folder: env, seed, progress and the resolved settings
+    (``config``, as ``lssm train --set`` names them) from its ``loop.json``."""
+    state_file = Path(out_dir) / "loop.json"
+    try:
+        state = json.loads(state_file.read_text())
+        params = LoopParams(**state["params"])
+        env_id = str(state["env"])
+    except (OSError, ValueError, KeyError, TypeError):
+        raise LssmError(f"{state_file}: damaged loop state") from None
+    return {"kind": "train-run", "dir": str(out_dir), "env": env_id, "seed": state.get("seed"), "cycle": state.get("cycle"),
+            "last": state.get("logged"), "config": state.get("config") or params.tree(env_id)}
 
 
 def _episodes_for(steps: int, episode_steps: int) -> int:
@@ -104,7 +90,7 @@ def run_loop(
     if params.robot:
         load_robot_config(params.robot)
         params = params.model_copy(update={"robot": str(Path(params.robot).resolve())})
-    resolve_params(params.policy_preset, {**params.policy, "critic": params.critic})
+    params.mbac(env_id)
     out.mkdir(parents=True, exist_ok=True)
     with output_lock(out):
         return _run(env_id, out, params, seed, on_event, env_steps, on_progress, t0)
@@ -112,7 +98,7 @@ def run_loop(
 
 def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_steps: int | None, on_progress, t0: float) -> dict[str, Any]:
     state_file = out / "loop.json"
-    state: dict[str, Any] = {"env": env_id, "seed": seed, "params": params.model_dump(), "cycle": 0, "collect_until": None}
+    state: dict[str, Any] = {"env": env_id, "seed": seed, "params": None, "config": None, "cycle": 0, "collect_until": None}
     if state_file.exists():
         try:
             state = json.loads(state_file.read_text())
@@ -123,7 +109,7 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
         params, seed = LoopParams(**state["params"]), int(state["seed"])
     if env_steps is not None:
         params = params.model_copy(update={"env_steps": env_steps})
-        state["params"] = params.model_dump()
+    state.update(params=params.model_dump(), config=params.tree(env_id))
 
     def save_state() -> None:  # atomic: a kill leaves the old state or the new one
         tmp = state_file.with_name(".loop.json.tmp")
@@ -181,7 +167,7 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
     last: dict[str, Any] = {}
     eval_env = make_env(env_id)
     relabel = fit_config.resolve()[1].relabel_goals > 0  # keep the raw episodes for it
-    hindsight = {**policy_defaults(env_id), **params.policy}.get("hindsight_goals", 0) > 0  # and for this
+    hindsight = params.mbac(env_id).hindsight_goals > 0  # and for this
     seqs = Sequences.from_datasets([data], robot=model_robot, keep_raw=relabel or hindsight)
     try:
         while True:
@@ -194,7 +180,7 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
                     on_step=progress(f"cycle {cycle}: fit model", model_target), make_relabeller=env_relabeller)
             policy_target = (cycle + 1) * params.iterations
             fit_policy(model_ckpt, [data], policy_ckpt, policy_target, preset=params.policy_preset,
-                       overrides={**params.policy, "critic": params.critic}, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,
+                       overrides=params.policy, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,
                        data=buffer, on_step=progress(f"cycle {cycle}: fit policy", policy_target))
             line: dict[str, Any] = {"cycle": cycle, "env_steps": steps_now, "model_step": model_target, "policy_step": policy_target}
             logged = state.get("logged") or {}

@@ -44,7 +44,7 @@ def test_config_file_and_overrides(tmp_path, dataset):
     cfg = tmp_path / "model.yaml"
     cfg.write_text("model: slds-dvbf\npreset: small\nparams:\n  switching: concrete\n  z_dim: 6\ntrain:\n  batch_size: 4\n")
     out = tmp_path / "m.ckpt"
-    r = invoke("fit-model", dataset, "--out", out, "--steps", 3, "--config", cfg, "--set", "num_systems=3", "-q")
+    r = invoke("fit-model", dataset, "--out", out, "--steps", 3, "--config", cfg, "--set", "model.num_systems=3", "-q")
     assert r.exit_code == 0, r.output
     meta = read_checkpoint(out).meta
     assert meta["params"]["switching"] == "concrete" and meta["params"]["z_dim"] == 6 and meta["params"]["num_systems"] == 3
@@ -55,18 +55,20 @@ def test_config_file_and_overrides(tmp_path, dataset):
     "args, message",
     [
         (["--model", "transformer"], "unknown model 'transformer'"),
-        (["--set", "z_dim=0"], "z_dim"),
-        (["--set", "warp=9"], "warp"),
-        (["--set", "nonsense"], "KEY=VALUE"),
+        (["--set", "model.z_dim=0"], "--set model.z_dim=0: Input should be greater than or equal to 1"),
+        (["--set", "model.warp=9"], "--set model.warp: model has no setting 'warp'"),
+        (["--set", "modle.z_dim=9"], "no section or setting 'modle' (known: kind, preset, model, train)"),
+        (["--set", "nonsense"], "must look like section.field=value"),
         (["--preset", "huge"], "unknown preset 'huge'"),
         (["--extra-steps", "3"], "--extra-steps needs --resume"),
         (["--set", "train.min_window=30", "--set", "train.max_window=5"], "max_window (5) is below min_window (30)"),
-        (["--set", "train.lr=Infinity"], "lr: Input should be a finite number"),
-        (["--set", "train.lr=NaN"], "lr: Input should be a finite number"),
-        (["--set", "temp_prior=Infinity"], "temp_prior: Input should be a finite number"),
-        (["--set", "model=3"], "--set: model"),
-        (["--set", "z_dim=10000000"], "the slds-dvbf model would need"),
-        (["--model", "rssm", "--set", "hidden=2000000"], "the rssm model would need"),
+        (["--set", "train.lr=Infinity"], "--set train.lr=Infinity: Input should be a finite number"),
+        (["--set", "train.lr=NaN"], "--set train.lr=NaN: Input should be a finite number"),
+        (["--set", "model.temp_prior=Infinity"], "--set model.temp_prior=Infinity: Input should be a finite number"),
+        (["--set", "kind=3"], "unknown model '3'"),
+        (["--set", "model.z_dim=[4]"], "--set model.z_dim=[4]: Input should be a valid integer"),
+        (["--set", "model.z_dim=10000000"], "the slds-dvbf model would need"),
+        (["--model", "rssm", "--set", "model.hidden=2000000"], "the rssm model would need"),
     ],
 )
 def test_usage_errors(tmp_path, dataset, args, message):
@@ -98,7 +100,7 @@ def test_policy_config_file_errors_name_the_file(tmp_path, dataset):
     cfg.write_text("gamma: 7\n")
     r = invoke("fit-policy", model, "--data", dataset, "--out", tmp_path / "p.ckpt", "--config", cfg)
     assert r.exit_code == 2 and r.output.startswith(f"error: {cfg}: gamma") and len(r.output.strip().splitlines()) == 1
-    for bad in ("policy_lr=Infinity", "hidden=100000000"):
+    for bad in ("mbac.policy_lr=Infinity", "mbac.hidden=100000000"):
         r = invoke("fit-policy", model, "--data", dataset, "--out", tmp_path / "p.ckpt", "--set", bad)
         assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
     assert not (tmp_path / "p.ckpt").exists()
@@ -109,7 +111,7 @@ def test_existing_checkpoint_and_resume_rules(tmp_path, dataset):
     assert invoke("fit-model", dataset, "--out", out, "--steps", 2, "-q").exit_code == 0
     r = invoke("fit-model", dataset, "--out", out, "--steps", 2)
     assert r.exit_code == 2 and "--resume or --overwrite" in r.output
-    r = invoke("fit-model", dataset, "--out", out, "--resume", "--set", "z_dim=4")
+    r = invoke("fit-model", dataset, "--out", out, "--resume", "--set", "model.z_dim=4")
     assert r.exit_code == 2 and "own config" in r.output
     r = invoke("fit-model", dataset, "--out", out, "--resume", "--extra-steps", 3, "--json")
     assert r.exit_code == 0, r.output

@@ -20,7 +20,7 @@ def pipeline(tmp_path_factory):
     d = tmp_path_factory.mktemp("pipe")
     assert invoke("collect", "--env", "point-mass", "-n", 20, "--out", d / "d.h5", "--seed", 0, "-q").exit_code == 0
     assert invoke("fit-model", d / "d.h5", "--out", d / "m.ckpt", "--steps", 30, "-q").exit_code == 0
-    r = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", d / "p.ckpt", "--steps", 20, "--set", "log_every=10", "--json")
+    r = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", d / "p.ckpt", "--steps", 20, "--set", "mbac.log_every=10", "--json")
     assert r.exit_code == 0, r.output
     return d, json.loads(r.stdout)
 
@@ -62,7 +62,7 @@ def test_collect_with_the_learned_policy(pipeline):
 
 @pytest.mark.parametrize("args, message", [
     (["--critic", "both"], "--critic"),
-    (["--set", "horizon=0"], "horizon"),
+    (["--set", "mbac.horizon=0"], "--set mbac.horizon=0: Input should be greater than or equal to 1"),
     (["--algo", "ppo"], "unknown --algo"),
 ])
 def test_fit_policy_usage_errors(pipeline, tmp_path, args, message):
@@ -114,8 +114,8 @@ def test_sac_baseline_fits_evaluates_and_collects(tmp_path):
 
     torch.set_num_threads(1)
     out = tmp_path / "sac"
-    r = invoke("fit-policy", "--algo", "sac", "--env", "point-mass", "--env-steps", 120, "--set", "learning_starts=40",
-               "--set", "net_arch=[16,16]", "--set", "batch_size=32", "--out", out, "--json")
+    r = invoke("fit-policy", "--algo", "sac", "--env", "point-mass", "--env-steps", 120, "--set", "sac.learning_starts=40",
+               "--set", "sac.net_arch=[16, 16]", "--set", "sac.batch_size=32", "--out", out, "--json")
     assert r.exit_code == 0, r.output
     ckpt = out / "policy.ckpt"
     assert json.loads(r.stdout)["env_steps"] == 120 and ckpt.exists()

@@ -75,8 +75,11 @@ def test_human_output_draws_the_visits_on_the_map(tmp_path):
     "args, message",
     [
         (["--criterion", "curiosity"], "unknown criterion 'curiosity'"),
-        (["--criterion", "ig", "--sequences"], "--sequences applies to --criterion eg only"),
-        (["--criterion", "novelty", "--warm-start"], "--warm-start applies"),
+        (["--criterion", "ig", "--sequences"], "sequences applies to criterion eg only"),
+        (["--criterion", "novelty", "--warm-start"], "warm_start applies to criterion eg only"),
+        (["--criterion", "ig", "--set", "explorer.sequences=true"], "sequences applies to criterion eg only"),
+        (["--set", "explorer.samples=0"], "--set explorer.samples=0: Input should be greater than or equal to 1"),
+        (["--set", "explorer.horizons=2"], "explorer has no setting 'horizons'"),
         (["--overwrite", "--resume"], "exclude each other"),
     ],
 )

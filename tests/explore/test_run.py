@@ -151,5 +151,5 @@ def test_warm_start_runs_and_records_its_setting(tmp_path, world):
     run = ExplorationRun(world, cfg)
     run.advance()
     assert run.visit_counts().sum() == 40
-    with pytest.raises(UsageError, match="--warm-start"):
-        ExploreConfig(criterion="ig", warm_start=True).validate()
+    with pytest.raises(UsageError, match="warm_start applies to criterion eg only"):
+        ExploreConfig.of(criterion="ig", warm_start=True)

@@ -6,8 +6,8 @@ from lssm_cli.cli.main import app
 from lssm_cli.data import read_header
 
 runner = CliRunner()
-SETTINGS = ["--set", "initial_steps=100", "--set", "collect_steps=20", "--set", "iterations=10",
-            "--set", "initial_model_steps=20", "--set", "eval_every=40", "--set", "eval_episodes=2"]
+SETTINGS = ["--set", "loop.initial_steps=100", "--set", "loop.collect_steps=20", "--set", "loop.iterations=10",
+            "--set", "loop.initial_model_steps=20", "--set", "loop.eval_every=40", "--set", "loop.eval_episodes=2"]
 
 
 def test_train_loop_runs_and_resumes(tmp_path):
@@ -64,7 +64,7 @@ def test_train_refuses_new_settings_on_resume_and_finishes_a_killed_collection(t
     out = tmp_path / "run"
     r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "120", "-q", *SETTINGS])
     assert r.exit_code == 0, r.output
-    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--set", "iterations=5"])
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--set", "loop.iterations=5"])
     assert r.exit_code == 2 and "own settings" in r.output
     # as if killed in the middle of the next collection: loop.json says where it was going
     state = json.loads((out / "loop.json").read_text())
@@ -85,7 +85,7 @@ def test_train_fits_on_a_replay_buffer_of_the_latest_steps(tmp_path):
 
     out = tmp_path / "run"
     r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "140", "-q",
-                            *SETTINGS, "--set", "buffer_capacity=60"])
+                            *SETTINGS, "--set", "loop.buffer_capacity=60"])
     assert r.exit_code == 0, r.output
     seqs = Sequences.from_datasets([out / "data.h5"])
     meta = read_checkpoint(out / "model.ckpt").meta  # the last fit ran on the final dataset
@@ -99,12 +99,12 @@ def test_train_passes_policy_settings_and_refuses_bad_ones(tmp_path):
 
     out = tmp_path / "run"
     r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "100", "-q",
-                            *SETTINGS, "--set", 'policy={"horizon": 3, "gamma": 0.9}'])
+                            *SETTINGS, "--set", "mbac.horizon=3", "--set", "mbac.gamma=0.9"])
     assert r.exit_code == 0, r.output
     params = read_checkpoint(out / "policy.ckpt").meta["params"]
     assert params["horizon"] == 3 and params["gamma"] == 0.9
     r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(tmp_path / "bad"), "--env-steps", "100",
-                            *SETTINGS, "--set", 'policy={"horizon": 0}'])
+                            *SETTINGS, "--set", "mbac.horizon=0"])
     assert r.exit_code == 2 and "horizon" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "bad" / "data.h5").exists()
 
@@ -117,9 +117,9 @@ def test_train_on_drone_sim_starts_from_pid_flights_and_reads_through_a_config(t
     out = tmp_path / "run"
     mocap = Path(__file__).resolve().parents[2] / "examples" / "robots" / "drone-mocap.yaml"
     r = runner.invoke(app, ["train", "--env", "drone-sim", "--out", str(out), "--env-steps", "1600", "-q",
-                            "--set", "initial_steps=800", "--set", "initial_policy=\"pid\"", "--set", f"robot=\"{mocap}\"",
-                            "--set", "iterations=3", "--set", "initial_model_steps=3", "--set", "eval_every=100000",
-                            "--set", "eval_episodes=1", "--set", 'model_params={"z_dim": 4}'])
+                            "--set", "loop.initial_steps=800", "--set", "loop.initial_policy=pid", "--set", f"loop.robot={mocap}",
+                            "--set", "loop.iterations=3", "--set", "loop.initial_model_steps=3", "--set", "loop.eval_every=100000",
+                            "--set", "loop.eval_episodes=1", "--set", "model.z_dim=4"])
     assert r.exit_code == 0, r.output
     h = read_header(out / "data.h5")
     assert [c["policy"] for c in h.collections] == ["pid", "mbac"] and h.total_steps == 2 * 833
@@ -133,7 +133,7 @@ def test_train_keeps_to_its_budget_and_ends_with_a_summary(tmp_path):
     120 asked, 120 run (before: 140, a full 40-step collection); a budget below the initial
     dataset caps that too."""
     out = tmp_path / "run"
-    settings = [s.replace("collect_steps=20", "collect_steps=40") for s in SETTINGS]
+    settings = [s.replace("loop.collect_steps=20", "loop.collect_steps=40") for s in SETTINGS]
     r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "120", *settings])
     assert r.exit_code == 0, r.output
     assert read_header(out / "data.h5").total_steps == 120

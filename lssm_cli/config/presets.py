@@ -1,0 +1,78 @@
+"""Named presets: every section's preset values in one registry.
+
+A setting is defined once, as a field of its section's pydantic model (its default and
+description); a preset holds only the values that differ from those defaults. Settings
+resolve in this order: field defaults, the size preset (``small`` or ``thesis``), the
+preset an env chooses by its id (``ENV_PRESETS``), a config file, ``--set``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+MODEL_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "slds-dvbf": {
+        "small": dict(z_dim=8, s_dim=4, num_systems=4, hidden=32, blocks=1, lstm_hidden=32,
+                      temp_init=2.0, temp_anneal_steps=20, kl_samples=4),
+        "thesis": dict(z_dim=64, s_dim=64, num_systems=64, hidden=256, blocks=2, lstm_hidden=256),
+    },
+    "rssm": {
+        "small": dict(z_dim=8, h_dim=32, hidden=32, blocks=1),
+        "thesis": dict(z_dim=64, h_dim=256, hidden=256, blocks=2),
+    },
+    "lstm": {
+        "small": dict(h_dim=32, hidden=32, blocks=1, open_loop=5),
+        "thesis": dict(h_dim=256, hidden=256, blocks=2, open_loop=10),
+    },
+}
+"""Model hyperparameters per model kind and size: ``small`` (tests, the CPU demo) and
+``thesis`` (Table A.4, Panda column)."""
+
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    "small": dict(batch_size=16, min_window=16, max_window=24, lr=1e-3, lr_decay_steps=500, log_every=25,
+                  checkpoint_every=100, val_windows=32, threads=1),
+    "thesis": dict(batch_size=256, min_window=40, max_window=80, lr=3e-4),
+}
+"""Model training settings per size (the model's preset names them)."""
+
+MBAC_PRESETS: dict[str, dict[str, Any]] = {
+    "small": dict(hidden=64, batch_size=64, horizon=5, gamma=0.95, policy_lr=1e-3, value_lr=1e-3, target_rate=0.01,
+                  log_every=25, checkpoint_every=100, threads=1),
+    "thesis": dict(),
+}
+"""Actor-critic settings per size (the field defaults are Table A.4's Panda column)."""
+
+ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "drone": {
+        "mbac": dict(prev_actions=2, ramp=8, action_range="data", hindsight_goals=0.5, batch_size=128, horizon=10),
+    },
+}
+"""Tuning for the data of one robot, per section, applied over the size preset.
+
+``drone``: the policy also sees the last two actions, pi(u_{t+1} | z_t, u_t, u_{t-1})
+(eq. 3.14): the 72 ms step leaves the policy one step to act (thesis 3.4.2). It emits one
+command per step, which the action ramps to over its 8 sub-commands (``ramp``): the PID's
+flights vary by 0.015 within a step and 0.3 between steps, and a policy free to set all 8
+sub-commands switched them by 0.5-0.9 within every step, where the model has no data. Its
+commands stay within the range of the data's (``action_range``): with the full range the
+policy chose throttles of -0.95 and 1 that the PID's flights never show (-0.27 to 0.38 for
+99% of them). Half the imagined rollouts aim for a pose the recording reached soon after
+their start (``hindsight_goals``), so the policy learns to hold a position. Batch 128 as
+Table A.4's drone column, but a horizon of 10 instead of its 5: on the same model and data
+horizon 5 succeeded in 2 of 9 fly-to-marker flights, 10 in 8 of 9."""
+
+ENV_PRESET_OF: dict[str, str] = {
+    "lssm/DroneSim-v0": "drone",
+}
+"""The preset of ``ENV_PRESETS`` that data recorded on an env id chooses."""
+
+
+def env_preset(env_id: str | None) -> str | None:
+    """The name of the preset the data of ``env_id`` choose (None: none, e.g. real-robot logs)."""
+    return ENV_PRESET_OF.get(env_id or "")
+
+
+def env_preset_values(env_id: str | None, section: str) -> dict[str, Any]:
+    """The values the preset of ``env_id`` sets in ``section`` ({} without one)."""
+    name = env_preset(env_id)
+    return dict(ENV_PRESETS[name].get(section, {})) if name else {}
