@@ -110,7 +110,7 @@ def main() -> None:
             t0 = time.perf_counter()
             fit_config = FitConfig(params=MODEL_SETTINGS, train=TRAIN_SETTINGS)
             fit([data], model, fit_config, args.model_steps, robot=config, make_relabeller=env_relabeller)
-            fit_policy(model, [data], policy, args.policy_steps)  # the env's policy defaults
+            fit_policy(model, [data], policy, args.policy_steps)  # the drone preset, chosen by the data's env id
             wall_file.write_text(json.dumps({"train_s": time.perf_counter() - t0}))
         t0 = time.perf_counter()
         result = fly_to_marker(load_policy(policy), config)

@@ -23,9 +23,9 @@ from pathlib import Path
 PANDA_POLICY = {"horizon": 10, "gamma": 0.99,  # Table A.4, Panda column (network widths: the small preset)
                 "clip_reward": False, "clip_value": False}  # as the README's table was measured, before they became defaults
 VARIANTS = {
-    "MBAC+SLDS-DVBF": dict(model="slds-dvbf", critic="value", policy=PANDA_POLICY),
-    "MBAC+SLDS-DVBF, Monte Carlo critic": dict(model="slds-dvbf", critic="mc", policy=PANDA_POLICY),
-    "MBAC+LSTM": dict(model="lstm", critic="value", policy=PANDA_POLICY),
+    "MBAC+SLDS-DVBF": dict(model="slds-dvbf", policy={**PANDA_POLICY, "critic": "value"}),
+    "MBAC+SLDS-DVBF, Monte Carlo critic": dict(model="slds-dvbf", policy={**PANDA_POLICY, "critic": "mc"}),
+    "MBAC+LSTM": dict(model="lstm", policy={**PANDA_POLICY, "critic": "value"}),
     "SAC": None,
 }
 EVAL_SEED = 777

@@ -73,11 +73,10 @@ def fit_policy(
     mode = "update" if resume else "overwrite" if overwrite else "create"
     section = algo
     sets = tree.parse(set_, mbac_tree() if algo == "mbac" else sac_tree(), legacy=section_legacy(section), on_deprecated=warn)
-    overrides = {**(read_mapping(config) if config else {}), **sets.get(section, {})}
-    if critic is not None:
-        if algo == "sac":
-            raise UsageError("--critic is for MBAC (--algo mbac)")
-        overrides["critic"] = tree.coerce(MBACParams.model_fields["critic"], critic, "--critic", what="")
+    if critic is not None and algo == "sac":
+        raise UsageError("--critic is for MBAC (--algo mbac)")
+    given = {"critic": tree.coerce(MBACParams.model_fields["critic"], critic, "--critic", what="")} if critic is not None else {}
+    overrides = {**(read_mapping(config) if config else {}), **given, **sets.get(section, {})}
     if algo == "sac":
         _fit_sac(env, env_steps, out, mode, config, seed, overrides, json_out, quiet, print_config_)
         return

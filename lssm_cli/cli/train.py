@@ -44,7 +44,10 @@ def train(
     the same --out resumes (with its saved settings; --env-steps raises the budget)."""
     sets = tree.assignments(set_, loop_tree(None), legacy=loop_legacy, on_deprecated=warn)
     kind = tree.peek(sets, "loop.model", LoopParams.model_fields["model"]) or LoopParams().model
-    params = LoopParams().updated(tree.overrides(sets, loop_tree(kind)))
+    values = tree.overrides(sets, loop_tree(kind))
+    params = LoopParams().updated(values)
+    if "env_steps" in values.get("loop", {}):
+        env_steps = None  # --set is applied last
     state = out / "loop.json"
     if state.exists() and (sets or seed is not None):
         raise UsageError(f"{out}: resuming keeps the run's own settings and seed; drop --set/--seed (--env-steps may raise the budget)")
