@@ -72,9 +72,11 @@ def explore(
     checked = ExploreConfig.of(**values)  # before any output
     if print_config_:
         shown = checked.model_dump()
-        if "seed" not in values:
-            stored = read_config(out) if resume and out.exists() else None
-            shown["seed"] = stored.seed if stored is not None else None  # None: drawn when the run starts
+        if resume and out.exists():  # the run's own settings, checked as a resume checks them
+            config = ExploreConfig.of(**{"seed": read_config(out).seed, **values})
+            shown = start_or_resume(load_grid(env), config, out, resume, layout_path=str(env)).config.model_dump()
+        elif "seed" not in values:
+            shown["seed"] = None  # drawn when the run starts
         print_config({"explorer": shown}, json_out)
         return
     world = load_grid(env)

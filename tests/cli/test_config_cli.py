@@ -189,6 +189,11 @@ def test_the_resolved_config_is_saved_with_the_outputs_and_shown_by_info(tmp_pat
     assert invoke(*run, "-q").exit_code == 0
     assert json.loads(invoke("info", tmp_path / "e.h5", "--json").stdout)["config"] == printed
     assert "explorer.horizon" in invoke("info", tmp_path / "e.h5").stdout
+    resumed = invoke("explore", "--env", CHAIN, "--out", tmp_path / "e.h5", "--resume", "--set", "explorer.horizon=2", "--print-config", "--json")
+    assert resumed.exit_code == 0  # the run's own seed; steps: the default a resume runs up to
+    assert json.loads(resumed.stdout) == {"explorer": {**printed["explorer"], "steps": ExploreConfig().steps}}
+    r = invoke("explore", "--env", CHAIN, "--out", tmp_path / "e.h5", "--resume", "--print-config")
+    assert r.exit_code == 2 and "the file was run with horizon=2" in r.output  # as the resume itself would say
 
     col = ["collect", "--env", "point-mass", "--policy", "ou", "--set", "policy.std=0.3", "-n", 1, "--out", tmp_path / "c.h5"]
     printed = json.loads(invoke(*col, "--print-config", "--json").stdout)
@@ -219,3 +224,17 @@ def test_an_old_run_folder_with_critic_as_a_loop_setting_resumes(tmp_path):
     (tmp_path / "loop.json").write_text(json.dumps({"env": "lssm/PointMass-v0", "seed": 0, "cycle": 0,
                                                     "params": {**LoopParams().model_dump(), "critic": "mc"}}))
     assert describe_run(tmp_path)["config"]["mbac"]["critic"] == "mc"
+
+
+def test_every_setting_has_a_description():
+    from lssm_cli.control.pid import PIDGoalParams, PIDParams
+    from lssm_cli.control.runtime import LearnedPolicyParams
+    from lssm_cli.control.scripted import OUParams, RandomParams
+    from lssm_cli.control.settings import SACParams
+    from lssm_cli.models import MODELS, model_class
+    from lssm_cli.models.settings import TrainParams
+
+    models = [FitConfig, TrainParams, MBACFit, MBACParams, SACParams, LoopParams, ExploreConfig, OUParams, RandomParams,
+              PIDParams, PIDGoalParams, LearnedPolicyParams, *(model_class(k).Params for k in MODELS)]
+    missing = [f"{m.__name__}.{name}" for m in models for name, f in m.model_fields.items() if not (f.description or "").strip()]
+    assert missing == []
