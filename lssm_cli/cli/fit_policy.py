@@ -71,12 +71,11 @@ def fit_policy(
     if resume and overwrite:
         raise UsageError("--resume and --overwrite exclude each other")
     mode = "update" if resume else "overwrite" if overwrite else "create"
-    section = algo
-    sets = tree.parse(set_, mbac_tree() if algo == "mbac" else sac_tree(), legacy=section_legacy(section), on_deprecated=warn)
+    sets = tree.parse(set_, mbac_tree() if algo == "mbac" else sac_tree(), legacy=section_legacy(algo), on_deprecated=warn)
     if critic is not None and algo == "sac":
         raise UsageError("--critic is for MBAC (--algo mbac)")
     given = {"critic": tree.coerce(MBACParams.model_fields["critic"], critic, "--critic", what="")} if critic is not None else {}
-    overrides = {**(read_mapping(config) if config else {}), **given, **sets.get(section, {})}
+    overrides = {**(read_mapping(config) if config else {}), **given, **sets.get(algo, {})}
     if algo == "sac":
         _fit_sac(env, env_steps, out, mode, config, seed, overrides, json_out, quiet, print_config_)
         return
@@ -86,18 +85,17 @@ def fit_policy(
     for p in [*([model] if model else []), *data]:
         if not p.exists():
             raise UsageError(f"{p}: no such file")
-    env_id = read_header(data[0]).env_id
-    if not resume:  # validate before loading anything
-        if config:
-            resolve_params(preset_name, read_mapping(config), source=str(config))
-        params = resolve_params(preset_name, overrides, source="--set/--critic", env_id=env_id)
-    elif overrides or set_ or preset is not None:
+    if resume and (overrides or set_ or preset is not None):
         raise UsageError("--resume continues with the checkpoint's own parameters; drop --preset/--config/--set/--critic")
+    if config:  # validated before loading anything
+        resolve_params(preset_name, read_mapping(config), source=str(config))
+    env_id = read_header(data[0]).env_id
+    params = resolve_params(preset_name, overrides, source="--set/--critic", env_id=env_id)
     if print_config_:
-        if resume and out.exists():
+        if resume and out.exists():  # the checkpoint's own (it records the values, not the presets' names)
             from lssm_cli.models.checkpoint import read_checkpoint  # torch: imported by the command, not by --help
 
-            params = MBACParams(**read_checkpoint(out).meta["params"])
+            params, preset_name = MBACParams(**read_checkpoint(out).meta["params"]), None
         print_config(mbac_settings(preset_name, params, env_id), json_out)
         return
     check_output(out, [model, *data, config], mode, what="policy checkpoint", hint="pass --resume or --overwrite")

@@ -71,8 +71,9 @@ def mbac_tree() -> Tree:
     return {"preset": MBACFit.model_fields["preset"], "mbac": MBACParams}
 
 
-def mbac_settings(preset: str, params: MBACParams, env_id: str | None) -> dict[str, Any]:
-    """An MBAC fit's resolved settings as ``--set`` names them, with the preset its env chose."""
+def mbac_settings(preset: str | None, params: MBACParams, env_id: str | None) -> dict[str, Any]:
+    """An MBAC fit's resolved settings as ``--set`` names them, with the preset its env chose
+    (``preset`` None: not known, as for a checkpoint's)."""
     return {"preset": preset, "env_preset": env_preset(env_id), "mbac": params.model_dump()}
 
 

@@ -185,3 +185,16 @@ def test_fit_policy_on_bad_samples(pipeline, tmp_path, poison):
     r = invoke(*args, "--on-bad-sample", "drop", "--json")
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["dropped_episodes"] == 1 and "dropped 1 episode" in r.stderr
+
+
+def test_the_policy_checkpoint_records_the_printed_settings(pipeline, tmp_path):
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    d, _ = pipeline
+    fresh = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", tmp_path / "p.ckpt", "--set", "mbac.log_every=10",
+                   "--print-config", "--json")
+    assert fresh.exit_code == 0, fresh.output
+    recorded = read_checkpoint(d / "p.ckpt").meta["params"]
+    assert json.loads(fresh.stdout)["mbac"] == recorded
+    resumed = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", d / "p.ckpt", "--resume", "--print-config", "--json")
+    assert resumed.exit_code == 0 and json.loads(resumed.stdout)["mbac"] == recorded
