@@ -120,7 +120,7 @@ def main() -> None:
     torch.set_num_threads(1)
     model, meta = load_model(args.model)
     model.eval()
-    data = Sequences.from_datasets([args.data], robot=RobotConfig.model_validate(meta["robot_config"]), keep_raw=True)
+    data = Sequences.from_datasets([args.data], robot=meta.robot, keep_raw=True)
     out = {"model": args.model, "data": args.data, "episodes": len(data.ids), **model_floor(model, data, args.filter_steps)}
     if args.policy:
         out["imagination_vs_env"] = imagination_gap(args.policy, args.episodes)

@@ -17,7 +17,7 @@ from lssm_cli.cli.common import (
     console,
     handle_errors,
     on_bad_sample_option,
-    parse_values,
+    set_option,
     print_json,
     progress,
     report_dropped,
@@ -47,6 +47,16 @@ class Protocol(str, Enum):
     fly_to_marker = "fly-to-marker"
 
 
+def planner_settings(items: Optional[list[str]]) -> dict:
+    """The planner's ``--set planner.FIELD=VALUE`` overrides (``control.planner.PlannerParams``)."""
+    if not items:
+        return {}
+    from lssm_cli.config.tree import parse
+    from lssm_cli.control.planner import PlannerParams  # torch: imported by the command, not by --help
+
+    return parse(items, {"planner": PlannerParams}).get("planner", {})
+
+
 def _horizons(text: str) -> list[int]:
     try:
         hs = sorted({int(h) for h in text.split(",") if h.strip()})
@@ -73,7 +83,7 @@ def evaluate(
     split: Optional[Split] = typer.Option(None, "--split", help="Model: which episodes of --data: val (those the model did not train on), train or all. Default: val when --data holds the model's training data, else all.", show_default=False),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write plots (PNG) into this directory; the files written are listed on stderr (and under plots in --json)."),
     planner: Optional[str] = typer.Option(None, "--planner", help="MBAC policy: plan every action in its model (mppi: MPPI warm-started from the policy, scored by imagined rewards and the learned value)."),
-    planner_set: Optional[list[str]] = typer.Option(None, "--planner-set", help="Planner setting KEY=VALUE, repeatable: samples=256, horizon=5, iterations=4."),
+    set_: Optional[list[str]] = set_option("with --planner mppi: planner.samples=256, planner.horizon=5, planner.iterations=4"),
     protocol: Protocol = typer.Option(Protocol.auto, "--protocol", help="Policy: episodes (fixed seeds), fly-to-marker (thesis 3.5.2, the drone's nine start/goal pairs), or auto (fly-to-marker on drone-sim)."),
     on_bad_sample: BadSample = on_bad_sample_option(),
     json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
@@ -98,7 +108,7 @@ def evaluate(
             checkpoint, data or [], env, protocol=protocol.value, episodes=episodes, success_cm=success_cm, success_deg=success_deg,
             filter_steps=filter_steps, horizons=_horizons(horizons), samples=samples, max_windows=max_windows, seed=seed,
             split=split.value if split else None, plots=plots, on_bad_sample=on_bad_sample.value, on_progress=on_progress,
-            planner=planner, planner_params=parse_values(planner_set, "--planner-set"))
+            planner=planner, planner_params=planner_settings(set_))
     for warning in result.warnings:  # after the work, so that an error stays one line
         stderr.print(f"warning: {warning}")
     m = result.metrics

@@ -66,7 +66,7 @@ class PlannerParams(BaseModel):
 PLANNERS = ("mppi",)
 
 
-def planner_params(overrides: dict[str, Any] | None, source: str = "--planner-set") -> PlannerParams:
+def planner_params(overrides: dict[str, Any] | None, source: str = "--set planner") -> PlannerParams:
     """``PlannerParams`` with ``overrides``, validated (errors start with ``source``)."""
     try:
         return PlannerParams(**(overrides or {}))

@@ -62,16 +62,6 @@ def env_class(name: str) -> type:
     return getattr(importlib.import_module(module), cls)
 
 
-def policy_defaults(name: str) -> dict:
-    """MBAC settings an env asks for (its class attribute ``POLICY_DEFAULTS``, e.g. the
-    drone's previous actions, eq. 3.14); {} for unknown envs (real-robot logs)."""
-    try:
-        cls = env_class(name)
-    except UsageError:
-        return {}
-    return dict(getattr(cls, "POLICY_DEFAULTS", {}))
-
-
 def default_robot_config(name: str) -> RobotConfig:
     """The builtin ``RobotConfig`` an env alias or id uses by default."""
     return builtin_robot_config(_ROBOT_CONFIGS[resolve_env_id(name)])

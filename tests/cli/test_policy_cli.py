@@ -20,7 +20,7 @@ def pipeline(tmp_path_factory):
     d = tmp_path_factory.mktemp("pipe")
     assert invoke("collect", "--env", "point-mass", "-n", 20, "--out", d / "d.h5", "--seed", 0, "-q").exit_code == 0
     assert invoke("fit-model", d / "d.h5", "--out", d / "m.ckpt", "--steps", 30, "-q").exit_code == 0
-    r = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", d / "p.ckpt", "--steps", 20, "--set", "log_every=10", "--json")
+    r = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", d / "p.ckpt", "--steps", 20, "--set", "mbac.log_every=10", "--json")
     assert r.exit_code == 0, r.output
     return d, json.loads(r.stdout)
 
@@ -62,7 +62,7 @@ def test_collect_with_the_learned_policy(pipeline):
 
 @pytest.mark.parametrize("args, message", [
     (["--critic", "both"], "--critic"),
-    (["--set", "horizon=0"], "horizon"),
+    (["--set", "mbac.horizon=0"], "--set mbac.horizon=0: Input should be greater than or equal to 1"),
     (["--algo", "ppo"], "unknown --algo"),
 ])
 def test_fit_policy_usage_errors(pipeline, tmp_path, args, message):
@@ -118,7 +118,7 @@ def test_fit_policy_resume_after_sigkill_goes_on_from_the_last_checkpoint(pipeli
     out.parent.mkdir()
     copy.parent.mkdir()
     last = kill_once_saved(["fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", out, "--steps", 100000,
-                            "--set", "checkpoint_every=5", "--set", "log_every=2", "-q"], out, 10)
+                            "--set", "mbac.checkpoint_every=5", "--set", "mbac.log_every=2", "-q"], out, 10)
     assert last >= 10 and last % 5 == 0
     shutil.copy(out, copy)
     for path in (out, copy):
@@ -144,8 +144,8 @@ def test_sac_baseline_fits_evaluates_and_collects(tmp_path):
 
     torch.set_num_threads(1)
     out = tmp_path / "sac"
-    r = invoke("fit-policy", "--algo", "sac", "--env", "point-mass", "--env-steps", 120, "--set", "learning_starts=40",
-               "--set", "net_arch=[16,16]", "--set", "batch_size=32", "--out", out, "--json")
+    r = invoke("fit-policy", "--algo", "sac", "--env", "point-mass", "--env-steps", 120, "--set", "sac.learning_starts=40",
+               "--set", "sac.net_arch=[16, 16]", "--set", "sac.batch_size=32", "--out", out, "--json")
     assert r.exit_code == 0, r.output
     ckpt = out / "policy.ckpt"
     assert json.loads(r.stdout)["env_steps"] == 120 and ckpt.exists()
@@ -189,8 +189,8 @@ def test_fit_policy_on_bad_samples(pipeline, tmp_path, poison):
 
 def test_sac_with_her_fits_and_evaluates_and_needs_a_goal_env(tmp_path):
     pytest.importorskip("stable_baselines3")
-    small = ["--set", "learning_starts=60", "--set", "net_arch=[16,16]", "--set", "batch_size=16", "--set", "train_freq=50",
-             "--set", "gradient_steps=5", "--set", "buffer_size=500", "--set", "her=true"]
+    small = ["--set", "sac.learning_starts=60", "--set", "sac.net_arch=[16,16]", "--set", "sac.batch_size=16", "--set", "sac.train_freq=50",
+             "--set", "sac.gradient_steps=5", "--set", "sac.buffer_size=500", "--set", "sac.her=true"]
     out = tmp_path / "her"
     r = invoke("fit-policy", "--algo", "sac", "--env", "panda-sim", "--env-steps", 100, *small, "--out", out, "--json")
     assert r.exit_code == 0, r.output
@@ -203,7 +203,7 @@ def test_sac_with_her_fits_and_evaluates_and_needs_a_goal_env(tmp_path):
 def test_evaluate_with_the_mppi_planner_repeats_and_is_refused_without_an_mbac_policy(pipeline):
     d, _ = pipeline
     args = ["evaluate", d / "p.ckpt", "--episodes", 2, "--seed", 4, "--json", "--planner", "mppi",
-            "--planner-set", "samples=32", "--planner-set", "policy_samples=4", "--planner-set", "elites=8"]
+            "--set", "planner.samples=32", "--set", "planner.policy_samples=4", "--set", "planner.elites=8"]
     runs = [json.loads(invoke(*args).stdout) for _ in range(2)]
     assert runs[0]["returns"] == runs[1]["returns"] and len(runs[0]["returns"]) == 2
     assert runs[0]["planner"]["samples"] == 32 and runs[0]["planner"]["horizon"] == 5
@@ -211,8 +211,21 @@ def test_evaluate_with_the_mppi_planner_repeats_and_is_refused_without_an_mbac_p
     assert plain["returns"] != runs[0]["returns"] and "planner" not in plain
     for bad in (["evaluate", d / "m.ckpt", "--data", d / "d.h5", "--planner", "mppi"],
                 ["evaluate", "random", "--env", "point-mass", "--planner", "mppi"],
-                ["evaluate", d / "p.ckpt", "--planner-set", "samples=32"]):
+                ["evaluate", d / "p.ckpt", "--set", "planner.samples=32"]):
         r = invoke(*bad)
         assert r.exit_code == 2 and r.output.strip() == "error: a planner (mppi, with its settings) is for MBAC policies"
-    r = invoke("evaluate", d / "p.ckpt", "--planner", "mppi", "--planner-set", "elites=999")
-    assert r.exit_code == 2 and r.output.startswith("error: --planner-set: elites (999)")
+    r = invoke("evaluate", d / "p.ckpt", "--planner", "mppi", "--set", "planner.elites=999")
+    assert r.exit_code == 2 and r.output.startswith("error: --set planner: elites (999)")
+
+
+def test_the_policy_checkpoint_records_the_printed_settings(pipeline, tmp_path):
+    from lssm_cli.models.checkpoint import read_checkpoint
+
+    d, _ = pipeline
+    fresh = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", tmp_path / "p.ckpt", "--set", "mbac.log_every=10",
+                   "--print-config", "--json")
+    assert fresh.exit_code == 0, fresh.output
+    recorded = read_checkpoint(d / "p.ckpt").meta.params
+    assert json.loads(fresh.stdout)["mbac"] == recorded
+    resumed = invoke("fit-policy", d / "m.ckpt", "--data", d / "d.h5", "--out", d / "p.ckpt", "--resume", "--print-config", "--json")
+    assert resumed.exit_code == 0 and json.loads(resumed.stdout)["mbac"] == recorded

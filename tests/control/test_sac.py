@@ -281,5 +281,5 @@ def test_her_settings_are_checked():
     assert sac.resolve_params(None)["her"] is False  # Table A.5 as the thesis ran it
     with pytest.raises(UsageError, match="her_strategy"):
         sac.resolve_params({"her_strategy": "random"})
-    with pytest.raises(UsageError, match="bad parameter"):
+    with pytest.raises(UsageError, match="her: Input should be a valid boolean"):
         sac.resolve_params({"her": "maybe"})

@@ -125,7 +125,7 @@ def _fit_policy_prepare(folder: Path) -> list[str]:
     _run("fit-model", str(d), "--out", str(folder / "m.ckpt"), "--steps", "3", "-q")
     (folder / "metrics.jsonl").unlink(missing_ok=True)
     return ["fit-policy", str(folder / "m.ckpt"), "--data", str(d), "--out", str(folder / "p.ckpt"), "--steps", "100000",
-            "--set", "checkpoint_every=3", "--set", "log_every=3", "-q"]
+            "--set", "mbac.checkpoint_every=3", "--set", "mbac.log_every=3", "-q"]
 
 
 def _policy_step(folder: Path) -> int:
@@ -147,8 +147,8 @@ def _fit_policy_check(folder: Path, finished: bool) -> None:
 
 
 # train: the run folder resumes to the budget with one record per cycle
-TRAIN = ["--set", "initial_steps=100", "--set", "collect_steps=20", "--set", "iterations=5",
-         "--set", "initial_model_steps=10", "--set", "eval_every=40", "--set", "eval_episodes=1"]
+TRAIN = ["--set", "loop.initial_steps=100", "--set", "loop.collect_steps=20", "--set", "loop.iterations=5",
+         "--set", "loop.initial_model_steps=10", "--set", "loop.eval_every=40", "--set", "loop.eval_episodes=1"]
 
 
 def _train_prepare(folder: Path) -> list[str]:
