@@ -7,6 +7,18 @@ EXAMPLES = ROOT / "examples"
 
 
 @pytest.fixture
+def one_thread():
+    """Torch on one thread for the test (tiny networks run faster so, and robust to a busy
+    machine); the previous count restored after."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
 def panda_config():
     from lssm_cli.config import builtin_robot_config
 

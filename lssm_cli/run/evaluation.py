@@ -157,9 +157,7 @@ def _policy(target: str, ck: Checkpoint | None, data, env, protocol, episodes, s
                                        on_episode=report)
     finally:
         e.close()
-    summary.update(policy=target, env=env_id)
-    if getattr(policy, "planner", None) is not None:
-        summary["planner"] = policy.planner.params()
+    _name_policy(summary, target, env_id, policy)
     if plots is not None:
         paths = plot_trajectories(eps, plots, robot=robot or default_robot_config(env_id))
         metrics = Path(target).parent / "metrics.jsonl"
@@ -168,6 +166,13 @@ def _policy(target: str, ck: Checkpoint | None, data, env, protocol, episodes, s
             paths += [r] if r else []
         summary["plots"] = [str(p) for p in paths]
     return EvaluationResult(target, "episodes", summary)
+
+
+def _name_policy(summary: dict, target: str, env_id: str, policy) -> None:
+    """Say in ``summary`` which policy ran in which env (and with which planner)."""
+    summary.update(policy=target, env=env_id)
+    if getattr(policy, "planner", None) is not None:
+        summary["planner"] = policy.planner.params()
 
 
 def _fly_to_marker(target, policy, env_id, robot, seed, plots, data, on_progress: Progress | None) -> EvaluationResult:
@@ -179,9 +184,7 @@ def _fly_to_marker(target, policy, env_id, robot, seed, plots, data, on_progress
         summary, flights = evaluate_fly_to_marker(policy, e, seed=seed, on_flight=report)
     finally:
         e.close()
-    summary.update(policy=target, env=env_id)
-    if getattr(policy, "planner", None) is not None:
-        summary["planner"] = policy.planner.params()
+    _name_policy(summary, target, env_id, policy)
     if plots is not None:
         summary["plots"] = [str(p) for p in plot_flights(flights, plots)]
         quiver = _quiver(policy, robot, data, Path(plots) / "policy_quiver.png")

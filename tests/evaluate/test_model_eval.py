@@ -22,12 +22,7 @@ from lssm_cli.models.train import FitConfig, fit, load_model
 DT = 0.1
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny networks: one thread is faster and robust to load
 
 
 # -- the linear system ---------------------------------------------------------------------

@@ -30,13 +30,7 @@ def random_batch(seed=1, obs_dim=OBS, act_dim=ACT, goal_dim=GOAL) -> Batch:
     )
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny networks: one thread is faster and robust to a busy machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny networks: one thread is faster and robust to load
 
 
 @pytest.mark.parametrize("cls", MODELS)

@@ -12,12 +12,7 @@ from lssm_cli.models.slds import SLDSDVBF, SLDSParams
 OBS, ACT, GOAL, T = 16, 7, 9, 20
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny networks: one thread is faster and robust to load
 
 
 def _model(train_step=0, **over) -> SLDSDVBF:
