@@ -209,6 +209,7 @@ def _kill_at_random(code, rng, low, high):
     p.wait()
 
 
+@pytest.mark.slow
 def test_sigkill_at_random_moments_leaves_a_readable_file(tmp_path):
     """Kill a writer at 10 random moments; every time the file opens with whole episodes."""
     path = tmp_path / "d.h5"

@@ -104,6 +104,7 @@ def test_command_direction_is_where_the_craft_goes():
     env.close()
 
 
+@pytest.mark.slow
 def test_policy_quiver_of_an_mbac_policy_through_the_cli(drone_data, tmp_path):
     """Figure 3.5b: mean roll / pitch direction per cage cell over recorded flights."""
     from lssm_cli.control.runtime import load_policy

@@ -1,5 +1,6 @@
 import json
 
+import pytest
 from typer.testing import CliRunner
 
 from lssm_cli.cli.main import app
@@ -109,6 +110,7 @@ def test_train_passes_policy_settings_and_refuses_bad_ones(tmp_path):
     assert not (tmp_path / "bad" / "data.h5").exists()
 
 
+@pytest.mark.slow
 def test_train_on_drone_sim_starts_from_pid_flights_and_reads_through_a_config(tmp_path):
     from pathlib import Path
 
