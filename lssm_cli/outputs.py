@@ -26,7 +26,8 @@ Mode = Literal["create", "overwrite", "update"]
 is read and extended (``--append``, ``--resume``, a run folder), created when missing."""
 
 
-def _same_file(a: Path, b: Path) -> bool:
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """Whether ``a`` and ``b`` name one file (device and inode); False where either is missing."""
     try:
         return os.path.samefile(a, b)
     except OSError:
@@ -68,7 +69,7 @@ def check_output(
     """
     path = Path(path)
     for inp in (Path(p) for p in inputs if p is not None):
-        if _same_file(path, inp):
+        if same_file(path, inp):
             raise UsageError(f"{path}: is also an input of this command ({inp}); write the output elsewhere")
         if directory and mode == "overwrite" and path.is_dir() and inp.exists() and _inside(inp, path):
             raise UsageError(f"{path}: holds an input of this command ({inp}); write the output elsewhere")
@@ -104,15 +105,18 @@ def lock_file(path: str | Path) -> Path:
 
 
 @contextmanager
-def output_lock(path: str | Path, wait: bool = False) -> Iterator[None]:
+def output_lock(path: str | Path, wait: bool = False, reentrant: bool = True) -> Iterator[None]:
     """Hold an exclusive lock on the output ``path`` (``flock`` on ``lock_file(path)``).
 
     A second process asking for it fails at once with ``OutputLockedError`` ("another lssm
     process is writing PATH"), or with ``wait`` blocks until it is free. Nested calls in one
-    process for the same output are free. The lock file is removed on release; one left by
+    process for the same output are free, unless ``reentrant`` is False (a writer that must
+    be the only one, in this process too: it is refused like a second process). The lock file is removed on release; one left by
     a killed process blocks nothing (the kernel drops the lock with the process).
     """
     key = os.path.realpath(path)
+    if key in _held and not reentrant:
+        raise OutputLockedError(f"another lssm process is writing {path}")
     if key in _held:
         _held[key][1] += 1
         try:

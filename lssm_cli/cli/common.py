@@ -29,13 +29,13 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from lssm_cli.data.store import SEED_MAX  # noqa: F401  (re-exported for the commands' --seed bounds)
 from lssm_cli.errors import LssmError, UsageError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
 UNWRAPPED_WIDTH = 100_000
 
-SEED_MAX = 2**63 - 1
 """Largest --seed: numpy, torch and HDF5 attributes all take it (a larger one overflows)."""
 
 COUNT_MAX = 10**9

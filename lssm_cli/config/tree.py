@@ -39,12 +39,11 @@ STRUCTURED = (list, tuple, dict, set, frozenset)
 
 @dataclass(frozen=True)
 class Assignment:
-    """One override: ``path`` (dotted), ``value`` (the text given, or with ``typed`` a value
-    already decoded) and ``given``, the item as written (for messages)."""
+    """One override: ``path`` (dotted) and ``value`` (the text given, or with ``typed`` a
+    value already decoded)."""
 
     path: str
     value: Any
-    given: str
     typed: bool = False
 
 
@@ -76,15 +75,15 @@ def assignments(
         key, raw = split(item, what)
         head = key.split(".", 1)[0]
         if head in tree and ("." in key or _fields(tree[head]) is None):
-            out.append(Assignment(key, raw, item))
+            out.append(Assignment(key, raw))
             continue
         new = legacy(key, _decode(raw)) if legacy is not None else None
         if new is None:
-            out.append(Assignment(key, raw, item))  # reported by ``field_at``
+            out.append(Assignment(key, raw))  # reported by ``field_at``
             continue
         if on_deprecated is not None:
             on_deprecated(f"{what} {item} is deprecated; use " + " ".join(spelling(p, v, what) for p, v in new))
-        out += [Assignment(p, v, item, typed=True) for p, v in new]
+        out += [Assignment(p, v, typed=True) for p, v in new]
     return out
 
 

@@ -39,6 +39,7 @@ import json
 import os
 import shutil
 from collections.abc import Iterable, Iterator, Mapping
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Optional
@@ -48,8 +49,8 @@ import numpy as np
 
 from lssm_cli._version import __version__
 from lssm_cli.config.robot import RobotConfig
-from lssm_cli.errors import DatasetError, NonFiniteDataError, UsageError
-from lssm_cli.outputs import check_output
+from lssm_cli.errors import DatasetError, NonFiniteDataError, OutputLockedError, UsageError
+from lssm_cli.outputs import check_output, output_lock
 
 FORMAT_NAME = "lssm-dataset"
 FORMAT_VERSION = 1
@@ -299,7 +300,9 @@ class DatasetReader:
     def check_structure(self) -> None:
         """Every episode's members, dtypes, lengths and shapes (``episode(i, load=False)``)
         and the header's step count, without reading the recorded values."""
-        total = sum(int(self.episode(i, load=False).num_steps) for i in range(len(self)))
+        self._check_total(sum(int(self.episode(i, load=False).num_steps) for i in range(len(self))))
+
+    def _check_total(self, total: int) -> None:
         if total != self.header.total_steps:
             raise DatasetError(f"{self.path}: damaged dataset: the header counts {self.header.total_steps} steps, "
                                f"the episodes hold {total}")
@@ -311,9 +314,7 @@ class DatasetReader:
             ep = self.episode(i)
             total += ep.num_steps
             yield ep
-        if total != self.header.total_steps:
-            raise DatasetError(f"{self.path}: damaged dataset: the header counts {self.header.total_steps} steps, "
-                               f"the episodes hold {total}")
+        self._check_total(total)
 
 
 def read_header(path: str | Path) -> DatasetHeader:
@@ -396,11 +397,12 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-SEED_LIMIT = 2**63  # seeds are int64 attributes, -1 meaning none
+SEED_MAX = 2**63 - 1
+"""The largest seed: seeds are stored as int64 attributes, -1 meaning none."""
 
 
 def _check_seed(seed: Optional[int], what: str) -> None:
-    if seed is not None and not 0 <= int(seed) < SEED_LIMIT:
+    if seed is not None and not 0 <= int(seed) <= SEED_MAX:
         raise UsageError(f"{what} {seed} is out of range: seeds are 0 to 2**63-1")
 
 
@@ -506,13 +508,16 @@ class DatasetWriter:
         d = self.path.parent
         self._shadow = d / f".{self.path.name}.{os.getpid()}.shadow"
         self._spare = d / f".{self.path.name}.{os.getpid()}.spare"
-        self._lockfile = d / f".{self.path.name}.lock"
         self._pending: list[tuple[int, Episode, int]] = []
         self._closed = False
         self._failed = False
         self._committed = 0  # episodes in the file at ``path``, as far as this writer knows
         check_writable(self.path, mode)
-        self._lock_fd = self._acquire_lock()
+        self._lock = ExitStack()  # ``output_lock`` on the dataset, held until ``close``
+        try:
+            self._lock.enter_context(output_lock(self.path, reentrant=False))
+        except OutputLockedError:
+            raise DatasetError(f"{self.path}: another lssm process is writing this dataset") from None
         try:
             self._start(robot_config, env_id, policy, dict(policy_params or {}), seed, mode)
         except OSError as e:
@@ -525,25 +530,8 @@ class DatasetWriter:
             raise
 
     # -- setup ------------------------------------------------------------------------
-    def _acquire_lock(self) -> int:
-        try:
-            fd = os.open(self._lockfile, os.O_CREAT | os.O_RDWR, 0o644)
-        except OSError as e:
-            raise DatasetError(f"{self.path}: cannot write here: {e.strerror}") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise DatasetError(f"{self.path}: another lssm process is writing this dataset") from None
-        return fd
-
     def _release_lock(self) -> None:
-        if self._lock_fd is not None:
-            try:
-                self._lockfile.unlink(missing_ok=True)
-            finally:
-                os.close(self._lock_fd)
-                self._lock_fd = None
+        self._lock.close()
 
     def _remove_stale(self) -> None:
         # Holding the lock, no other writer of this file is alive: shadows left by a
@@ -709,5 +697,3 @@ def check_writable(path: Path, mode: Mode) -> None:
     if mode not in ("create", "append", "overwrite"):
         raise UsageError(f"unknown write mode {mode!r}")
     check_output(path, (), "update" if mode == "append" else mode, what="dataset", hint="pass --append or --overwrite")
-    if mode == "append" and path.exists():
-        read_header(path)  # refuses files that are not (readable) lssm datasets

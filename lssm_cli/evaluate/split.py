@@ -17,6 +17,7 @@ from typing import Any
 from lssm_cli.data.sequences import Sequences, Source
 from lssm_cli.errors import UsageError
 from lssm_cli.models.checkpoint import ModelMeta
+from lssm_cli.outputs import same_file
 
 SPLITS = ("val", "train", "all")
 
@@ -39,16 +40,9 @@ class EvaluationSplit:
         return f"evaluating on {what}: {self.episodes} of {self.total_episodes}"
 
 
-def _same_file(a: str, b: str) -> bool:
-    try:
-        return Path(a).samefile(b)
-    except OSError:
-        return False
-
-
 def _recorded(src: Source, files: list[dict[str, Any]]) -> dict[str, Any] | None:
     for f in files:
-        if f.get("fingerprint") == src.fingerprint or _same_file(src.path, f["path"]):
+        if f.get("fingerprint") == src.fingerprint or same_file(src.path, f["path"]):
             return f
     return None
 
@@ -63,7 +57,7 @@ def evaluation_split(data: Sequences, meta: ModelMeta, split: str | None = None)
     total = len(data)
     files = (meta.split or {}).get("files")
     if files is None:  # a checkpoint from before split records
-        trained = [s.path for s in data.sources or [] if any(_same_file(s.path, p) for p in meta.datasets)]
+        trained = [s.path for s in data.sources or [] if any(same_file(s.path, p) for p in meta.datasets)]
         if split in ("val", "train"):
             raise UsageError(f"split {split!r}: the checkpoint records no train/validation split (it predates them); use split 'all'")
         warnings = [f"the checkpoint records no train/validation split (it predates them), so the episodes of {', '.join(trained)} "

@@ -39,6 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from lssm_cli._version import __version__
 from lssm_cli.config.loader import format_validation_error
+from lssm_cli.data.store import SEED_MAX
 from lssm_cli.errors import DatasetError, UsageError
 from lssm_cli.explore.empowerment import BA_MAX_ITER, BA_TOL
 from lssm_cli.explore.explorers import CRITERIA, make_explorer
@@ -60,7 +61,7 @@ class ExploreConfig(BaseModel):
     criterion: str = Field("eg", description="eg (empowerment gain), ig (information gain), novelty or surprise.")
     horizon: int = Field(1, ge=1, description="Empowerment horizon T (eg only).")
     steps: int = Field(50_000, ge=1, le=10_000_000, description="Steps of the single rollout (thesis: 50,000; chain 10,000).")
-    seed: int = Field(0, ge=0, le=2**63 - 1, description="Seed of the one RNG behind every random draw (noise, resets).")
+    seed: int = Field(0, ge=0, le=SEED_MAX, description="Seed of the one RNG behind every random draw (noise, resets).")
     samples: Optional[int] = Field(None, ge=1, le=10_000, description="Outcomes sampled per tried action. Default: 10 in stochastic layouts, 1 in deterministic ones.")
     sequences: bool = Field(False, description="EG over whole action sequences of length T (appendix A.3.4); costs A^T models per decision.")
     alpha: float = Field(DEFAULT_ALPHA, gt=0, description="Dirichlet prior concentration of the forward model.")
