@@ -20,7 +20,8 @@ import time
 
 import torch
 
-from lssm_cli.control.mbac import MBAC_PRESETS, MBACAgent, MBACParams
+from lssm_cli.config.presets import MBAC_PRESETS
+from lssm_cli.control.mbac import MBACAgent, MBACParams
 from lssm_cli.control.planner import MPPIPlanner, PlannerParams
 from lssm_cli.models.slds import SLDSDVBF, SLDSParams
 

@@ -82,7 +82,7 @@ def fit_model(
         fit_config = base.updated(values, source)
     if print_config_:
         if resume and out.exists():
-            fit_config = recorded_fit_config(read_checkpoint(out).meta, out)
+            fit_config = recorded_fit_config(read_checkpoint(out, kind="model").meta.fit_config, out)
         print_config(fit_config.tree(), json_out)
         return
     check_output(out, [*data, config, robot], mode, what="checkpoint", hint="pass --resume or --overwrite")

@@ -37,7 +37,7 @@ from lssm_cli.data.multirate import StepWindows
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.data.store import read_header
 from lssm_cli.control.settings import MBACParams, resolve_params  # noqa: F401 (the fit's settings)
-from lssm_cli.envs import make_env
+from lssm_cli.envs import env_class
 from lssm_cli.errors import ConfigError, UsageError
 from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import Checkpoint, CheckpointError, MBACPolicyMeta, load_weights, read_checkpoint
@@ -284,11 +284,9 @@ def _achieved_goal_fn(env_id: str, data: Sequences):
     if data.raw is None:
         raise UsageError("hindsight_goals needs the recorded episodes (Sequences with keep_raw)")
     try:
-        env = make_env(env_id, robot_config=data.robot)
+        fn = getattr(env_class(env_id), "achieved_goal", None)  # a staticmethod: no env to build
     except UsageError:
         raise UsageError(f"hindsight_goals: the datasets' env {env_id!r} is not known here") from None
-    fn = getattr(env.unwrapped, "achieved_goal", None)
-    env.close()
     if fn is None:
         raise UsageError(f"hindsight_goals: env {env_id} exposes no achieved_goal")
     return fn
@@ -481,7 +479,7 @@ class MBACRuntime:
     @classmethod
     def from_checkpoint(cls, source: str | Path | Checkpoint, deterministic: bool = True, fast_filter: bool = True) -> "MBACRuntime":
         """The policy of a checkpoint file, or of one already read."""
-        ck = source.expect("mbac-policy") if isinstance(source, Checkpoint) else read_checkpoint(source, kind="mbac-policy")
+        ck = read_checkpoint(source, kind="mbac-policy")
         agent = build_agent(ck.meta, ck.path)
         load_weights(agent, ck.model_state, ck.path)
         return cls(agent, ck.meta.robot, deterministic, str(ck.path), ck.meta, fast_filter)

@@ -112,14 +112,14 @@ class MPPIPlanner:
     def _policy_sequences(self, state, goal, prev, u_last) -> Tensor:
         """(policy_samples, H, C): the policy's mean rollout, then sampled ones."""
         k = max(self.p.policy_samples, 1)
-        grow = (lambda t: t.expand(k, *t.shape[1:]))
-        _, actions, _, _ = imagine_rollout(self.agent, grow(state), grow(goal), self.p.horizon, grow(prev), grow(u_last),
+        _, actions, _, _ = imagine_rollout(self.agent, state, goal, self.p.horizon, prev, u_last,
                                            policy_noise=False, model_noise=self.p.model_noise)
         seqs = commands_of(self.agent, actions)
         if k > 1:
-            _, sampled, _, _ = imagine_rollout(self.agent, grow(state)[1:], grow(goal)[1:], self.p.horizon, grow(prev)[1:],
-                                               grow(u_last)[1:], model_noise=self.p.model_noise, generator=self.generator)
-            seqs = torch.cat([seqs[:1], commands_of(self.agent, sampled)])
+            grow = (lambda t: t.expand(k - 1, *t.shape[1:]))
+            _, sampled, _, _ = imagine_rollout(self.agent, grow(state), grow(goal), self.p.horizon, grow(prev),
+                                               grow(u_last), model_noise=self.p.model_noise, generator=self.generator)
+            seqs = torch.cat([seqs, commands_of(self.agent, sampled)])
         return seqs
 
     @torch.no_grad()

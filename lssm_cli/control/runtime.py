@@ -54,10 +54,10 @@ def load_policy(source, deterministic: bool = True, planner: str | None = None, 
     read); ``deterministic`` acts with the policy's mean, else samples (exploration while
     collecting). ``planner`` (``mppi``) plans each action in the policy's model instead
     (``lssm_cli.control.planner``, MBAC only)."""
-    from lssm_cli.models.checkpoint import Checkpoint, read_checkpoint  # torch: only for learned policies
+    from lssm_cli.models.checkpoint import read_checkpoint  # torch: only for learned policies
 
     kinds = tuple(POLICY_KINDS)
-    ck = source.expect(kinds) if isinstance(source, Checkpoint) else read_checkpoint(source, kind=kinds)
+    ck = read_checkpoint(source, kind=kinds)
     module, cls = POLICY_KINDS[ck.meta.kind].split(":")
     try:
         runtime = getattr(importlib.import_module(module), cls)

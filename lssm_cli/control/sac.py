@@ -431,7 +431,7 @@ class SACRuntime:
     def from_checkpoint(cls, source: str | Path | Checkpoint, deterministic: bool = True) -> "SACRuntime":
         """Rebuild the SB3 actor from the meta of a checkpoint (a file, or one already read)
         and load its weights (no unpickling)."""
-        ck = source.expect(KIND) if isinstance(source, Checkpoint) else read_checkpoint(source, kind=KIND)
+        ck = read_checkpoint(source, kind=KIND)
         meta, path = ck.meta, ck.path
         try:
             policy = build_policy(meta)

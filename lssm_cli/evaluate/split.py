@@ -11,7 +11,6 @@ every episode.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from lssm_cli.data.sequences import Sequences, Source

@@ -301,10 +301,12 @@ def _remove_stale_temps(path: Path) -> None:
             pass
 
 
-def read_checkpoint(path: str | Path, kind: str | tuple[str, ...] | None = None) -> Checkpoint:
+def read_checkpoint(path: str | Path | Checkpoint, kind: str | tuple[str, ...] | None = None) -> Checkpoint:
     """Load safely (``weights_only=True``), check the format and read the typed metadata
     (``parse_meta``: a checkpoint of another kind than ``kind`` is refused); errors are one
-    line."""
+    line. A ``Checkpoint`` already read is returned as it is, its kind checked."""
+    if isinstance(path, Checkpoint):
+        return path.expect(kind) if kind is not None else path
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"{path}: no such checkpoint file")

@@ -40,12 +40,9 @@ to release after training); see ``lssm_cli.run.relabel.env_relabeller``."""
 
 
 def build_model(config: FitConfig, obs_dim: int, act_dim: int, goal_dim: int) -> LatentModel:
-    """The model ``config`` describes for these dimensions, refused (UsageError) before any
-    allocation when it would not fit in memory."""
+    """The model ``config`` describes for these dimensions (random weights)."""
     params, _ = config.resolve()
-    cls = model_class(config.model)
-    check_fits_in_memory(lambda: cls(params, obs_dim, act_dim, goal_dim), f"the {config.model} model")
-    return cls(params, obs_dim, act_dim, goal_dim)
+    return model_class(config.model)(params, obs_dim, act_dim, goal_dim)
 
 
 def model_meta(config: FitConfig, robot: RobotConfig, model: LatentModel, **fields: Any) -> ModelMeta:
@@ -80,7 +77,7 @@ def recorded_model(recorded: dict[str, Any], dims: ModelDims, path: str | Path, 
 def load_model(source: str | Path | Checkpoint) -> tuple[LatentModel, ModelMeta]:
     """A trained model (eval mode) and its checkpoint metadata, from a checkpoint file or
     one already read."""
-    ck = source.expect("model") if isinstance(source, Checkpoint) else read_checkpoint(source, kind="model")
+    ck = read_checkpoint(source, kind="model")
     model = recorded_model(ck.meta.fit_config, ck.meta.dims, ck.path)
     load_weights(model, ck.model_state, ck.path)
     model.eval()
@@ -228,6 +225,9 @@ def fit(
     if train.threads:
         torch.set_num_threads(train.threads)
     torch.manual_seed(seed)
+    # refused before any allocation when training it would not fit in memory (a fit only:
+    # the check builds the model once more on the meta device, seconds on first use)
+    check_fits_in_memory(lambda: build_model(config, data.obs_dim, data.act_dim, data.goal_dim), f"the {config.model} model")
     model = build_model(config, data.obs_dim, data.act_dim, data.goal_dim)
     meta = model_meta(config, data.robot, model, seed=seed, step=start_step, datasets=[str(p) for p in datasets],
                       train_episodes=len(train_data), val_episodes=len(val_data), split=split_record(train_data, val_data))

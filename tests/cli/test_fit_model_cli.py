@@ -299,3 +299,11 @@ def test_the_first_use_build_is_announced_and_kept_out_of_the_rate(tmp_path, dat
     assert r.exit_code == 0, r.output
     assert native.BUILD_MESSAGE in " ".join(r.stderr.split())  # said off a terminal too
     assert json.loads(r.stdout)["seconds"] < 1.0  # 4 small steps; the 1 s build is not in them
+
+
+def test_resume_print_config_shows_the_checkpoints_config(tmp_path, dataset):
+    out = tmp_path / "m.ckpt"
+    assert invoke("fit-model", dataset, "--out", out, "--steps", 2, "--set", "model.z_dim=6", "-q").exit_code == 0
+    r = invoke("fit-model", dataset, "--out", out, "--resume", "--extra-steps", 1, "--print-config", "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["model"]["z_dim"] == 6 and read_checkpoint(out).meta.step == 2
