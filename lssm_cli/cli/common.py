@@ -11,8 +11,7 @@ import sys
 import time
 from collections.abc import Callable
 from enum import Enum
-from pathlib import Path
-from typing import Any, Optional, TypeVar
+from typing import Any, TypeVar
 
 import annotated_types
 import numpy as np
@@ -30,7 +29,7 @@ from rich.progress import (
 )
 
 from lssm_cli.data.store import SEED_MAX  # noqa: F401  (re-exported for the commands' --seed bounds)
-from lssm_cli.errors import LssmError, UsageError
+from lssm_cli.errors import LssmError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -174,12 +173,6 @@ def progress(quiet: bool = False) -> Progress:
         disable=quiet or not sys.stderr.isatty(),
         transient=False,
     )
-
-
-def check_plots_dir(path: Optional[Path]) -> None:
-    """``--plots DIR`` must name a directory (or nothing yet); checked before any work."""
-    if path is not None and path.exists() and not path.is_dir():
-        raise UsageError(f"--plots {path}: exists and is not a directory")
 
 
 def report_plots(paths: list[str]) -> None:

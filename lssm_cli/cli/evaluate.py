@@ -13,7 +13,6 @@ from lssm_cli.cli.common import (
     COUNT_MAX,
     SEED_MAX,
     BadSample,
-    check_plots_dir,
     console,
     handle_errors,
     on_bad_sample_option,
@@ -23,6 +22,7 @@ from lssm_cli.cli.common import (
     report_dropped,
     report_plots,
     stderr,
+    warn,
 )
 from lssm_cli.errors import UsageError
 from lssm_cli.outputs import check_output
@@ -95,7 +95,6 @@ def evaluate(
 
     if plots is not None:
         check_output(plots, [None if is_scripted(checkpoint) else checkpoint, *(data or [])], "update", directory=True, parents=True)
-        check_plots_dir(plots)
     with progress() as bar:
         tasks: dict[str, int] = {}
 
@@ -110,7 +109,7 @@ def evaluate(
             split=split.value if split else None, plots=plots, on_bad_sample=on_bad_sample.value, on_progress=on_progress,
             planner=planner, planner_params=planner_settings(set_))
     for warning in result.warnings:  # after the work, so that an error stays one line
-        stderr.print(f"warning: {warning}")
+        warn(warning)
     m = result.metrics
     if result.split is not None:
         report_dropped(m["dropped_episodes"])

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Optional
 
-import json
 
 import typer
 
@@ -24,8 +23,8 @@ from lssm_cli.cli.common import (
 )
 from lssm_cli.config import tree
 from lssm_cli.envs import resolve_env_id
-from lssm_cli.errors import LssmError, UsageError
-from lssm_cli.run.settings import LoopParams, loop_legacy, loop_tree
+from lssm_cli.errors import UsageError
+from lssm_cli.run.settings import LoopParams, loop_legacy, loop_tree, read_loop_state
 
 
 @handle_errors
@@ -54,10 +53,7 @@ def train(
     if print_config_:
         env_id = resolve_env_id(env)
         if state.exists():
-            try:
-                params = LoopParams(**json.loads(state.read_text())["params"])
-            except (ValueError, KeyError, TypeError):
-                raise LssmError(f"{state}: damaged loop state") from None
+            params = read_loop_state(state)[1]
         if env_steps is not None:
             params = params.model_copy(update={"env_steps": env_steps})
         print_config(params.tree(env_id), json_out)

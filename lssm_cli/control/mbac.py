@@ -399,6 +399,7 @@ def fit_policy(
     records of ``out`` in ``metrics.jsonl`` logged after the step it starts from."""
     out = Path(out)
     start_step = 0
+    env_id = read_header(datasets[0]).env_id if datasets else None  # the env the data come from
     if resume:
         ck = read_checkpoint(out, kind="mbac-policy")
         meta = ck.meta
@@ -411,12 +412,12 @@ def fit_policy(
             meta.model_step = model_meta.step
         start_step, seed = meta.step, meta.seed
     else:
-        params = resolve_params(preset, overrides or {}, env_id=read_header(datasets[0]).env_id if datasets else None)
+        params = resolve_params(preset, overrides or {}, env_id=env_id)
         model, model_meta = load_model(model_path)
         agent = None  # built once the data are read (``action_range``)
         meta = MBACPolicyMeta(params=params.model_dump(), model_checkpoint=str(model_path), model_kind=model_meta.model,
                               model_fit_config=model_meta.fit_config, model_dims=model_meta.dims, model_step=model_meta.step,
-                              robot_config=model_meta.robot_config, seed=seed, step=0, env_id=read_header(datasets[0]).env_id)
+                              robot_config=model_meta.robot_config, seed=seed, step=0, env_id=env_id)
     if params.threads:
         torch.set_num_threads(params.threads)
     if data is None:  # read through the model's robot config (it may use a subset of the streams)
@@ -424,7 +425,7 @@ def fit_policy(
                                        keep_raw=params.hindsight_goals > 0, on_bad_sample=on_bad_sample)
     if json.loads(data.robot.to_json()) != meta.robot_config:
         raise UsageError(f"{datasets[0]}: recorded with another robot config than the model was trained on")
-    meta = meta.model_copy(update={"datasets": [str(p) for p in datasets], "env_id": read_header(datasets[0]).env_id})
+    meta = meta.model_copy(update={"datasets": [str(p) for p in datasets], "env_id": env_id})
     if agent is None:
         if params.action_range == "data":
             meta.command_range = data_command_range(data.u, params.ramp)

@@ -44,18 +44,17 @@ from lssm_cli.outputs import MetricsLog, output_lock
 from lssm_cli.run.collect import CollectSpec, collect
 from lssm_cli.run.policy_eval import evaluate_policy
 from lssm_cli.run.relabel import env_relabeller
-from lssm_cli.run.settings import LoopParams
+from lssm_cli.run.settings import LoopParams, read_loop_state
 
 
 def describe_run(out_dir: str | Path) -> dict[str, Any]:
     """``lssm info`` of a run folder: env, seed, progress and the resolved settings
     (``config``, as ``lssm train --set`` names them) from its ``loop.json``."""
     state_file = Path(out_dir) / "loop.json"
+    state, params = read_loop_state(state_file)
     try:
-        state = json.loads(state_file.read_text())
-        params = LoopParams(**state["params"])
         env_id = str(state["env"])
-    except (OSError, ValueError, KeyError, TypeError):
+    except (KeyError, TypeError):
         raise LssmError(f"{state_file}: damaged loop state") from None
     return {"kind": "train-run", "dir": str(out_dir), "env": env_id, "seed": state.get("seed"), "cycle": state.get("cycle"),
             "last": state.get("logged"), "config": state.get("config") or params.tree(env_id)}
@@ -100,13 +99,10 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
     state_file = out / "loop.json"
     state: dict[str, Any] = {"env": env_id, "seed": seed, "params": None, "config": None, "cycle": 0, "collect_until": None}
     if state_file.exists():
-        try:
-            state = json.loads(state_file.read_text())
-        except json.JSONDecodeError:
-            raise LssmError(f"{state_file}: damaged loop state") from None
-        if state["env"] != env_id:
-            raise UsageError(f"{out}: holds a run on {state['env']}, not {env_id}")
-        params, seed = LoopParams(**state["params"]), int(state["seed"])
+        state, params = read_loop_state(state_file)
+        if state.get("env") != env_id:
+            raise UsageError(f"{out}: holds a run on {state.get('env')}, not {env_id}")
+        seed = int(state["seed"])
     if env_steps is not None:
         params = params.model_copy(update={"env_steps": env_steps})
     state.update(params=params.model_dump(), config=params.tree(env_id))

@@ -10,6 +10,8 @@ tree (``--set``, ``--print-config``): ``loop.<setting>``, ``model.<param>``,
 from __future__ import annotations
 
 import copy
+import json
+from pathlib import Path
 from typing import Any, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -17,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from lssm_cli.config.loader import format_validation_error
 from lssm_cli.config.tree import Tree
 from lssm_cli.control.settings import MBACFit, MBACParams, resolve_params
-from lssm_cli.errors import ConfigError, UsageError
+from lssm_cli.errors import ConfigError, LssmError, UsageError
 from lssm_cli.models.settings import FitConfig, TrainParams, fit_tree
 
 SECTIONS = {"policy": "mbac", "model_params": "model", "model_train": "train"}
@@ -78,6 +80,16 @@ class LoopParams(BaseModel):
             return LoopParams(**data)
         except ValidationError as e:
             raise ConfigError(f"loop settings: {format_validation_error(e)}") from None
+
+
+def read_loop_state(state_file: str | Path) -> tuple[dict[str, Any], LoopParams]:
+    """A run folder's ``loop.json``: the state and its settings; one line where it is
+    damaged (not JSON, no settings, settings that do not validate)."""
+    try:
+        state = json.loads(Path(state_file).read_text())
+        return state, LoopParams(**state["params"])
+    except (OSError, ValueError, KeyError, TypeError):  # ValidationError is a ValueError
+        raise LssmError(f"{state_file}: damaged loop state") from None
 
 
 def loop_tree(kind: str | None) -> Tree:
