@@ -281,14 +281,13 @@ class FastFilter:
         """Forget the episode: the next ``step`` is the first observation."""
         self.t = 0
         self._belief: Belief | None = self.model.initial_belief(1)
-        self._steady = False  # whether the last step ran here (and left its variances)
 
     @property
     def posterior_std(self) -> np.ndarray | None:
         """Standard deviations of q(z_t) and (Gaussian switching) q(s_t) after the last step,
         NaN for Concrete s, as ``Belief.std``; None in the buffer phase. The fused posterior
         variance is v_meas v / (v_meas + v) = v_meas k with the gain k of the last step."""
-        if not self._steady:
+        if self.t <= self.k:  # no step has run here yet (the buffer phase and its handover)
             return None
         z_std = np.sqrt(self.z_meas_var * self.tmp_z2)
         s_std = np.full(self.dims["s"], np.nan, self.dtype) if self.concrete else np.sqrt(self.sw_v_meas * self.tmp_s2)
@@ -321,7 +320,6 @@ class FastFilter:
         self._s_posterior()
         self._z_posterior()
         self.t += 1
-        self._steady = True
         return self.v_state.copy()
 
     # -- the steps of one filter step ----------------------------------------------------
@@ -334,7 +332,6 @@ class FastFilter:
         with torch.inference_mode():
             self._belief = m.filter_step(self._belief, u_t, x_t, sample=False)
         self.t = self._belief.t
-        self._steady = False
         state = self._belief.state[0].numpy().astype(self.dtype)
         if self.t == self.k:  # steady state from now on: the belief moves into the buffers
             h, c = self._belief.memory

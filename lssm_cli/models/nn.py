@@ -23,18 +23,18 @@ def physical_memory() -> int | None:
         return None
 
 
-def check_fits_in_memory(build: Callable[[], nn.Module], what: str, memory: int | None = None) -> int:
+def check_fits_in_memory(build: Callable[[], nn.Module], what: str) -> int:
     """Build ``build()`` without allocating (on torch's meta device) and refuse, before any
     real allocation, one whose training state (``TRAINING_BYTES_PER_PARAMETER`` per
-    parameter) exceeds ``memory`` (default: this machine's RAM). Returns the parameter
-    count (0 where the module cannot be built on the meta device: then nothing is checked)."""
+    parameter) exceeds this machine's RAM. Returns the parameter count (0 where the module
+    cannot be built on the meta device: then nothing is checked)."""
     try:
         with torch.device("meta"):
             module = build()
     except (RuntimeError, NotImplementedError):
         return 0
     n = sum(p.numel() for p in module.parameters() if p.is_meta)
-    memory = physical_memory() if memory is None else memory
+    memory = physical_memory()
     need = n * TRAINING_BYTES_PER_PARAMETER
     if memory is not None and need > memory:
         raise UsageError(f"{what} would need {need / 1e9:,.1f} GB to train ({n:,} parameters at "

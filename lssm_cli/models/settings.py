@@ -8,12 +8,11 @@ tree (``--set``, ``--print-config``): ``kind``, ``preset``, ``model.<param>``,
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
-from lssm_cli.config.loader import format_validation_error, load_model as load_config
+from lssm_cli.config.loader import format_validation_error
 from lssm_cli.config.presets import TRAIN_PRESETS
 from lssm_cli.config.tree import Tree
 from lssm_cli.errors import ConfigError, UsageError
@@ -130,11 +129,3 @@ def fit_legacy(key: str, value: Any) -> list[tuple[str, Any]] | None:
     if "." not in key:
         return [("model." + key, value)]
     return None
-
-
-def load_fit_config(path: str | Path) -> FitConfig:
-    """A model config file (``FitConfig``: model, preset, params, train), validated through
-    to the model's and the trainer's settings; every error names the file."""
-    config = load_config(FitConfig, path)
-    config.resolve(source=str(path))
-    return config

@@ -29,7 +29,7 @@ from lssm_cli.models import model_class
 from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import Checkpoint, CheckpointError, ModelDims, ModelMeta, load_weights, read_checkpoint
 from lssm_cli.models.nn import check_fits_in_memory
-from lssm_cli.models.settings import FitConfig, TrainParams, load_fit_config  # noqa: F401 (the fit's settings)
+from lssm_cli.models.settings import FitConfig, TrainParams  # noqa: F401 (the fit's settings)
 from lssm_cli.models.trainer import Diverged, OnStep, Trainer, restore
 from lssm_cli.outputs import locks_output
 
