@@ -98,30 +98,26 @@ class StackedFeatures(gymnasium.Wrapper):
 
     def __init__(self, env: gymnasium.Env, frame_stack: int = FRAME_STACK,
                  robot_config: RobotConfig | None = None):
-        super().__init__(env)
         robot = robot_config if robot_config is not None else env.unwrapped.robot_config
+        super().__init__(NormalisedActions(env, robot))  # actions in [-1, 1] to the limits
         self.robot_config = robot
         self.normaliser = Normaliser(robot)
         self.stack = FrameStack(frame_stack)
         self.feature_dim = sum(robot.step_feature_dim(s) for s in robot.streams)
-        self.action_low = np.asarray(robot.action_low, dtype=np.float64)
-        self.action_high = np.asarray(robot.action_high, dtype=np.float64)
         self.observation_space = _obs_space(self.feature_dim * self.stack.k)
-        self.action_space = _act_space(self.action_low.size)
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
         return self.stack.reset(_features(self.normaliser, obs)), info
 
     def step(self, action):
-        u = to_physical(action, self.action_low, self.action_high)
-        obs, reward, terminated, truncated, info = self.env.step(u)
+        obs, reward, terminated, truncated, info = self.env.step(action)
         return self.stack.push(_features(self.normaliser, obs)), reward, terminated, truncated, info
 
 
 class NormalisedActions(gymnasium.ActionWrapper):
-    """Actions in [-1, 1], clipped and scaled to the robot config's limits (``to_physical``),
-    for the goal view of HER, whose observations ``GoalObservation`` makes."""
+    """Actions in [-1, 1], clipped and scaled to the robot config's limits (``to_physical``):
+    under ``StackedFeatures`` and under the goal view of HER (``GoalObservation``)."""
 
     def __init__(self, env: gymnasium.Env, robot_config: RobotConfig):
         super().__init__(env)
