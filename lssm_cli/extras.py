@@ -16,3 +16,24 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def rosbags(what: str = "reading bags"):
+    """The ``rosbags`` package (the ``import`` extra)."""
+    try:
+        import rosbags.highlevel  # noqa: F401
+        import rosbags.typesys  # noqa: F401
+    except ImportError:
+        raise MissingExtraError(what, "import") from None
+    import rosbags as module
+
+    return module
+
+
+def parquet(what: str = "reading LeRobot datasets"):
+    """``pyarrow.parquet`` (the ``import`` extra)."""
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise MissingExtraError(what, "import") from None
+    return pq

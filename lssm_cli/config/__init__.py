@@ -11,8 +11,9 @@ BUILTIN_ROBOTS = Path(__file__).parent / "robots"
 
 
 def load_robot_config(path: str | Path) -> RobotConfig:
-    """Read and validate a robot config file (YAML, TOML or JSON)."""
-    return load_model(RobotConfig, path)
+    """Read and validate a robot config file (YAML, TOML or JSON); its ``import`` section
+    (the log mapping of ``lssm import``, ``config/ingest.py``) is not part of the robot."""
+    return load_model(RobotConfig, path, ignore=("import",))
 
 
 def builtin_robot_config(name: str) -> RobotConfig:

@@ -87,9 +87,10 @@ def format_validation_error(err: ValidationError) -> str:
     return f"{loc}: {msg}{more}" if loc else f"{msg}{more}"
 
 
-def load_model(model: type[M], path: str | Path) -> M:
-    """Validate the file at ``path`` as ``model``; errors name the file."""
-    data = read_mapping(path)
+def load_model(model: type[M], path: str | Path, ignore: tuple[str, ...] = ()) -> M:
+    """Validate the file at ``path`` as ``model``, its top-level keys in ``ignore`` left
+    out (sections other readers own); errors name the file."""
+    data = {k: v for k, v in read_mapping(path).items() if k not in ignore}
     try:
         return model.model_validate(data)
     except ValidationError as e:
