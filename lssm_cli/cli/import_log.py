@@ -27,7 +27,7 @@ class LogFormat(str, Enum):
 
 @handle_errors
 def import_log(
-    source: Path = typer.Argument(..., help="The log: a rosbag2 directory (sqlite3 or MCAP), a ROS 1 .bag, a LeRobot v3 directory, a CSV file or a directory of CSV files."),
+    source: Path = typer.Argument(..., help="The log: a rosbag2 directory (sqlite3 or MCAP), a ROS 1 bag (.bag), a LeRobot v3 directory, a CSV file or a directory of CSV files."),
     config: Path = typer.Option(..., "--config", "-c", help="Robot config file; its 'import' section maps the log (docs/real-robot.md)."),
     out: Path = typer.Option(..., "--out", "-o", help="Dataset file to write (HDF5)."),
     mapping: Optional[Path] = typer.Option(None, "--mapping", "-m", help="Import mapping file, in place of the robot config's 'import' section."),
