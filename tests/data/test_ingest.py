@@ -251,3 +251,16 @@ def test_nan_in_a_bag_is_named_with_its_field_index(drone, tmp_path):
         import_log(tmp_path / "bag", robot, mapping)
     (ep,) = import_log(tmp_path / "bag", robot, mapping, drop=True).episodes
     assert len(ep.measurements["mocap_pose"][0]) == len(times) - 1
+
+
+def test_a_single_storage_file_of_a_rosbag2_reads_as_its_directory(panda, tmp_path):
+    robot, eps = panda
+    mapping = write_bag(eps, robot, tmp_path / "bag", storage="mcap")
+    (file,) = (tmp_path / "bag").glob("*.mcap")
+    assert_same_episodes(eps, import_log(file, robot, mapping).episodes, rtol=1e-12)
+
+
+def test_header_stamps_are_for_bags_only(tmp_path):
+    d, mapping = _cart_log(tmp_path, [0.0, 0.1])
+    with pytest.raises(ConfigError, match="stamp: header is for bags"):
+        import_log(d, CART, _with_stream(mapping, "state", stamp="header"))

@@ -145,7 +145,6 @@ def _unstack(ch: Channel, n: int, dim: int, period: float) -> Channel:
     times = (ch.times[:, None] + (np.arange(n) - (n - 1)) * period).ravel()
     values = ch.values.reshape(len(ch.values) * n, dim)
     keep = times > np.maximum.accumulate(np.concatenate([[-np.inf], times[:-1]])) + _EPS
-    keep[0:1] = True
     return Channel(ch.topic, times[keep], values[keep])
 
 
@@ -171,6 +170,8 @@ def _read_all(log: Log, robot: RobotConfig, mapping: ImportMapping, problems: Pr
     scale = mapping.factor(act, robot.actions[0].unit, "import.actions")
     actions = read_channel(log, act.topic, act.fields, robot.action_dim // act.ticks, act.stamp, scale, problems,
                            f"an action of {act.ticks} ticks" if act.ticks > 1 else "the action")
+    if len(actions.times) == 0:
+        raise DatasetError(f"{_label(log, act.topic, act.fields)}: no commands in the log")
     flags = {}
     for name in ("rewards", "terminations", "truncations"):
         src: Optional[FlagSource] = getattr(mapping, name)

@@ -21,7 +21,7 @@ from typing import Optional
 import numpy as np
 
 from lssm_cli import extras
-from lssm_cli.errors import DatasetError, UsageError
+from lssm_cli.errors import ConfigError, DatasetError, UsageError
 
 FORMATS = ("rosbag2", "rosbag1", "lerobot", "csv")
 
@@ -226,6 +226,8 @@ class TableLog(Log):
         return stacked if not idx else np.stack([_apply(r, idx) for r in stacked])
 
     def read(self, topic, fields, stamp="log"):
+        if stamp != "log":
+            raise ConfigError(f"{self.name}: stamp: {stamp} is for bags; a table's time is its time column")
         table = self._table(topic)
         if self.time_column not in table.columns:
             raise DatasetError(f"{self.name}: no time column {self.time_column!r}" + (f" in table {topic!r}" if topic else ""))
