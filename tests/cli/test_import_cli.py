@@ -112,6 +112,12 @@ def test_bad_samples_stop_the_import_in_one_line_or_are_dropped(tmp_path, record
     assert r.output.strip() == (f"error: {tmp_path / 'bag'}: topic /lssm/ee_position, field data[1]: inf at "
                                 f"{2 * robot.control_period:.6f} s")
     assert not out.exists()  # nothing written
+    (tmp_path / "good").mkdir()
+    good = _config_with_mapping(tmp_path / "good", robot, write_bag([ep], robot, tmp_path / "good.bag", storage="ros1"))
+    assert invoke("import", tmp_path / "good.bag", "-c", good, "-o", out).exit_code == 0
+    assert invoke("import", tmp_path / "bag", "-c", cfg, "-o", out, "--append").exit_code == 1
+    assert read_header(out).total_episodes == 1  # a failed append leaves the dataset as it was
+    out.unlink()
     r = invoke("import", tmp_path / "bag", "-c", cfg, "-o", out, "--on-bad-sample", "drop", "--json")
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["dropped_samples"] == 1

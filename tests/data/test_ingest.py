@@ -264,3 +264,30 @@ def test_header_stamps_are_for_bags_only(tmp_path):
     d, mapping = _cart_log(tmp_path, [0.0, 0.1])
     with pytest.raises(ConfigError, match="stamp: header is for bags"):
         import_log(d, CART, _with_stream(mapping, "state", stamp="header"))
+
+
+def test_a_message_with_the_wrong_number_of_values_is_named_or_dropped(tmp_path):
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    F, L = ts.types["std_msgs/msg/Float64MultiArray"], ts.types["std_msgs/msg/MultiArrayLayout"]
+    topics = {"/state": 2, "/tilt": 1, "/cmd": 1}
+    with Writer(tmp_path / "bag", version=9) as w:
+        conns = {t: w.add_connection(t, F.__msgtype__, typestore=ts) for t in topics}
+        for k in range(11):  # tilt every 50 ms, the rest every 100 ms
+            for t, dim in topics.items():
+                if t != "/tilt" and k % 2:
+                    continue
+                n = 1 if (t == "/state" and k == 4) else dim  # one short state message at 0.2 s
+                msg = F(layout=L(dim=[], data_offset=0), data=np.full(n, float(k)))
+                w.write(conns[t], 10**9 + k * 50_000_000, ts.serialize_cdr(msg, F.__msgtype__))
+    mapping = ImportMapping(streams={s.name: {"topic": f"/{s.name}", "fields": ["data"]} for s in CART.streams},
+                            actions={"topic": "/cmd", "fields": ["data"]})
+    with pytest.raises(DatasetError, match=r"bag: topic /state, field data: 1 values at 0.200000 s, expected 2$"):
+        import_log(tmp_path / "bag", CART, mapping)
+    result = import_log(tmp_path / "bag", CART, mapping, drop=True)
+    assert result.problems.samples == {"wrong number of values": 1}
+    (ep,) = result.episodes
+    assert ep.num_steps == 5 and len(ep.measurements["state"][0]) == 5
+    np.testing.assert_array_equal(ep.observations["state"][2], [2.0, 2.0])  # the one of 0.1 s held
