@@ -8,9 +8,9 @@ from typing import Optional
 
 import typer
 
-from lssm_cli.cli.common import BadSample, handle_errors, print_json, stderr, warn
-from lssm_cli.config import load_robot_config
-from lssm_cli.config.ingest import load_import_mapping
+from lssm_cli.cli.common import BadSample, handle_errors, print_config, print_config_option, print_json, set_option, stderr, warn
+from lssm_cli.config import load_robot_config, tree
+from lssm_cli.config.ingest import ImportMapping, load_import_mapping, with_overrides
 from lssm_cli.data.ingest import import_log as read_log
 from lssm_cli.data.store import DatasetWriter
 from lssm_cli.errors import UsageError
@@ -39,17 +39,23 @@ def import_log(
         help="Samples with NaN, a wrong number of values or a time going back, and episodes with a gap: error "
              "(stop, one line naming topic, field and time; nothing written) or drop (leave them out, counted on stderr and in --json).",
     ),
+    set_: Optional[list[str]] = set_option("import.episodes.by=gap, import.episodes.gap=0.5, import.actions.ticks=8"),
+    print_config_: bool = print_config_option(),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
 ) -> None:
     """Import a robot log into a crash-safe HDF5 dataset: streams at their native rates in
     measurements/, per-step stacks by the multi-rate slot rule, commands held to the control period.
     The whole log is read and checked before the first episode is written."""
+    sets = tree.parse(set_ or [], {"import": ImportMapping}).get("import", {})
+    spec = with_overrides(load_import_mapping(config, mapping), sets)
+    if print_config_:
+        print_config({"import": spec.model_dump(mode="json")}, json_out)
+        return
     if append and overwrite:
         raise UsageError("--append and --overwrite exclude each other")
     mode = "append" if append else "overwrite" if overwrite else "create"
     check_output(out, [source, config, mapping], "update" if append else mode, what="dataset", hint="pass --append or --overwrite")
     robot = load_robot_config(config)
-    spec = load_import_mapping(config, mapping)
     result = read_log(source, robot, spec, fmt=fmt.value, drop=on_bad_sample is BadSample.drop)
     env_id = spec.env_id or f"robot/{robot.name}"
     params = {"source": str(source), "format": fmt.value, "on_bad_sample": on_bad_sample.value}

@@ -18,7 +18,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from lssm_cli.config.loader import format_validation_error, read_mapping
 from lssm_cli.config.robot import RobotConfig
-from lssm_cli.errors import ConfigError
+from lssm_cli.config.tree import merge
+from lssm_cli.errors import ConfigError, UsageError
 
 SECTION = "import"
 """The key of the mapping in a robot config file."""
@@ -152,6 +153,17 @@ class ImportMapping(_Strict):
         if f is None:
             raise ConfigError(f"{where}: the log's unit '{src.unit}' is not the robot config's '{unit}'; give a scale")
         return f
+
+
+def with_overrides(mapping: ImportMapping, overrides: dict) -> ImportMapping:
+    """``mapping`` with ``--set import.*`` overrides (a nested dict) merged in; a usage error
+    where the result does not validate."""
+    if not overrides:
+        return mapping
+    try:
+        return ImportMapping.model_validate(merge(mapping.model_dump(), overrides))
+    except ValidationError as e:
+        raise UsageError(f"--set import: {format_validation_error(e)}") from None
 
 
 def load_import_mapping(config: str | Path, mapping: str | Path | None = None) -> ImportMapping:

@@ -138,3 +138,20 @@ def test_a_missing_extra_is_named_in_one_line(tmp_path, recorded, monkeypatch, m
     assert r.exit_code == 1
     assert r.output.strip().endswith("needs the 'import' extra: pip install 'lssm[import]'")
     assert r.output.count("\n") == 1
+
+
+def test_set_overrides_the_mapping_and_print_config_shows_it(tmp_path, recorded):
+    robot, eps = recorded
+    cfg = _config_with_mapping(tmp_path, robot, write_bag(eps, robot, tmp_path / "bag"))
+    gap = ["--set", "import.episodes.by=gap", "--set", "import.episodes.gap=0.5"]
+    shown = invoke("import", tmp_path / "bag", "-c", cfg, "-o", tmp_path / "d.h5", *gap, "--print-config", "--json")
+    assert shown.exit_code == 0, shown.output
+    assert json.loads(shown.stdout)["import"]["episodes"] == {"by": "gap", "topic": "/lssm/episode", "gap": 0.5, "length": None}
+    assert not (tmp_path / "d.h5").exists()
+    whole = invoke("import", tmp_path / "bag", "-c", cfg, "-o", tmp_path / "d.h5", "--set", "import.episodes.by=none")
+    # one episode over the whole log: the commands pause between the two episodes
+    assert whole.exit_code == 1 and "topic /lssm/action, field data: nothing for 1.100 s after 0.500000 s" in whole.output
+    assert invoke("import", tmp_path / "bag", "-c", cfg, "-o", tmp_path / "d.h5", *gap).exit_code == 0
+    assert read_header(tmp_path / "d.h5").total_episodes == 2
+    bad = invoke("import", tmp_path / "bag", "-c", cfg, "-o", tmp_path / "e.h5", "--set", "import.episodes.by=length")
+    assert bad.exit_code == 2 and bad.output.strip() == "error: --set import: episodes: episodes by length needs 'length'"
