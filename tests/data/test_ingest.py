@@ -291,3 +291,49 @@ def test_a_message_with_the_wrong_number_of_values_is_named_or_dropped(tmp_path)
     (ep,) = result.episodes
     assert ep.num_steps == 5 and len(ep.measurements["state"][0]) == 5
     np.testing.assert_array_equal(ep.observations["state"][2], [2.0, 2.0])  # the one of 0.1 s held
+
+
+def test_a_lerobot_dataset_from_elsewhere_with_one_state_column(tmp_path):
+    """Two episodes in one parquet file, timestamps restarting, integer fps, a text column,
+    the streams slices of one ``observation.state`` column."""
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rows = []
+    for e, frames in enumerate((4, 3)):
+        for k in range(frames):
+            rows.append({"observation.state": [e + k, -k, 0.5 * k], "action": [10.0 * e + k], "timestamp": 0.1 * k,
+                         "episode_index": e, "frame_index": k, "index": len(rows), "task": "push"})
+    (tmp_path / "ds" / "data" / "chunk-000").mkdir(parents=True)
+    (tmp_path / "ds" / "meta").mkdir()
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "ds" / "data" / "chunk-000" / "file-000.parquet")
+    (tmp_path / "ds" / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v3.0", "fps": 10}))
+    mapping = ImportMapping(streams={"state": {"fields": ["observation.state[0:2]"]}, "tilt": {"fields": ["observation.state[2]"]}},
+                            actions={"fields": ["action"]}, steps="actions", episodes={"by": "column", "topic": "episode_index"})
+    a, b = import_log(tmp_path / "ds", CART, mapping).episodes
+    assert (a.num_steps, b.num_steps) == (3, 2)
+    np.testing.assert_array_equal(b.observations["state"], [[1, 0], [2, -1], [3, -2]])
+    np.testing.assert_array_equal(a.actions[:, 0], [0, 1, 2])
+    np.testing.assert_array_equal(b.actions[:, 0], [10, 11])
+    # tilt, twice as fast as the steps, holds each frame's value in both slots of its step
+    np.testing.assert_array_equal(a.observations["tilt"][:, :, 0], [[0, 0], [0, 0.5], [0.5, 1.0], [1.0, 1.5]])
+    (tmp_path / "ds" / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v2.1"}))
+    with pytest.raises(DatasetError, match="LeRobot codebase_version v2.1; lssm reads v3 datasets"):
+        import_log(tmp_path / "ds", CART, mapping)
+
+
+def test_csv_time_in_milliseconds_and_cells_that_are_not_numbers(tmp_path):
+    d, mapping = _cart_log(tmp_path, [0.0, 0.1, 0.2, 0.3])
+    for f in d.glob("*.csv"):
+        rows = list(csv.reader(open(f)))
+        _write_rows(f, rows[0], [[repr(float(r[0]) * 1000), *r[1:]] for r in rows[1:]])
+    (ep,) = import_log(d, CART, mapping.model_copy(update={"time_unit": "ms"})).episodes
+    assert ep.num_steps == 4
+    np.testing.assert_allclose(ep.step_times, [0, 0.1, 0.2, 0.3, 0.4])
+    rows = list(csv.reader(open(d / "cmd.csv")))
+    rows[2][1] = "fast"
+    _write_rows(d / "cmd.csv", rows[0], rows[1:])
+    with pytest.raises(DatasetError, match=r"cmd.csv: row 3, column 'u': 'fast' is not a number"):
+        import_log(d, CART, mapping)

@@ -262,22 +262,29 @@ class TableLog(Log):
 
 
 def _csv_table(path: Path) -> Table:
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+    """The columns of a CSV file with a header row as floats, empty cells NaN."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise DatasetError(f"{path}: cannot read: {e}") from None
     if not rows:
         raise DatasetError(f"{path}: empty CSV file")
-    header, body = rows[0], rows[1:]
+    header, body = [h.strip() for h in rows[0]], rows[1:]
+    width = len(header)
+    cells = np.array([r[:width] + [""] * (width - len(r)) for r in body], dtype=str).reshape(len(body), width)
+    cells = np.char.strip(cells)
+    cells[cells == ""] = "nan"
     cols: dict[str, np.ndarray] = {}
     for j, name in enumerate(header):
-        v = np.full(len(body), np.nan)
-        for i, r in enumerate(body):
-            cell = r[j].strip() if j < len(r) else ""
-            if cell:
+        try:
+            cols[name] = cells[:, j].astype(np.float64)
+        except ValueError:
+            for i, cell in enumerate(cells[:, j]):
                 try:
-                    v[i] = float(cell)
+                    float(cell)
                 except ValueError:
-                    raise DatasetError(f"{path}: row {i + 2}, column {name!r}: {cell!r} is not a number") from None
-        cols[name.strip()] = v
+                    raise DatasetError(f"{path}: row {i + 2}, column {name!r}: {str(cell)!r} is not a number") from None
     return Table(cols)
 
 
