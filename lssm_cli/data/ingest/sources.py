@@ -261,6 +261,14 @@ class TableLog(Log):
         return out
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _csv_table(path: Path) -> Table:
     """The columns of a CSV file with a header row as floats, empty cells NaN."""
     try:
@@ -272,19 +280,14 @@ def _csv_table(path: Path) -> Table:
         raise DatasetError(f"{path}: empty CSV file")
     header, body = [h.strip() for h in rows[0]], rows[1:]
     width = len(header)
-    cells = np.array([r[:width] + [""] * (width - len(r)) for r in body], dtype=str).reshape(len(body), width)
-    cells = np.char.strip(cells)
-    cells[cells == ""] = "nan"
+    columns = zip(*(r if len(r) == width else (r + [""] * width)[:width] for r in body)) if body else [()] * width
     cols: dict[str, np.ndarray] = {}
-    for j, name in enumerate(header):
+    for name, column in zip(header, columns):
         try:
-            cols[name] = cells[:, j].astype(np.float64)
+            cols[name] = np.fromiter((float(c) if c and not c.isspace() else np.nan for c in column), np.float64, len(body))
         except ValueError:
-            for i, cell in enumerate(cells[:, j]):
-                try:
-                    float(cell)
-                except ValueError:
-                    raise DatasetError(f"{path}: row {i + 2}, column {name!r}: {str(cell)!r} is not a number") from None
+            i, cell = next((i, c) for i, c in enumerate(column) if c.strip() and not _is_number(c))
+            raise DatasetError(f"{path}: row {i + 2}, column {name!r}: {cell.strip()!r} is not a number") from None
     return Table(cols)
 
 
