@@ -246,13 +246,15 @@ class TableLog(Log):
 
     def split(self, column: str) -> list[tuple[object, "TableLog"]]:
         """One log per value of ``column`` (in order of first appearance), every table cut."""
-        keys: list = []
+        values = []
         for topic, table in self.tables.items():
             if column not in table.columns:
                 raise DatasetError(f"{self.name}: no episode column {column!r}" + (f" in table {topic!r}" if topic else ""))
-            for k in table.columns[column]:
-                if k not in keys:
-                    keys.append(k)
+            values.append(table.columns[column])
+        every = np.concatenate(values)
+        every = every[~np.isnan(every)]
+        unique, first = np.unique(every, return_index=True)
+        keys = unique[np.argsort(first)]
         out = []
         for k in keys:
             tables = {t: tb.rows(tb.columns[column] == k) for t, tb in self.tables.items()}
