@@ -58,7 +58,8 @@ def import_log(
     robot = load_robot_config(config)
     result = read_log(source, robot, spec, fmt=fmt.value, drop=on_bad_sample is BadSample.drop)
     env_id = spec.env_id or f"robot/{robot.name}"
-    params = {"source": str(source), "format": fmt.value, "on_bad_sample": on_bad_sample.value}
+    params = {"source": str(source), "format": fmt.value, "on_bad_sample": on_bad_sample.value,
+              "mapping": spec.model_dump(mode="json")}
     with DatasetWriter(out, robot_config=robot, env_id=env_id, policy="import", policy_params=params, mode=mode) as writer:
         for ep in result.episodes:
             writer.add(ep)

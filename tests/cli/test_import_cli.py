@@ -60,6 +60,7 @@ def test_import_a_bag_then_append_and_overwrite(tmp_path, recorded):
         assert b.step_times is not None and "ee_position" in b.measurements
     h = read_header(out)
     assert h.collection_policy == "import" and h.collection_policy_params["format"] == "auto"
+    assert h.collection_policy_params["mapping"] == mapping.model_dump(mode="json")  # how it was read, kept
 
     again = invoke("import", tmp_path / "bag", "--config", cfg, "--out", out)
     assert again.exit_code == 2 and "pass --append or --overwrite" in again.output

@@ -31,11 +31,10 @@ import numpy as np
 
 from lssm_cli.config.ingest import FieldSource, FlagSource, ImportMapping
 from lssm_cli.config.robot import RobotConfig
+from lssm_cli.data.ingest.sources import Log, TableLog
 from lssm_cli.data.multirate import assemble
 from lssm_cli.data.store import Episode
 from lssm_cli.errors import ConfigError, DatasetError
-
-from lssm_cli.data.ingest.sources import Log, TableLog
 
 _EPS = 1e-9
 
