@@ -69,26 +69,43 @@ def plot_trajectories(episodes: Sequence[Episode], out_dir: str | Path, robot: R
     return paths
 
 
-def plot_returns(metrics_jsonl: str | Path, out: str | Path, key: str = "eval_return_mean") -> Path | None:
-    """Return against environment steps from the ``env_steps``/``key`` lines of a run's
-    metrics.jsonl; None when the file has no such lines."""
+def return_rows(metrics_jsonl: str | Path, key: str = "eval_return_mean") -> list[tuple[float, float]]:
+    """(env_steps, ``key``) of the lines of a run's metrics.jsonl that hold both."""
     rows = []
     for line in Path(metrics_jsonl).read_text().splitlines():
         try:
             d = json.loads(line)
         except json.JSONDecodeError:
             continue
-        if key in d and "env_steps" in d:
+        if isinstance(d, dict) and key in d and "env_steps" in d:
             rows.append((d["env_steps"], d[key]))
-    if not rows:
-        return None
+    return rows
+
+
+def returns_figure(curves: dict[str, Sequence[tuple[float, float]]]):
+    """Average return against environment steps, one line per ``curves`` entry (label:
+    (env_steps, return) rows); the legend names them when there are several."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 3))
-    xs, ys = zip(*rows)
-    ax.plot(xs, ys, marker="o")
+    for label, rows in curves.items():
+        xs, ys = zip(*rows)
+        ax.plot(xs, ys, marker="o", label=label)
+    if len(curves) > 1:
+        ax.legend(fontsize=8)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("average return")
     fig.tight_layout()
+    return fig
+
+
+def plot_returns(metrics_jsonl: str | Path, out: str | Path, key: str = "eval_return_mean") -> Path | None:
+    """``returns_figure`` of the ``env_steps``/``key`` lines of a run's metrics.jsonl;
+    None when the file has no such lines."""
+    rows = return_rows(metrics_jsonl, key)
+    if not rows:
+        return None
+    plt = _pyplot()
+    fig = returns_figure({key: rows})
     fig.savefig(out, dpi=80)
     plt.close(fig)
     return Path(out)
@@ -128,6 +145,21 @@ def flight_error_figure(flights: Sequence[dict], radius_m: float = 0.3):
     return fig
 
 
+def flights_top_figure(flights: Sequence[dict]):
+    """The flights seen from above against their goals (stars), in the cage to scale."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    for i, f in enumerate(flights):
+        xy = f["position"][:, :2]
+        line = ax.plot(xy[:, 0], xy[:, 1], lw=0.9)[0]
+        if i < len(PAIRS):
+            gx, gy = PAIRS[i][1][:2]
+            ax.plot(gx, gy, marker="*", ms=10, color=line.get_color())
+    _cage_from_above(ax, "flights from above (stars: goals)")
+    fig.tight_layout()
+    return fig
+
+
 def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float = 0.3) -> list[Path]:
     """Fly-to-marker figures: ``flight_error_figure`` and the flights seen from above
     against their goals."""
@@ -138,22 +170,14 @@ def plot_flights(flights: Sequence[dict], out_dir: str | Path, radius_m: float =
     error_path = out_dir / "position_error.png"
     fig.savefig(error_path, dpi=80)
     plt.close(fig)
-    fig, ax = plt.subplots(figsize=(4.5, 4.5))
-    for i, f in enumerate(flights):
-        xy = f["position"][:, :2]
-        line = ax.plot(xy[:, 0], xy[:, 1], lw=0.9)[0]
-        if i < len(PAIRS):
-            gx, gy = PAIRS[i][1][:2]
-            ax.plot(gx, gy, marker="*", ms=10, color=line.get_color())
-    _cage_from_above(ax, "flights from above (stars: goals)")
-    fig.tight_layout()
+    fig = flights_top_figure(flights)
     top_path = out_dir / "flights_top.png"
     fig.savefig(top_path, dpi=80)
     plt.close(fig)
     return [error_path, top_path]
 
 
-def plot_policy_quiver(quiver: dict, out: str | Path) -> Path:
+def quiver_figure(quiver: dict):
     """Thesis figure 3.5b from ``evaluate.protocols.policy_quiver``: the cage from above, arrows
     for the policy's mean roll / pitch command per cell, coloured by their magnitude relative
     to the largest, and the goal."""
@@ -167,6 +191,13 @@ def plot_policy_quiver(quiver: dict, out: str | Path) -> Path:
     ax.plot(*quiver["goal"][:2], marker="*", ms=14, color="red")
     _cage_from_above(ax, "policy roll / pitch commands (star: goal)")
     fig.tight_layout()
+    return fig
+
+
+def plot_policy_quiver(quiver: dict, out: str | Path) -> Path:
+    """``quiver_figure`` as a PNG at ``out``."""
+    plt = _pyplot()
+    fig = quiver_figure(quiver)
     fig.savefig(out, dpi=80)
     plt.close(fig)
     return Path(out)

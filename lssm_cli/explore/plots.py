@@ -76,8 +76,8 @@ def visits_figure(world: GridWorld, visits: np.ndarray):
     return fig, ax
 
 
-def plot_actions(world: GridWorld, action_counts: np.ndarray, path: str | Path, title: str = "") -> Path:
-    """Bar chart of how often each action index was executed."""
+def actions_figure(world: GridWorld, action_counts: np.ndarray):
+    """The matplotlib figure and axes of a bar chart of how often each action index was executed."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(max(3.0, 0.5 * world.num_actions + 1.5), 2.4))
     labels = [f"{i}:{a}" for i, a in enumerate(world.actions)]
@@ -85,7 +85,13 @@ def plot_actions(world: GridWorld, action_counts: np.ndarray, path: str | Path, 
     ax.set_xticks(np.arange(len(labels)), labels, rotation=45 if len(labels) > 5 else 0, fontsize=7)
     ax.set_ylabel("executed", fontsize=8)
     ax.tick_params(labelsize=7)
-    return _save(plt, fig, ax, path, title)
+    return fig, ax
+
+
+def plot_actions(world: GridWorld, action_counts: np.ndarray, path: str | Path, title: str = "") -> Path:
+    """``actions_figure`` as a PNG at ``path``."""
+    fig, ax = actions_figure(world, action_counts)
+    return _save(_pyplot(), fig, ax, path, title)
 
 
 def plot_lava_ratio(label: str, ratio_vs_ig: float, path: str | Path) -> Path:

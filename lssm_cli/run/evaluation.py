@@ -47,6 +47,9 @@ class EvaluationResult:
         metrics: the summary, plain JSON types (``plots``: the files drawn, when asked).
         split: the episodes a model was evaluated on.
         warnings: what to tell the user beside the metrics.
+        examples: what the plots are drawn from: a model's ``PredictionExample``s (with
+            plots or ``examples``), a policy's evaluation episodes or its flights.
+        quiver: a drone MBAC policy's ``policy_quiver`` (with plots or ``examples``).
     """
 
     target: str
@@ -54,6 +57,8 @@ class EvaluationResult:
     metrics: dict[str, Any]
     split: Optional[EvaluationSplit] = None
     warnings: list[str] = field(default_factory=list)
+    examples: list[Any] = field(default_factory=list)
+    quiver: Optional[dict[str, Any]] = None
 
     @property
     def plots(self) -> list[str]:
@@ -84,6 +89,7 @@ def evaluate(
     on_progress: Progress | None = None,
     planner: str | None = None,
     planner_params: dict | None = None,
+    examples: bool = False,
 ) -> EvaluationResult:
     """Evaluate a model checkpoint on ``data`` or a policy (a checkpoint, or a scripted
     baseline's name) in ``env`` (a learned policy: default its own) with ``protocol``;
@@ -92,14 +98,16 @@ def evaluate(
     episodes protocol's; ``filter_steps``, ``horizons``, ``samples`` and ``max_windows`` the
     model's (``evaluate_model``). With data, a drone MBAC policy's quiver plot averages over
     them (default: its training data). ``planner`` (``mppi``, with ``planner_params``) plans
-    an MBAC policy's every action in its model (``control.planner``)."""
+    an MBAC policy's every action in its model (``control.planner``). ``examples`` keeps
+    what plots are drawn from in the result without drawing them."""
     if protocol not in PROTOCOLS:
         raise UsageError(f"protocol must be auto, episodes or fly-to-marker, got {protocol!r}")
     planning = {"planner": planner, "planner_params": planner_params}
     if is_scripted(target):
         if planner is not None or planner_params:
             raise UsageError("a planner (mppi, with its settings) is for MBAC policies")
-        return _policy(str(target), None, data, env, protocol, episodes, success_cm, success_deg, seed, plots, on_progress)
+        return _policy(str(target), None, data, env, protocol, episodes, success_cm, success_deg, seed, plots, on_progress,
+                       examples=examples)
     ck = read_checkpoint(target)
     if (planner is None and planner_params) or (planner is not None and ck.meta.kind != "mbac-policy"):
         raise UsageError("a planner (mppi, with its settings) is for MBAC policies")
@@ -108,15 +116,17 @@ def evaluate(
             raise UsageError("evaluating a model needs datasets")
         if env is not None:
             raise UsageError("a model is evaluated on datasets, not in an env")
-        return _model(ck, data, filter_steps, horizons, samples, max_windows, seed, split, plots, on_bad_sample)
+        return _model(ck, data, filter_steps, horizons, samples, max_windows, seed, split, plots, on_bad_sample, examples)
     if data and ck.meta.kind != "mbac-policy":
         raise UsageError("a policy is evaluated in an env; datasets are for models (and drone MBAC policies' quiver plots)")
     if split is not None:
         raise UsageError("a split is for models evaluated on datasets")
-    return _policy(str(target), ck, data, env, protocol, episodes, success_cm, success_deg, seed, plots, on_progress, planning)
+    return _policy(str(target), ck, data, env, protocol, episodes, success_cm, success_deg, seed, plots, on_progress, planning,
+                   examples)
 
 
-def _model(ck: Checkpoint, data, filter_steps, horizons, samples, max_windows, seed, split, plots, on_bad_sample) -> EvaluationResult:
+def _model(ck: Checkpoint, data, filter_steps, horizons, samples, max_windows, seed, split, plots, on_bad_sample,
+           keep: bool = False) -> EvaluationResult:
     """Open-loop prediction after filtering (``evaluate_model``) on the split's episodes."""
     model, meta = load_model(ck)
     every = Sequences.from_datasets(data, robot=meta.robot, on_bad_sample=on_bad_sample)
@@ -126,14 +136,16 @@ def _model(ck: Checkpoint, data, filter_steps, horizons, samples, max_windows, s
     metrics = evaluate_model(model, seqs, filter_steps=filter_steps, horizons=hs, samples=samples, seed=seed, max_windows=max_windows)
     metrics.update(checkpoint=str(ck.path), model_kind=meta.model, step=meta.step, data=[str(p) for p in data],
                    split=chosen.as_dict(), dropped_episodes=every.dropped)
-    if plots is not None:
+    examples = []
+    if plots is not None or keep:
         examples = prediction_examples(model, seqs, filter_steps=filter_steps, horizon=max(hs), samples=samples, seed=seed)
+    if plots is not None:
         metrics["plots"] = [str(p) for p in plot_predictions(examples, plots, control_period=seqs.robot.control_period)]
-    return EvaluationResult(str(ck.path), "prediction", metrics, chosen, list(chosen.warnings))
+    return EvaluationResult(str(ck.path), "prediction", metrics, chosen, list(chosen.warnings), examples)
 
 
 def _policy(target: str, ck: Checkpoint | None, data, env, protocol, episodes, success_cm, success_deg, seed, plots,
-            on_progress: Progress | None, planning: dict | None = None) -> EvaluationResult:
+            on_progress: Progress | None, planning: dict | None = None, examples: bool = False) -> EvaluationResult:
     """A scripted policy (``ck`` None) or a learned one, by the protocol."""
     if ck is None:
         if env is None:
@@ -147,7 +159,7 @@ def _policy(target: str, ck: Checkpoint | None, data, env, protocol, episodes, s
     if protocol == "fly-to-marker" or (protocol == "auto" and env_id == DRONE_SIM_ID):
         if env_id != DRONE_SIM_ID:
             raise UsageError("the fly-to-marker protocol needs the drone-sim env")
-        return _fly_to_marker(target, policy, env_id, robot, seed, plots, data, on_progress)
+        return _fly_to_marker(target, policy, env_id, robot, seed, plots, data, on_progress, examples)
     if data:
         raise UsageError("datasets with a policy are for the fly-to-marker quiver plot (drone-sim, with plots)")
     e = make_env(env_id, robot_config=robot)
@@ -165,7 +177,7 @@ def _policy(target: str, ck: Checkpoint | None, data, env, protocol, episodes, s
             r = plot_returns(metrics, Path(plots) / "return_vs_env_steps.png")
             paths += [r] if r else []
         summary["plots"] = [str(p) for p in paths]
-    return EvaluationResult(target, "episodes", summary)
+    return EvaluationResult(target, "episodes", summary, examples=list(eps))
 
 
 def _name_policy(summary: dict, target: str, env_id: str, policy) -> None:
@@ -175,7 +187,8 @@ def _name_policy(summary: dict, target: str, env_id: str, policy) -> None:
         summary["planner"] = policy.planner.params()
 
 
-def _fly_to_marker(target, policy, env_id, robot, seed, plots, data, on_progress: Progress | None) -> EvaluationResult:
+def _fly_to_marker(target, policy, env_id, robot, seed, plots, data, on_progress: Progress | None,
+                   keep: bool = False) -> EvaluationResult:
     """Thesis 3.5.2's nine flights; with plots also their errors, tracks and (an MBAC
     policy) the quiver plot."""
     e = make_env(env_id, robot_config=robot)
@@ -185,17 +198,17 @@ def _fly_to_marker(target, policy, env_id, robot, seed, plots, data, on_progress
     finally:
         e.close()
     _name_policy(summary, target, env_id, policy)
+    quiver = _quiver(policy, robot, data) if plots is not None or keep else None
     if plots is not None:
         summary["plots"] = [str(p) for p in plot_flights(flights, plots)]
-        quiver = _quiver(policy, robot, data, Path(plots) / "policy_quiver.png")
         if quiver is not None:
-            summary["plots"].append(str(quiver))
-    return EvaluationResult(target, "fly-to-marker", summary)
+            summary["plots"].append(str(plot_policy_quiver(quiver, Path(plots) / "policy_quiver.png")))
+    return EvaluationResult(target, "fly-to-marker", summary, examples=list(flights), quiver=quiver)
 
 
-def _quiver(policy, robot, data, out: Path) -> Path | None:
-    """Figure 3.5b for an MBAC policy over ``data`` (or the datasets it was trained on, when
-    they are still there); None for other policies or without flights to average over."""
+def _quiver(policy, robot, data) -> dict | None:
+    """Figure 3.5b's arrows for an MBAC policy over ``data`` (or the datasets it was trained
+    on, when they are still there); None for other policies or without flights to average over."""
     if not isinstance(policy, MBACRuntime):
         return None
     if not data:
@@ -203,4 +216,4 @@ def _quiver(policy, robot, data, out: Path) -> Path | None:
         if not data:
             return None
     seqs = Sequences.from_datasets(data, robot=robot, keep_raw=True)
-    return plot_policy_quiver(policy_quiver(policy.agent, robot, seqs), out)
+    return policy_quiver(policy.agent, robot, seqs)
