@@ -228,3 +228,19 @@ def _is_stale(line: str, stale: Callable[[dict[str, Any]], bool]) -> bool:
     except json.JSONDecodeError:
         return False
     return isinstance(record, dict) and stale(record)
+
+
+def write_atomic(path: str | Path, data: str | bytes) -> None:
+    """Write ``data`` to ``path`` atomically: a temporary file beside it, fsync, then a rename
+    over it, so a kill at any moment leaves the previous file or the new one (a symlink at
+    ``path`` stays; its target is replaced)."""
+    path = Path(os.path.realpath(path))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
