@@ -71,10 +71,10 @@ def build_report(paths: Sequence[str | Path], params: ReportParams | None = None
     """The report of ``paths`` (datasets, checkpoints, exploration runs, train run folders):
     a section each and a comparison per kind given twice or more. Models are evaluated on
     ``data``, else on the datasets among ``paths``, else on those they were trained on."""
-    _require_extras()
-    params = params or ReportParams()
     if not paths:
         raise UsageError("a report needs at least one input")
+    _require_extras()
+    params = params or ReportParams()
     from lssm_cli.report.sections import kind_of
 
     kinds = [kind_of(p) for p in paths]

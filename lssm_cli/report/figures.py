@@ -23,7 +23,7 @@ CURVES = {
 }
 """Per checkpoint kind, the panels of its training curves: title and the metrics.jsonl keys drawn."""
 
-MAX_PANELS = 6
+MAX_LINES = 10
 """Dimensions of a stream drawn at most (the first ones)."""
 
 
@@ -42,7 +42,7 @@ def embed(fig, title: str, caption: str = "", fmt: str = "svg") -> Figure:
     plt = _pyplot()
     buf = io.BytesIO()
     try:
-        fig.savefig(buf, format=fmt, dpi=90, bbox_inches="tight")
+        fig.savefig(buf, format=fmt, dpi=90)
     finally:
         plt.close(fig)
     if fmt == "png":
@@ -119,35 +119,31 @@ def calibration_figure(metrics: dict):
     return fig
 
 
-def stream_figure(episodes: Sequence[Episode], name: str, robot: RobotConfig):
-    """Raw values of stream ``name`` (or ``actions``) over time in each of ``episodes``,
-    a panel per dimension (at most ``MAX_PANELS``), one colour per episode."""
+def streams_figure(episodes: Sequence[Episode], robot: RobotConfig):
+    """Raw values of every stream (a row each, the actions last) over time in each of
+    ``episodes`` (a column each), one line per dimension (at most ``MAX_LINES``, named in
+    the first column's legends)."""
     plt = _pyplot()
-    if name == "actions":
-        series = [ep.actions for ep in episodes]
-        labels, unit = [a.name for a in robot.actions], robot.actions[0].unit if robot.actions else ""
-        period = robot.control_period
-    else:
-        s = robot.stream(name)
-        series = [np.reshape(ep.observations[name], (-1, s.dim)) for ep in episodes]  # stacked measurements in order
-        labels = s.labels if s.labels and len(s.labels) == s.dim else [str(j) for j in range(s.dim)]
-        unit, period = s.unit, robot.control_period / robot.per_step(s)
-    dims = min(series[0].shape[1], MAX_PANELS)
-    cols = min(dims, 4)
-    rows = -(-dims // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.1 * rows), squeeze=False, sharex=True)
-    for j in range(rows * cols):
-        ax = axes[j // cols][j % cols]
-        if j >= dims:
-            ax.axis("off")
-            continue
-        for i, v in enumerate(series):
-            t = np.arange(len(v)) * (period or 1.0)
-            ax.plot(t, v[:, j], lw=0.9, label=f"episode {i}")
-        ax.set_title(f"{labels[j] if j < len(labels) else j}" + (f" [{unit}]" if unit else ""), fontsize=8)
-        ax.tick_params(labelsize=7)
+    rows = [(s.name, s.unit, robot.control_period / robot.per_step(s), s.labels if s.labels and len(s.labels) == s.dim else None,
+             [np.reshape(ep.observations[s.name], (-1, s.dim)) for ep in episodes]) for s in robot.streams]  # stacked measurements in order
+    rows.append(("actions", robot.actions[0].unit if robot.actions else "", robot.control_period, [a.name for a in robot.actions],
+                 [ep.actions for ep in episodes]))
+    cols = len(episodes)
+    fig, axes = plt.subplots(len(rows), cols, figsize=(3.6 * cols + 1.2, 1.7 * len(rows)), squeeze=False, sharex="col")
+    for r, (name, unit, period, labels, series) in enumerate(rows):
+        for c, v in enumerate(series):
+            ax = axes[r][c]
+            t = np.arange(len(v)) * period
+            for j in range(min(v.shape[1], MAX_LINES)):
+                ax.plot(t, v[:, j], lw=0.9, label=labels[j] if labels else str(j))
+            ax.tick_params(labelsize=7)
+            if r == 0:
+                ax.set_title(f"episode {c}", fontsize=9)
+            if c == 0:
+                ax.set_ylabel(name + (f" [{unit}]" if unit else ""), fontsize=8)
+            if c == cols - 1:
+                ax.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False, handlelength=1.0)
     for ax in axes[-1]:
-        ax.set_xlabel("time [s]" if period else "step", fontsize=8)
-    axes[0][0].legend(fontsize=6)
+        ax.set_xlabel("time [s]", fontsize=8)
     fig.tight_layout()
     return fig

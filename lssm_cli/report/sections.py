@@ -33,7 +33,7 @@ from lssm_cli.evaluate.policy_plots import (
 from lssm_cli.explore.plots import actions_figure, visits_figure
 from lssm_cli.explore.run import ExplorationRun, describe_run as describe_explore_run, is_run_file, summarise
 from lssm_cli.models.describe import describe
-from lssm_cli.report.figures import CURVES, Figure, calibration_figure, curves_figure, embed, horizon_error_figure, stream_figure
+from lssm_cli.report.figures import CURVES, Figure, calibration_figure, curves_figure, embed, horizon_error_figure, streams_figure
 from lssm_cli.report.settings import ReportParams
 from lssm_cli.run.evaluation import evaluate
 from lssm_cli.run.loop import describe_run as describe_train_run
@@ -189,9 +189,8 @@ def dataset_section(path: Path, params: ReportParams, d: dict[str, Any] | None =
         with DatasetReader(path) as r:
             robot = r.header.robot_config
             eps = [r.episode(i) for i in range(min(params.trajectories, len(r)))]
-        for name in [st.name for st in robot.streams] + ["actions"]:
-            s.figures.append(embed(stream_figure(eps, name, robot), f"{name}: the first {len(eps)} episodes",
-                                   "raw values" if name != "actions" else "commands", params.figures))
+        s.figures.append(embed(streams_figure(eps, robot), f"the first {len(eps)} episodes",
+                               "raw values of every stream (a row each) and the commands (last row)", params.figures))
     s.summary = {"kind": "dataset", "path": str(path), "episodes": d["episodes"], "steps": d["steps"],
                  "return_mean": ret["mean"] if ret else None, "env": d["env_id"], "robot": d["robot"],
                  "collections": len(d["collections"]), "lssm_version": d["lssm_version"]}
