@@ -96,3 +96,16 @@ def test_metrics_log_drops_only_the_records_asked_for(tmp_path):
     log.append({"checkpoint": "m.ckpt", "step": 10})  # on a line of its own
     assert json.loads(log.path.read_text().splitlines()[-1]) == {"checkpoint": "m.ckpt", "step": 10}
     assert not list(tmp_path.glob(".*"))  # no temporary or lock file left
+
+
+def test_write_atomic_replaces_the_target_of_a_link_and_leaves_no_temporary(tmp_path):
+    from lssm_cli.outputs import write_atomic
+
+    target = tmp_path / "page.html"
+    target.write_text("old")
+    (tmp_path / "link.html").symlink_to(target)
+    write_atomic(tmp_path / "link.html", "new")
+    assert target.read_text() == "new" and (tmp_path / "link.html").is_symlink()
+    write_atomic(tmp_path / "bytes.bin", b"\x00\x01")
+    assert (tmp_path / "bytes.bin").read_bytes() == b"\x00\x01"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bytes.bin", "link.html", "page.html"]

@@ -295,6 +295,8 @@ case("fit-model-out-exists", "fit-model d.h5 --out m.ckpt", 2, "m.ckpt")
 case("fit-model-out-is-input", "fit-model d.h5 --out d.h5 --overwrite", 2, "d.h5")
 case("fit-model-out-is-hardlinked-input", "fit-model d.h5 --out twin.h5 --overwrite", 2, "twin.h5", **{"twin.h5": _hardlink_to("d.h5")})
 case("fit-model-out-is-symlinked-input", "fit-model d.h5 --out alias.h5 --overwrite", 2, "alias.h5", **{"alias.h5": _symlink_to("d.h5")})
+case("report-out-is-hardlinked-input", "report d.h5 m.ckpt --out twin.html --overwrite", 2, "twin.html", **{"twin.html": _hardlink_to("m.ckpt")})
+case("report-out-is-symlinked-input", "report d.h5 --out alias.html --overwrite", 2, "alias.html", **{"alias.html": _symlink_to("d.h5")})
 case("fit-model-out-missing-dir", "fit-model d.h5 --out nowhere/o.ckpt", 2, "nowhere")
 case("fit-model-resume-and-overwrite", "fit-model d.h5 --out m.ckpt --resume --overwrite", 2, "")
 case("fit-model-extra-without-resume", "fit-model d.h5 --out o.ckpt --extra-steps 5", 2, "resume")
@@ -401,6 +403,7 @@ for name, maker in BAD_DATASETS.items():
 for name in ("nan-observation", "missing-actions", "short-actions", "zero-step-episode", "string-actions"):
     case(f"fit-policy-dataset-{name}", "fit-policy m.ckpt --data bad.h5 --out o.ckpt", None, "bad.h5", **{"bad.h5": BAD_DATASETS[name]})
     case(f"info-dataset-{name}", "info bad.h5", None, "bad.h5", **{"bad.h5": BAD_DATASETS[name]})
+    case(f"report-dataset-{name}", "report bad.h5 --out r.html", None, "bad.h5", **{"bad.h5": BAD_DATASETS[name]})
 
 # Checkpoints: not checkpoints, damaged ones, the wrong kind
 BAD_CHECKPOINTS = {
@@ -422,6 +425,7 @@ for name, maker in BAD_CHECKPOINTS.items():
     case(f"fit-policy-checkpoint-{name}", "fit-policy bad.ckpt --data d.h5 --out o.ckpt", None, "bad.ckpt", **{"bad.ckpt": maker})
     if name not in ("dataset", "mismatched-weights"):  # info describes any dataset; it reads metadata, not weights
         case(f"info-checkpoint-{name}", "info bad.ckpt", None, "bad.ckpt", **{"bad.ckpt": maker})
+        case(f"report-checkpoint-{name}", "report bad.ckpt --out r.html", None, "bad.ckpt", **{"bad.ckpt": maker})
 for name in ("text", "pickle", "mismatched-weights", "no-step"):
     case(f"collect-policy-checkpoint-{name}", "collect --policy bad.ckpt -n 1 --out o.h5", None, "bad.ckpt", **{"bad.ckpt": BAD_CHECKPOINTS[name]})
 case("fit-model-resume-not-a-checkpoint", "fit-model d.h5 --out bad.ckpt --resume --extra-steps 1", None, "bad.ckpt", **{"bad.ckpt": _text("nope")})
