@@ -85,7 +85,7 @@ def _models(members: list[Section], params: ReportParams) -> Section:
     c.tables.append(Table("models side by side", ["checkpoint", "step", "validation ELBO", "mean MSE", *(f"MSE h={h}" for h in horizons),
                           f"change of {metric} vs previous"], rows, note="MSE of open-loop predictions on normalised observations"))
     _ranked(c, members, metric, values, higher)
-    fig = curves_figure({_name(m): m.records for m in members}, CURVES["model"][:1])
+    fig = curves_figure({_name(m): m.records for m in members}, [("validation ELBO", ("val_elbo",))])
     if fig is not None:
         c.figures.append(embed(fig, "training curves, overlaid", "", params.figures))
     evaluated = {_name(m): m.summary["_metrics"] for m in members if "_metrics" in m.summary}
