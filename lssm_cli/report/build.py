@@ -16,7 +16,7 @@ from lssm_cli._version import __version__
 from lssm_cli.errors import MissingExtraError, UsageError
 from lssm_cli.outputs import write_atomic
 from lssm_cli.report.compare import comparisons
-from lssm_cli.report.sections import Progress, Section, Table, public, section
+from lssm_cli.report.sections import Progress, Section, Table, kind_of, public, section
 from lssm_cli.report.settings import ReportParams
 
 PACKAGES = ("numpy", "torch", "h5py", "pydantic", "gymnasium", "pybullet", "matplotlib", "jinja2", "stable-baselines3")
@@ -75,11 +75,9 @@ def build_report(paths: Sequence[str | Path], params: ReportParams | None = None
         raise UsageError("a report needs at least one input")
     _require_extras()
     params = params or ReportParams()
-    from lssm_cli.report.sections import kind_of
-
     kinds = [kind_of(p) for p in paths]
     datasets = list(data) or [p for p, (k, _) in zip(paths, kinds) if k == "dataset"]
-    inputs = [section(p, params, datasets, on_progress) for p in paths]
+    inputs = [section(p, params, datasets, on_progress, known) for p, known in zip(paths, kinds)]
     return Report(inputs, comparisons(inputs, params), {"report": params.model_dump()}, versions(),
                   _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
 

@@ -39,6 +39,11 @@ def _name(s: Section) -> str:
     return Path(s.path).name or s.path
 
 
+def _comparison(group: str, members: list[Section]) -> Section:
+    """An empty comparison section of ``members``, a group of ``GROUPS``."""
+    return Section(f"comparison of {len(members)} {group}", "comparison", summary={"kind": group, "inputs": [m.path for m in members]})
+
+
 def _change(values: list[Optional[float]]) -> list[str]:
     """Each value's change against the previous one: absolute and relative."""
     out = ["-"]
@@ -69,8 +74,7 @@ def _ranked(c: Section, members: list[Section], metric: str, values: list[Option
 
 
 def _models(members: list[Section], params: ReportParams) -> Section:
-    c = Section(f"comparison of {len(members)} models", "comparison")
-    c.summary = {"kind": "models", "inputs": [m.path for m in members]}
+    c = _comparison("models", members)
     evals = [m.summary.get("evaluation") for m in members]
     if all(evals):
         metric, values, higher = "mean prediction MSE", [e["mean_mse"] for e in evals], False
@@ -95,8 +99,7 @@ def _models(members: list[Section], params: ReportParams) -> Section:
 
 
 def _policies(members: list[Section], params: ReportParams) -> Section:
-    c = Section(f"comparison of {len(members)} policies", "comparison")
-    c.summary = {"kind": "policies", "inputs": [m.path for m in members]}
+    c = _comparison("policies", members)
     evals = [m.summary.get("evaluation") or {} for m in members]
     if any(e.get("protocol") == "fly-to-marker" for e in evals):
         metric, values = "success rate", [e.get("success_rate") for e in evals]
@@ -120,8 +123,7 @@ def _policies(members: list[Section], params: ReportParams) -> Section:
 
 
 def _train_runs(members: list[Section], params: ReportParams) -> Section:
-    c = Section(f"comparison of {len(members)} train runs", "comparison")
-    c.summary = {"kind": "train runs", "inputs": [m.path for m in members]}
+    c = _comparison("train runs", members)
     values = [m.summary.get("last_return") for m in members]
     rows = [[_name(m), m.summary["env"], fmt(m.summary.get("env_steps")), fmt(m.summary.get("cycles")), fmt(m.summary.get("last_return")),
              fmt(m.summary.get("best_return")), ch] for m, ch in zip(members, _change(values))]
@@ -135,8 +137,7 @@ def _train_runs(members: list[Section], params: ReportParams) -> Section:
 
 
 def _datasets(members: list[Section], params: ReportParams) -> Section:
-    c = Section(f"comparison of {len(members)} datasets", "comparison")
-    c.summary = {"kind": "datasets", "inputs": [m.path for m in members]}
+    c = _comparison("datasets", members)
     steps = [float(m.summary["steps"]) for m in members]
     rows = [[_name(m), m.summary["env"], fmt(m.summary["episodes"]), fmt(m.summary["steps"]), fmt(m.summary["return_mean"]),
              fmt(m.summary["collections"]), ch] for m, ch in zip(members, _change(steps))]
@@ -146,8 +147,7 @@ def _datasets(members: list[Section], params: ReportParams) -> Section:
 
 
 def _explore_runs(members: list[Section], params: ReportParams) -> Section:
-    c = Section(f"comparison of {len(members)} exploration runs", "comparison")
-    c.summary = {"kind": "exploration runs", "inputs": [m.path for m in members]}
+    c = _comparison("exploration runs", members)
     coverage = [m.summary["coverage"] for m in members]
     rows = [[_name(m), m.summary["env"], m.summary["criterion"], fmt(m.summary["steps"]), f"{100 * m.summary['coverage']:.0f}%",
              fmt(m.summary["lava_ratio_vs_ig"], 3), ch] for m, ch in zip(members, _change(coverage))]

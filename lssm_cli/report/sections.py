@@ -107,10 +107,12 @@ def kind_of(path: str | Path) -> tuple[str, dict[str, Any] | None]:
     return d["kind"], d
 
 
-def section(path: str | Path, params: ReportParams, data: Sequence[str | Path] = (), on_progress: Progress | None = None) -> Section:
-    """The section of the input at ``path``; ``data`` are the datasets a model is evaluated
-    on (default: those it was trained on, where they still exist)."""
-    kind, d = kind_of(path)
+def section(path: str | Path, params: ReportParams, data: Sequence[str | Path] = (), on_progress: Progress | None = None,
+            known: tuple[str, dict[str, Any] | None] | None = None) -> Section:
+    """The section of the input at ``path`` (``known``: its ``kind_of``, when read already);
+    ``data`` are the datasets a model is evaluated on (default: those it was trained on,
+    where they still exist)."""
+    kind, d = known or kind_of(path)
     say = on_progress or (lambda _m: None)
     if kind == "train-run":
         return train_run_section(Path(path), params, on_progress)
@@ -220,20 +222,28 @@ def model_section(path: Path, params: ReportParams, d: dict[str, Any], data: Seq
     _curves(s, path, "model", params.figures)
     s.summary = {"kind": "model", "path": str(path), "model": d["model"], "step": d["step"], "val": d.get("val")}
     datasets = model_data(d, data)
-    if not params.evaluate:
-        s.notes.append("not evaluated (report.evaluate=false)")
-    elif not datasets:
+    if params.evaluate and not datasets:
         s.notes.append("not evaluated: none of the datasets it was trained on is here; pass data to evaluate it on")
     else:
-        try:
-            r = evaluate(path, datasets, filter_steps=params.filter_steps, horizons=params.horizons, samples=params.samples,
-                         max_windows=params.max_windows, seed=params.seed, examples=params.predictions > 0)
-        except LssmError as e:
-            s.notes.append(f"not evaluated: {e}")
-        else:
-            _model_evaluation(s, r, params)
+        _evaluated(s, params, lambda: evaluate(path, datasets, filter_steps=params.filter_steps, horizons=params.horizons, samples=params.samples,
+                                                max_windows=params.max_windows, seed=params.seed, examples=params.predictions > 0),
+                   _model_evaluation)
     s.tables.append(_settings_table(s.settings, "hyperparameters (--set names)"))
     return s
+
+
+def _evaluated(s: Section, params: ReportParams, run: Callable[[], Any], record: Callable[[Section, Any, ReportParams], None]) -> None:
+    """``record`` into ``s`` the result of ``run`` (an ``evaluate``), unless evaluations are
+    off; an evaluation that fails is a note of the section, not the end of the report."""
+    if not params.evaluate:
+        s.notes.append("not evaluated (report.evaluate=false)")
+        return
+    try:
+        result = run()
+    except LssmError as e:
+        s.notes.append(f"not evaluated: {e}")
+        return
+    record(s, result, params)
 
 
 def mean_mse(metrics: dict[str, Any]) -> float:
@@ -292,15 +302,7 @@ def policy_section(path: Path, params: ReportParams, d: dict[str, Any]) -> Secti
         if rows:
             s.curves[path.name] = rows
             s.figures.append(embed(returns_figure({path.name: rows}), "return over environment steps", "evaluations on fixed seeds", params.figures))
-    if not params.evaluate:
-        s.notes.append("not evaluated (report.evaluate=false)")
-    else:
-        try:
-            r = evaluate(path, episodes=params.episodes, seed=params.seed, examples=True)
-        except LssmError as e:
-            s.notes.append(f"not evaluated: {e}")
-        else:
-            _policy_evaluation(s, r, params)
+    _evaluated(s, params, lambda: evaluate(path, episodes=params.episodes, seed=params.seed, examples=True), _policy_evaluation)
     s.tables.append(_settings_table(s.settings, "hyperparameters (--set names)"))
     return s
 
