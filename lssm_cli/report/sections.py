@@ -18,7 +18,7 @@ from typing import Any
 from lssm_cli.config.tree import flatten
 from lssm_cli.data.describe import describe_dataset
 from lssm_cli.data.store import DatasetReader
-from lssm_cli.envs import default_robot_config
+from lssm_cli.envs import DRONE_SIM_ID, default_robot_config
 from lssm_cli.errors import LssmError
 from lssm_cli.evaluate.plots import prediction_figure
 from lssm_cli.evaluate.policy_plots import (
@@ -124,7 +124,7 @@ def section(path: str | Path, params: ReportParams, data: Sequence[str | Path] =
         say(f"evaluate {path}")
         return model_section(Path(path), params, d, data)
     say(f"evaluate {path}")
-    return policy_section(Path(path), params, d)
+    return policy_section(Path(path), params, d, data)
 
 
 def public(summary: dict[str, Any]) -> dict[str, Any]:
@@ -277,10 +277,11 @@ def _model_evaluation(s: Section, r, params: ReportParams) -> None:
     s.summary["_metrics"] = m
 
 
-def policy_section(path: Path, params: ReportParams, d: dict[str, Any]) -> Section:
+def policy_section(path: Path, params: ReportParams, d: dict[str, Any], data: Sequence[str | Path] = ()) -> Section:
     """Config, training curves, return over env steps (from a run's metrics), and
     (``params.evaluate``) an evaluation in its env: returns, final errors, success rate,
-    trajectories against goals; on drone-sim the fly-to-marker flights and the quiver plot."""
+    trajectories against goals; on drone-sim the fly-to-marker flights and, for an MBAC
+    policy, the quiver plot over ``data`` (default: the flights it was trained on)."""
     kind = d["kind"]
     s = Section(f"policy {path.name}", kind, str(path))
     s.facts = [("file", d["file"]), ("checkpoint", f"lssm {kind} v{d['format_version']}, saved {d['saved_at']} by lssm {d['lssm_version']}"),
@@ -302,7 +303,8 @@ def policy_section(path: Path, params: ReportParams, d: dict[str, Any]) -> Secti
         if rows:
             s.curves[path.name] = rows
             s.figures.append(embed(returns_figure({path.name: rows}), "return over environment steps", "evaluations on fixed seeds", params.figures))
-    _evaluated(s, params, lambda: evaluate(path, episodes=params.episodes, seed=params.seed, examples=True), _policy_evaluation)
+    flights = list(data) if kind == "mbac-policy" and d["env_id"] == DRONE_SIM_ID else []
+    _evaluated(s, params, lambda: evaluate(path, flights, episodes=params.episodes, seed=params.seed, examples=True), _policy_evaluation)
     s.tables.append(_settings_table(s.settings, "hyperparameters (--set names)"))
     return s
 
@@ -332,7 +334,7 @@ def _policy_evaluation(s: Section, r, params: ReportParams) -> None:
     else:
         from lssm_cli.evaluate.protocols import format_stat
 
-        ev.update(return_mean=None, success_rate=m["success_rate"], final_position_error_cm=m["final_position_error_cm"].get("mean"),
+        ev.update(return_mean=None, success_rate=m["success_rate"], final_position_error_cm=(m["final_position_error_cm"] or {}).get("mean"),
                   flights=m["flights"])
         s.tables.append(Table(f"fly to marker, yaw {'enabled' if m['yaw'] else 'disabled'} ({m['flights']} flights)",
                               ["success rate", "time [s]", "final pos. [cm]", "final yaw [deg]", "closest [cm]"],

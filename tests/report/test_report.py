@@ -281,3 +281,14 @@ def test_the_page_renders_in_a_headless_browser(files, tmp_path):
     assert im.std() > 20  # not a blank page: text, tables and figures
     rows = (np.abs(np.diff(im, axis=1)) > 30).sum(axis=1)
     assert (rows > 0).mean() > 0.3  # drawn over much of the page, not one line of an error
+
+
+@pytest.mark.slow
+def test_a_drone_policy_report_flies_to_markers_and_draws_the_quiver(tmp_path, mbac_checkpoint):
+    policy = mbac_checkpoint(tmp_path / "p.ckpt", env="drone-sim")
+    r = runner.invoke(app, ["collect", "--env", "drone-sim", "--episodes", "1", "--seed", "0", "--out", str(tmp_path / "fl.h5"), "-q"])
+    assert r.exit_code == 0, r.output
+    rep = build_report([policy, tmp_path / "fl.h5"], FAST.model_copy(update={"trajectories": 1, "figures": "png"}))
+    assert [f.title for f in rep.inputs[0].figures] == ["position error of the flights", "flights from above", "policy quiver"]
+    assert rep.inputs[0].tables[0].title.startswith("fly to marker") and rep.summary()["inputs"][0]["evaluation"]["flights"] == 9
+    assert len(page(render(rep)).figures) == 3 + 1
