@@ -8,6 +8,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from lssm_cli.data.store import SEED_MAX
+
 
 class ReportParams(BaseModel):
     """What a report evaluates and draws (``lssm evaluate`` runs the same protocols, with
@@ -21,7 +23,7 @@ class ReportParams(BaseModel):
     filter_steps: int = Field(10, ge=1, description="Model: observations filtered before predicting open loop.")
     samples: int = Field(5, ge=1, le=10_000, description="Model: sampled rollouts per evaluation window.")
     max_windows: int = Field(64, ge=0, description="Model: evaluation windows at most (0: all).")
-    seed: int = Field(0, ge=0, le=2**31 - 1, description="Seed of the evaluations (rollout samples, episode seeds).")
+    seed: int = Field(0, ge=0, le=SEED_MAX, description="Seed of the evaluations (rollout samples, episode seeds).")
     predictions: int = Field(2, ge=0, le=20, description="Model: prediction plots (thesis figures 2.9/3.8), one per evaluation window drawn.")
     trajectories: int = Field(3, ge=0, le=20, description="Episodes drawn per dataset stream, and policy trajectories against their goals.")
     figures: Literal["svg", "png"] = Field("svg", description="How figures are embedded: inline SVG, or base64 PNG (smaller for dense plots).")
