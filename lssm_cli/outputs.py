@@ -194,6 +194,23 @@ class MetricsLog:
                 line = line if f.read(1) == b"\n" else "\n" + line
             f.write(line.encode())
 
+    def records(self) -> list[dict[str, Any]]:
+        """The records of the file, oldest first (lines that are not records, such as one cut
+        by a killed writer, skipped); none when the file is missing."""
+        try:
+            lines = self.path.read_text().splitlines()
+        except FileNotFoundError:
+            return []
+        out = []
+        for line in lines:
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(record, dict):
+                out.append(record)
+        return out
+
     def drop(self, stale: Callable[[dict[str, Any]], bool]) -> int:
         """Remove the records for which ``stale`` is true and a last line cut by a killed
         writer (other lines that are not records stay), by an atomic rename of the

@@ -109,3 +109,13 @@ def test_write_atomic_replaces_the_target_of_a_link_and_leaves_no_temporary(tmp_
     write_atomic(tmp_path / "bytes.bin", b"\x00\x01")
     assert (tmp_path / "bytes.bin").read_bytes() == b"\x00\x01"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bytes.bin", "link.html", "page.html"]
+
+
+def test_metrics_log_records_skip_lines_that_are_not_records(tmp_path):
+    log = MetricsLog(tmp_path / "metrics.jsonl")
+    assert log.records() == []
+    log.append({"step": 1})
+    with open(log.path, "a") as f:
+        f.write('[1, 2]\nnot json\n{"step": 2')  # not a record, garbage, a line cut by a kill
+    log.append({"step": 3})
+    assert log.records() == [{"step": 1}, {"step": 3}]

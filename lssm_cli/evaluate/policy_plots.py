@@ -3,7 +3,6 @@ end-effector trajectories against their goals."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -14,6 +13,7 @@ from lssm_cli.data.store import Episode
 from lssm_cli.envs.drone import CAGE_HIGH, CAGE_LOW
 from lssm_cli.evaluate.protocols import PAIRS
 from lssm_cli.extras import pyplot as _pyplot
+from lssm_cli.outputs import MetricsLog
 
 POSITION_STREAMS = (("ee_position", "goal_position"), ("position", "goal_position"))
 """(position, goal) stream pairs ``plot_trajectories`` looks for, first found drawn."""
@@ -71,15 +71,7 @@ def plot_trajectories(episodes: Sequence[Episode], out_dir: str | Path, robot: R
 
 def return_rows(metrics_jsonl: str | Path, key: str = "eval_return_mean") -> list[tuple[float, float]]:
     """(env_steps, ``key``) of the lines of a run's metrics.jsonl that hold both."""
-    rows = []
-    for line in Path(metrics_jsonl).read_text().splitlines():
-        try:
-            d = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(d, dict) and key in d and "env_steps" in d:
-            rows.append((d["env_steps"], d[key]))
-    return rows
+    return [(d["env_steps"], d[key]) for d in MetricsLog(metrics_jsonl).records() if key in d and "env_steps" in d]
 
 
 def returns_figure(curves: dict[str, Sequence[tuple[float, float]]]):

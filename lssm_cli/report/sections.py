@@ -9,7 +9,6 @@ types) is what ``--json`` prints and what comparisons (``report.compare``) read.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from lssm_cli.evaluate.policy_plots import (
 from lssm_cli.explore.plots import actions_figure, visits_figure
 from lssm_cli.explore.run import ExplorationRun, describe_run as describe_explore_run, is_run_file, summarise
 from lssm_cli.models.describe import describe
+from lssm_cli.outputs import MetricsLog
 from lssm_cli.report.figures import CURVES, Figure, calibration_figure, curves_figure, embed, horizon_error_figure, streams_figure
 from lssm_cli.report.settings import ReportParams
 from lssm_cli.run.evaluation import evaluate
@@ -138,18 +138,8 @@ def _settings_table(settings: dict[str, Any], title: str = "settings (--set name
 
 def training_records(checkpoint: Path) -> list[dict[str, Any]]:
     """The records of ``metrics.jsonl`` beside ``checkpoint`` that name it and a step."""
-    metrics = checkpoint.parent / "metrics.jsonl"
-    if not metrics.is_file():
-        return []
-    out = []
-    for line in metrics.read_text().splitlines():
-        try:
-            r = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(r, dict) and r.get("checkpoint") == checkpoint.name and isinstance(r.get("step"), int):
-            out.append(r)
-    return out
+    records = MetricsLog(checkpoint.parent / "metrics.jsonl").records()
+    return [r for r in records if r.get("checkpoint") == checkpoint.name and isinstance(r.get("step"), int)]
 
 
 def _curves(s: Section, path: Path, kind: str, fmt_: str) -> None:
@@ -297,9 +287,8 @@ def policy_section(path: Path, params: ReportParams, d: dict[str, Any], data: Se
         s.settings = {"sac": d["hyperparameters"] or {}}
     _curves(s, path, kind, params.figures)
     s.summary = {"kind": kind, "path": str(path), "env": d["env_id"], "step": d.get("step", d.get("env_steps"))}
-    metrics = path.parent / "metrics.jsonl"
-    if metrics.is_file() and not (path.parent / "loop.json").is_file():  # a train run's section draws its own
-        rows = return_rows(metrics)
+    if not (path.parent / "loop.json").is_file():  # a train run's section draws its own
+        rows = return_rows(path.parent / "metrics.jsonl")
         if rows:
             s.curves[path.name] = rows
             s.figures.append(embed(returns_figure({path.name: rows}), "return over environment steps", "evaluations on fixed seeds", params.figures))
@@ -388,17 +377,8 @@ def train_run_section(path: Path, params: ReportParams, on_progress: Progress | 
     last = d.get("last") or {}
     s.facts = [("folder", str(path)), ("env", d["env"]), ("seed", fmt(d["seed"])), ("cycles done", fmt(d["cycle"])),
                ("env steps", fmt(last.get("env_steps"))), ("last evaluation return", fmt(last.get("eval_return_mean")))]
-    metrics = path / "metrics.jsonl"
-    cycles = []
-    if metrics.is_file():
-        for line in metrics.read_text().splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(r, dict) and "cycle" in r:
-                cycles.append(r)
-    rows = [(r["env_steps"], r["eval_return_mean"]) for r in cycles if "env_steps" in r and "eval_return_mean" in r]
+    cycles = [r for r in MetricsLog(path / "metrics.jsonl").records() if "cycle" in r]
+    rows = return_rows(path / "metrics.jsonl")
     if rows:
         s.curves[s.title] = rows
         s.figures.append(embed(returns_figure({path.name: rows}), "return over environment steps", "evaluations on fixed seeds during the run", params.figures))
