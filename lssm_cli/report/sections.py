@@ -9,6 +9,7 @@ types) is what ``--json`` prints and what comparisons (``report.compare``) read.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -92,6 +93,8 @@ def fmt(v: Any, digits: int = 4) -> str:
         return f"{v:.{digits}g}"
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(fmt(x, 3) for x in v) + "]"
+    if isinstance(v, dict):
+        return json.dumps(v)
     return str(v)
 
 
