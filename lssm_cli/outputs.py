@@ -194,6 +194,23 @@ class MetricsLog:
                 line = line if f.read(1) == b"\n" else "\n" + line
             f.write(line.encode())
 
+    def records(self) -> list[dict[str, Any]]:
+        """The records of the file, oldest first (lines that are not records, such as one cut
+        by a killed writer, skipped); none when the file is missing."""
+        try:
+            lines = self.path.read_text().splitlines()
+        except FileNotFoundError:
+            return []
+        out = []
+        for line in lines:
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(record, dict):
+                out.append(record)
+        return out
+
     def drop(self, stale: Callable[[dict[str, Any]], bool]) -> int:
         """Remove the records for which ``stale`` is true and a last line cut by a killed
         writer (other lines that are not records stay), by an atomic rename of the
@@ -228,3 +245,19 @@ def _is_stale(line: str, stale: Callable[[dict[str, Any]], bool]) -> bool:
     except json.JSONDecodeError:
         return False
     return isinstance(record, dict) and stale(record)
+
+
+def write_atomic(path: str | Path, data: str | bytes) -> None:
+    """Write ``data`` to ``path`` atomically: a temporary file beside it, fsync, then a rename
+    over it, so a kill at any moment leaves the previous file or the new one (a symlink at
+    ``path`` stays; its target is replaced)."""
+    path = Path(os.path.realpath(path))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

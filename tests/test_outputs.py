@@ -96,3 +96,26 @@ def test_metrics_log_drops_only_the_records_asked_for(tmp_path):
     log.append({"checkpoint": "m.ckpt", "step": 10})  # on a line of its own
     assert json.loads(log.path.read_text().splitlines()[-1]) == {"checkpoint": "m.ckpt", "step": 10}
     assert not list(tmp_path.glob(".*"))  # no temporary or lock file left
+
+
+def test_write_atomic_replaces_the_target_of_a_link_and_leaves_no_temporary(tmp_path):
+    from lssm_cli.outputs import write_atomic
+
+    target = tmp_path / "page.html"
+    target.write_text("old")
+    (tmp_path / "link.html").symlink_to(target)
+    write_atomic(tmp_path / "link.html", "new")
+    assert target.read_text() == "new" and (tmp_path / "link.html").is_symlink()
+    write_atomic(tmp_path / "bytes.bin", b"\x00\x01")
+    assert (tmp_path / "bytes.bin").read_bytes() == b"\x00\x01"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bytes.bin", "link.html", "page.html"]
+
+
+def test_metrics_log_records_skip_lines_that_are_not_records(tmp_path):
+    log = MetricsLog(tmp_path / "metrics.jsonl")
+    assert log.records() == []
+    log.append({"step": 1})
+    with open(log.path, "a") as f:
+        f.write('[1, 2]\nnot json\n{"step": 2')  # not a record, garbage, a line cut by a kill
+    log.append({"step": 3})
+    assert log.records() == [{"step": 1}, {"step": 3}]

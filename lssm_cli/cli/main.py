@@ -128,6 +128,7 @@ from lssm_cli.cli import fit_model as _fit_model  # noqa: E402
 from lssm_cli.cli import fit_policy as _fit_policy  # noqa: E402
 from lssm_cli.cli import import_log as _import_log  # noqa: E402
 from lssm_cli.cli import info as _info  # noqa: E402
+from lssm_cli.cli import report as _report  # noqa: E402
 from lssm_cli.cli import train as _train  # noqa: E402
 
 app.command("collect", cls=_PlainMetavars)(_collect.collect)
@@ -139,6 +140,7 @@ app.command("train", cls=_PlainMetavars)(_train.train)
 app.command("info", cls=_PlainMetavars)(_info.info)
 app.command("export-minari", cls=_PlainMetavars)(_export.export_minari)
 app.command("import", cls=_PlainMetavars)(_import_log.import_log)
+app.command("report", cls=_PlainMetavars)(_report.report)
 
 
 def run() -> None:
