@@ -124,6 +124,7 @@ from lssm_cli.cli import collect as _collect  # noqa: E402
 from lssm_cli.cli import evaluate as _evaluate  # noqa: E402
 from lssm_cli.cli import explore as _explore  # noqa: E402
 from lssm_cli.cli import export as _export  # noqa: E402
+from lssm_cli.cli import export_policy as _export_policy  # noqa: E402
 from lssm_cli.cli import fit_model as _fit_model  # noqa: E402
 from lssm_cli.cli import fit_policy as _fit_policy  # noqa: E402
 from lssm_cli.cli import info as _info  # noqa: E402
@@ -137,6 +138,7 @@ app.command("explore", cls=_PlainMetavars)(_explore.explore)
 app.command("train", cls=_PlainMetavars)(_train.train)
 app.command("info", cls=_PlainMetavars)(_info.info)
 app.command("export-minari", cls=_PlainMetavars)(_export.export_minari)
+app.command("export", cls=_PlainMetavars)(_export_policy.export)
 
 
 def run() -> None:

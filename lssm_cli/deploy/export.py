@@ -12,6 +12,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import logging
 import shutil
 import warnings
 import tempfile
@@ -172,10 +173,16 @@ def _check(name: str, fmt: str, got: Sequence[np.ndarray], want: Sequence[torch.
 
 
 def _write_onnx(program: torch.export.ExportedProgram, args: tuple, names: list[str], outputs: list[str], path: Path) -> None:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        onnx_program = torch.onnx.export(program, args, dynamo=True, input_names=names, output_names=outputs,
-                                    external_data=False, verbose=False)
+    quiet = logging.getLogger("torch.onnx._internal.exporter._registration")  # "torchvision is not installed"
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            onnx_program = torch.onnx.export(program, args, dynamo=True, input_names=names, output_names=outputs,
+                                             external_data=False, verbose=False)
+    finally:
+        quiet.setLevel(level)
     onnx_program.save(str(path), external_data=False)
 
 

@@ -77,70 +77,96 @@ def belief_layout(model: SLDSDVBF, prev_actions: int) -> list[dict]:
     return out
 
 
-def quat_to_matrix(q: Tensor) -> Tensor:
-    """Rotation matrices (..., 3, 3) of quaternions (..., 4), x, y, z, w (normalised first)."""
-    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
-    x, y, z, w = q.unbind(-1)
-    m = torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], -1)
-    return m.reshape(*q.shape[:-1], 3, 3)
+def _quat_quadratic() -> tuple[np.ndarray, np.ndarray]:
+    """(W (16, 9), b (9,)) with vec(R) = vec(q q^T) W / (q^T q) + b for the rotation matrix R
+    (row-major) of a quaternion q = (x, y, z, w) of any norm (``rotations.quat_to_matrix``):
+    every entry of R is a constant plus a quadratic form of the normalised q."""
+    b = np.eye(3).reshape(9)
+    w = np.zeros((4, 4, 9))
+    x, y, z, s = range(4)
+    def put(row, col, *terms):  # noqa: E306
+        for coef, i, j in terms:
+            w[i, j, 3 * row + col] += coef
+    put(0, 0, (-2, y, y), (-2, z, z)); put(0, 1, (2, x, y), (-2, z, s)); put(0, 2, (2, x, z), (2, y, s))  # noqa: E702
+    put(1, 0, (2, x, y), (2, z, s)); put(1, 1, (-2, x, x), (-2, z, z)); put(1, 2, (2, y, z), (-2, x, s))  # noqa: E702
+    put(2, 0, (2, x, z), (-2, y, s)); put(2, 1, (2, y, z), (2, x, s)); put(2, 2, (-2, x, x), (-2, y, y))  # noqa: E702
+    return w.reshape(16, 9), b
 
 
-def _rot6d(m: Tensor) -> Tensor:
-    return torch.cat([m[..., :, 0], m[..., :, 1]], -1)
-
-
-def _pointwise(transform: str | None, v: Tensor) -> Tensor:
-    """``transforms.apply`` of one measurement per row (..., dim) -> (..., feature_dim)."""
-    if transform is None:
-        return v
-    if transform in ("quat_xyzw_to_rot6d", "quat_wxyz_to_rot6d"):
-        q = v if transform == "quat_xyzw_to_rot6d" else torch.cat([v[..., 1:], v[..., :1]], -1)
-        return _rot6d(quat_to_matrix(q))
-    m = quat_to_matrix(v[..., 3:])
-    p = v[..., :3]
-    if transform == "pose_xyzw_to_body_pos_rot6d":
-        p = (m * p.unsqueeze(-1)).sum(-2)  # R^T p
-    return torch.cat([p, _rot6d(m)], -1)
+_ROT6D = [0, 3, 6, 1, 4, 7]
+"""Entries of vec(R) (row-major) that make the 6D rotation: the first column, then the second."""
 
 
 class ObservationNormaliser(nn.Module):
     """Raw flat observation (B, obs_size) -> normalised (x (B, obs_dim), g (B, goal_dim)),
-    as ``Normaliser.flatten(goal=False)`` and ``(goal=True)``. A window transform is linear
-    (LiDARVel: weighted means and least-squares slopes), so it is one matrix, taken from
-    ``transforms.apply`` itself."""
+    as ``Normaliser.flatten(goal=False)`` and ``(goal=True)``: the transforms per stream,
+    then one clip and one affine map over all features. A rotation is a quadratic form of
+    its quaternion (``_quat_quadratic``); a window transform is linear (LiDARVel: weighted
+    means and least-squares slopes), one matrix taken from ``transforms.apply`` itself."""
 
     def __init__(self, robot: RobotConfig):
         super().__init__()
+        w, b = _quat_quadratic()
+        self.register_buffer("quat_w", torch.tensor(w, dtype=torch.float32))
+        self.register_buffer("quat_b", torch.tensor(b, dtype=torch.float32))
         self.streams = []
+        bounds: dict[bool, list] = {False: [], True: []}
         for i, (s, place) in enumerate(zip(robot.streams, observation_layout(robot))):
             n = robot.per_step(s)
-            lo = torch.tensor([r[0] for r in s.ranges], dtype=torch.float32)
-            hi = torch.tensor([r[1] for r in s.ranges], dtype=torch.float32)
-            self.register_buffer(f"lo_{i}", lo)
-            self.register_buffer(f"hi_{i}", hi)
-            window = s.transform in transforms.WINDOW_TRANSFORMS
-            if window:
+            if s.transform in transforms.WINDOW_TRANSFORMS:
                 basis = np.eye(place["size"]).reshape(place["size"], n, s.dim)
                 self.register_buffer(f"window_{i}", torch.tensor(transforms.apply(s.transform, basis, s.period), dtype=torch.float32))
-            self.streams.append((i, place["offset"], place["size"], n, s.dim, s.transform, window, s.clip, s.goal))
+                reps = 1
+            else:
+                reps = n
+            self.streams.append((i, place["offset"], place["size"], n, s.dim, s.transform, s.goal))
+            lo, hi = np.array([r[0] for r in s.ranges]), np.array([r[1] for r in s.ranges])
+            clip_lo, clip_hi = (lo, hi) if s.clip else (np.full_like(lo, -np.inf), np.full_like(hi, np.inf))
+            bounds[s.goal].append(np.tile(np.stack([clip_lo, clip_hi, 2.0 / (hi - lo), -2.0 * lo / (hi - lo) - 1.0]), reps))
+        for goal, name in ((False, "x"), (True, "g")):
+            lo, hi, scale, offset = np.concatenate(bounds[goal], 1) if bounds[goal] else np.zeros((4, 0))
+            for what, v in (("lo", lo), ("hi", hi), ("scale", scale), ("offset", offset)):
+                self.register_buffer(f"{name}_{what}", torch.tensor(v, dtype=torch.float32))
+
+    def rotation(self, q: Tensor) -> Tensor:
+        """vec(R) (..., 9), row-major, of quaternions (..., 4) in (x, y, z, w) order."""
+        outer = (q.unsqueeze(-1) * q.unsqueeze(-2)).flatten(-2)
+        return outer @ self.quat_w / (q * q).sum(-1, keepdim=True) + self.quat_b
+
+    def features(self, transform: str | None, v: Tensor) -> Tensor:
+        """``transforms.apply`` of one measurement per row (B, dim) -> (B, feature_dim)."""
+        if transform is None:
+            return v
+        if transform in ("quat_xyzw_to_rot6d", "quat_wxyz_to_rot6d"):
+            q = v if transform == "quat_xyzw_to_rot6d" else torch.cat([v[..., 1:], v[..., :1]], -1)
+            return self.rotation(q)[..., _ROT6D]
+        r = self.rotation(v[..., 3:])
+        p = v[..., :3]
+        if transform == "pose_xyzw_to_body_pos_rot6d":  # R^T p
+            p = (r.unflatten(-1, (3, 3)) * p.unsqueeze(-1)).sum(-2)
+        return torch.cat([p, r[..., _ROT6D]], -1)
 
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        x, g = [], []
+        parts: dict[bool, list[Tensor]] = {False: [], True: []}
         b = obs.shape[0]
-        for i, offset, size, n, dim, transform, window, clip, goal in self.streams:
+        for i, offset, size, n, dim, transform, goal in self.streams:
             v = obs[:, offset : offset + size]
-            lo, hi = getattr(self, f"lo_{i}"), getattr(self, f"hi_{i}")
-            f = v @ getattr(self, f"window_{i}") if window else _pointwise(transform, v.reshape(b, n, dim))
-            if clip:
-                f = torch.minimum(torch.maximum(f, lo), hi)
-            f = 2.0 * (f - lo) / (hi - lo) - 1.0
-            (g if goal else x).append(f.reshape(b, -1))
-        empty = obs.new_zeros(b, 0)
-        return (torch.cat(x, -1) if x else empty), (torch.cat(g, -1) if g else empty)
+            if transform in transforms.WINDOW_TRANSFORMS:
+                f = v @ getattr(self, f"window_{i}")
+            elif transform is None:
+                f = v
+            else:
+                f = self.features(transform, v if n == 1 else v.reshape(b, n, dim)).reshape(b, -1)
+            parts[goal].append(f)
+        out = []
+        for goal, name in ((False, "x"), (True, "g")):
+            if not parts[goal]:
+                out.append(obs.new_zeros(b, 0))
+                continue
+            f = torch.cat(parts[goal], -1) if len(parts[goal]) > 1 else parts[goal][0]
+            f = torch.minimum(torch.maximum(f, getattr(self, f"{name}_lo")), getattr(self, f"{name}_hi"))
+            out.append(f * getattr(self, f"{name}_scale") + getattr(self, f"{name}_offset"))
+        return out[0], out[1]
 
 
 class ActionScale(nn.Module):
@@ -215,7 +241,7 @@ class SLDSStep(nn.Module):
             logits = m.mix(s)
             alpha = torch.sigmoid(logits) if self.sigmoid_mix else torch.softmax(logits, -1)
         each = (torch.cat([z, u], -1) @ self.w_sys).reshape(-1, self.m, self.z_dim)
-        mean = (alpha.unsqueeze(-1) * each).sum(1)
+        mean = (alpha.unsqueeze(1) @ each).squeeze(1)
         var = alpha @ self.q_inf
         z = (mean * z_var + z_mean * var) / (z_var + var)
         return z, s, h, c
