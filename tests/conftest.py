@@ -142,10 +142,9 @@ def kill_once_saved():
     return kill
 
 
-@pytest.fixture
-def mbac_checkpoint():
-    """``write(path, env="panda-sim", model="slds-dvbf", **model_params)``: an MBAC policy
-    checkpoint with random weights (small presets) for ``env``'s robot."""
+def write_mbac_checkpoint(path, env="panda-sim", model="slds-dvbf", mbac=None, **model_params):
+    """An MBAC policy checkpoint with random weights (small presets, ``mbac`` overriding the
+    MBAC settings) for ``env``'s robot."""
     import json
 
     import torch
@@ -157,21 +156,25 @@ def mbac_checkpoint():
     from lssm_cli.models.checkpoint import MBACPolicyMeta, ModelDims, save_checkpoint
     from lssm_cli.models.train import FitConfig, build_model
 
-    def write(path, env="panda-sim", model="slds-dvbf", **model_params):
-        robot = default_robot_config(env)
-        e = make_env(env)
-        obs = StepWindows(robot)(e.reset(seed=0)[0])
-        e.close()
-        norm = Normaliser(robot)
-        obs_dim, goal_dim = norm.flatten(obs, goal=False).size, norm.flatten(obs, goal=True).size
-        config = FitConfig(model=model, params=model_params)
-        state = build_model(config, obs_dim, robot.action_dim, goal_dim).state_dim
-        meta = MBACPolicyMeta(env_id=resolve_env_id(env), step=0, seed=0, params=resolve_params("small", {}).model_dump(),
-                              model_checkpoint="-", model_kind=model, model_step=0, model_fit_config=config.model_dump(),
-                              model_dims=ModelDims(obs=obs_dim, act=robot.action_dim, goal=goal_dim, state=state),
-                              robot_config=json.loads(robot.to_json()))
-        torch.manual_seed(0)
-        save_checkpoint(path, meta, build_agent(meta, path))
-        return path
+    robot = default_robot_config(env)
+    e = make_env(env)
+    obs = StepWindows(robot)(e.reset(seed=0)[0])
+    e.close()
+    norm = Normaliser(robot)
+    obs_dim, goal_dim = norm.flatten(obs, goal=False).size, norm.flatten(obs, goal=True).size
+    config = FitConfig(model=model, params=model_params)
+    state = build_model(config, obs_dim, robot.action_dim, goal_dim).state_dim
+    meta = MBACPolicyMeta(env_id=resolve_env_id(env), step=0, seed=0, params=resolve_params("small", mbac or {}).model_dump(),
+                          model_checkpoint="-", model_kind=model, model_step=0, model_fit_config=config.model_dump(),
+                          model_dims=ModelDims(obs=obs_dim, act=robot.action_dim, goal=goal_dim, state=state),
+                          robot_config=json.loads(robot.to_json()))
+    torch.manual_seed(0)
+    save_checkpoint(path, meta, build_agent(meta, path))
+    return path
 
-    return write
+
+@pytest.fixture(scope="session")
+def mbac_checkpoint():
+    """``write(path, env="panda-sim", model="slds-dvbf", mbac=None, **model_params)``
+    (``write_mbac_checkpoint``)."""
+    return write_mbac_checkpoint
