@@ -84,6 +84,8 @@ class ExportedPolicy:
         if self.belief is None:
             out, self.belief = self.init.run(None, {"observation": x})
         else:
+            if prev_action is None and self.last is None:
+                raise ValueError("an exported filter needs prev_action (the action applied after the previous observation)")
             u = self.last if prev_action is None else np.asarray(prev_action, np.float32).reshape(1, -1)
             out, self.belief = self.step.run(None, {"observation": x, "prev_action": u, "belief": self.belief})
         if self.output_name == "action":
