@@ -331,6 +331,9 @@ case("info-missing", "info nothere.h5", 1, "nothere.h5")
 case("info-directory", "info sub", 2, "directory", sub=_directory)
 case("export-into-input", "export-minari d.h5 d.h5", 2, "d.h5")
 case("export-bad-id", "export-minari d.h5 out --id 'not an id!'", 2, "id")
+case("export-policy-into-input", "export p.ckpt --out p.ckpt", 2, "p.ckpt")
+case("export-policy-of-dataset", "export d.h5 --out o", 1, "d.h5")
+case("export-policy-bad-format", "export p.ckpt --out o --format onnx,tflite", 2, "tflite")
 
 # Robot and model config files (exit 2, the file named)
 for name, text in {
