@@ -104,10 +104,9 @@ def example_observation(robot: RobotConfig) -> np.ndarray:
     return np.concatenate(parts)
 
 
-def manifest(ck, robot: RobotConfig, init: InitGraph, step: StepGraph, agent, formats: list[str]) -> dict[str, Any]:
+def manifest(ck, robot: RobotConfig, model, step: StepGraph, agent, formats: list[str]) -> dict[str, Any]:
     """What a runtime needs besides the graphs (plain JSON)."""
     meta = ck.meta
-    model = step.filter.model
     prev_actions = agent.prev_actions if agent is not None else 0
     out_name = "action" if agent is not None else "state"
     graphs = {name: {fmt: f"{name}.{fmt}" for fmt in formats} for name in ("init", "step")}
@@ -199,7 +198,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, formats: Sequ
     ort = onnx_modules() if "onnx" in formats else None
     ck, robot, model, agent = load_exportable(source)
     init, step = build_graphs(robot, model, agent)
-    info = manifest(ck, robot, init, step, agent, formats)
+    info = manifest(ck, robot, model, step, agent, formats)
     calls = _example_rollout(init, step, robot, VERIFY_STEPS)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:

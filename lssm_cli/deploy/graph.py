@@ -28,6 +28,8 @@ parity tests hold them equal.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from torch import Tensor, nn
@@ -188,10 +190,16 @@ class ActionScale(nn.Module):
 class SLDSStep(nn.Module):
     """The noise-free online filter of an SLDS-DVBF (section 2.3.2) from explicit state."""
 
+    NETS = ("q_meas", "s_lstm", "s_meas_head", "s_trans", "s_first", "q_init", "t_init")
+    """The model's networks one filter step uses (not the decoder and reward heads)."""
+
     def __init__(self, model: SLDSDVBF):
         super().__init__()
-        self.model = check_exportable(model)
+        check_exportable(model)
+        for name in self.NETS + (() if model.concrete else ("mix",)):
+            setattr(self, name, getattr(model, name))
         self.z_dim, self.s_dim, self.m = model.z_dim, model.s_dim, model.m
+        self.act_dim, self.lstm_hidden = model.act_dim, model.params.lstm_hidden
         self.concrete, self.sigmoid_mix = model.concrete, model.params.mixing == "sigmoid"
         self.t_post = float(model.temperatures()[1])
         with torch.no_grad():
@@ -202,32 +210,28 @@ class SLDSStep(nn.Module):
     def measure(self, x: Tensor, u_prev: Tensor, h: Tensor, c: Tensor):
         """q_meas(z_t | x_t) (mean, var), the q_meas(s) head's raw output and the LSTM
         cell (gates i, f, g, o as ``nn.LSTM``) from linear layers."""
-        m = self.model
-        feats = m.q_meas.features(x)
-        raw = m.q_meas.out(feats)
-        lstm = m.s_lstm
+        feats = self.q_meas.features(x)
+        raw = self.q_meas.out(feats)
+        lstm = self.s_lstm
         gates = F.linear(torch.cat([feats, u_prev], -1), lstm.weight_ih_l0, lstm.bias_ih_l0) + F.linear(h, lstm.weight_hh_l0, lstm.bias_hh_l0)
         i, f, g, o = gates.chunk(4, -1)
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         h = torch.sigmoid(o) * torch.tanh(c)
-        return raw[:, : self.z_dim], F.softplus(raw[:, self.z_dim :]) + MIN_VAR, m.s_meas_head(h), h, c
+        return raw[:, : self.z_dim], F.softplus(raw[:, self.z_dim :]) + MIN_VAR, self.s_meas_head(h), h, c
 
     def initial(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """z_1 = t(h), h the mean of q(h | x_1); the LSTM state after x_1 (u_0 = 0)."""
-        m = self.model
-        z = m.t_init(m.q_init(x)[:, : self.z_dim])
-        b, lh = x.shape[0], m.params.lstm_hidden
-        zero = x.new_zeros(b, lh)
-        *_, h, c = self.measure(x, x.new_zeros(b, m.act_dim), zero, zero)
+        z = self.t_init(self.q_init(x)[:, : self.z_dim])
+        zero = x.new_zeros(x.shape[0], self.lstm_hidden)
+        *_, h, c = self.measure(x, x.new_zeros(x.shape[0], self.act_dim), zero, zero)
         return z, h, c
 
     def forward(self, x: Tensor, u: Tensor, z: Tensor, s: Tensor, h: Tensor, c: Tensor, first: Tensor):
         """One step t >= 2 (``fuse_step``): s_t (eq. 2.5 or Gaussian fusion), then z_t by
         fusion of q_meas(z_t) and q_trans(z_t | z_{t-1}, s_t, u_{t-1}). ``first`` (B, 1) is
         1 where the switching prior comes from the first-step network."""
-        m = self.model
         z_mean, z_var, s_raw, h, c = self.measure(x, u, h, c)
-        prior = torch.where(first > 0.5, m.s_first(torch.cat([z, u], -1)), m.s_trans(torch.cat([z, s, u], -1)))
+        prior = torch.where(first > 0.5, self.s_first(torch.cat([z, u], -1)), self.s_trans(torch.cat([z, s, u], -1)))
         if self.concrete:
             a_meas, gate = s_raw.chunk(2, -1)
             logits = a_meas + torch.sigmoid(gate) * (prior - a_meas)
@@ -238,7 +242,7 @@ class SLDSStep(nn.Module):
             m_p, v_p = prior[:, :sd], F.softplus(prior[:, sd:]) + MIN_VAR
             m_q, v_q = s_raw[:, :sd], F.softplus(s_raw[:, sd:]) + MIN_VAR
             s = (m_p * v_q + m_q * v_p) / (v_q + v_p)
-            logits = m.mix(s)
+            logits = self.mix(s)
             alpha = torch.sigmoid(logits) if self.sigmoid_mix else torch.softmax(logits, -1)
         each = (torch.cat([z, u], -1) @ self.w_sys).reshape(-1, self.m, self.z_dim)
         mean = (alpha.unsqueeze(1) @ each).squeeze(1)
@@ -282,8 +286,8 @@ class InitGraph(_Graph):
         z, h, c = self.filter.initial(x)
         b = observation.shape[0]
         s = z.new_zeros(b, self.filter.s_dim)
-        window = z.new_zeros(b, self.prev_actions * self.filter.model.act_dim)
-        out = self.output(z, s, g, window, z.new_zeros(b, self.filter.model.act_dim))
+        window = z.new_zeros(b, self.prev_actions * self.filter.act_dim)
+        out = self.output(z, s, g, window, z.new_zeros(b, self.filter.act_dim))
         return out, torch.cat([z, s, h, c, window, z.new_ones(b, 1)], -1)
 
 
@@ -303,8 +307,14 @@ class StepGraph(_Graph):
 
 def build_graphs(robot: RobotConfig, model: LatentModel, agent: MBACAgent | None = None) -> tuple[InitGraph, StepGraph]:
     """The init and step graphs of a policy (``agent``, its model ``model``) or, without
-    ``agent``, of the filter alone; eval mode, gradients off."""
-    model = check_exportable(model)
+    ``agent``, of the filter alone: on copies of the networks (a snapshot; eval mode,
+    gradients off), so the caller's modules stay as they are."""
+    check_exportable(model)
+    if agent is not None:
+        agent = copy.deepcopy(agent)
+        model = agent.model
+    else:
+        model = copy.deepcopy(model)
     graphs = InitGraph(robot, model, agent), StepGraph(robot, model, agent)
     for g in graphs:
         g.eval().requires_grad_(False)
