@@ -189,16 +189,21 @@ def test_manifest_describes_the_robot_and_the_checkpoint(exported):
 
 def test_run_policy_needs_only_numpy_and_onnxruntime(exported, panda_episodes):
     """run_policy.py in a fresh interpreter that cannot import torch or lssm_cli: the actions
-    of --jsonl equal those of the library's runtime on the same observations."""
+    of --jsonl equal those of the library's runtime on the same observations, and a reset
+    line starts the episode again."""
     ckpt, out, _ = exported
     observations, _ = panda_episodes[0]
     lines = [json.dumps({k: np.asarray(v).tolist() for k, v in obs.items()}) for obs in observations[:5]]
+    lines += ['{"reset": true}'] + lines  # a new episode: the same actions again
     code = ("import runpy, sys\nsys.modules['torch'] = sys.modules['lssm_cli'] = None  # importing either fails\n"
             "sys.argv = [sys.argv[1], sys.argv[2], '--jsonl']\nrunpy.run_path(sys.argv[0], run_name='__main__')\n")
     proc = subprocess.run([sys.executable, "-c", code, str(out / "run_policy.py"), str(out)], input="\n".join(lines) + "\n",
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     got = np.array([json.loads(line) for line in proc.stdout.splitlines()])
+    assert got.shape == (10, 7)
+    np.testing.assert_array_equal(got[5:], got[:5])
+    got = got[:5]
     rt = MBACRuntime.from_checkpoint(ckpt)
     rt.reset(np.random.default_rng(0), None)
     want = np.stack([rt.act(obs) for obs in observations[:5]])
