@@ -76,11 +76,13 @@ class ExportedAsPolicy:
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory, mbac_checkpoint):
-    """A random-weight MBAC policy for panda-sim and its export (both formats)."""
+    """A random-weight MBAC policy for panda-sim and its export (both formats) by ``lssm
+    export --json``."""
     tmp = tmp_path_factory.mktemp("export")
     ckpt = mbac_checkpoint(tmp / "policy.ckpt")
-    summary = export_checkpoint(ckpt, tmp / "out")
-    return ckpt, tmp / "out", summary
+    r = CliRunner().invoke(app, ["export", str(ckpt), "--out", str(tmp / "out"), "--json"])
+    assert r.exit_code == 0, r.output
+    return ckpt, tmp / "out", json.loads(r.stdout)
 
 
 def library_rollout(ckpt, episodes, fast):
