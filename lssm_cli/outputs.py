@@ -137,15 +137,18 @@ def output_lock(path: str | Path, wait: bool = False, reentrant: bool = True) ->
             os.close(fd)
 
 
-def locks_output(argument: str) -> Callable[[F], F]:
+def locks_output(argument: str, when: Callable[[], bool] | None = None) -> Callable[[F], F]:
     """Decorator: the function runs holding ``output_lock`` on its parameter ``argument``
-    (a path), from before its first read to its last write."""
+    (a path), from before its first read to its last write; with ``when``, only where
+    ``when()`` is true (the process that writes, e.g. rank 0 of a distributed fit)."""
 
     def decorate(fn: F) -> F:
         signature = inspect.signature(fn)
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
+            if when is not None and not when():
+                return fn(*args, **kwargs)
             with output_lock(signature.bind(*args, **kwargs).arguments[argument]):
                 return fn(*args, **kwargs)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Optional
 
@@ -56,8 +57,13 @@ def fit_model(
 
     The progress line shows the ELBO per time step (higher is better) and its parts: the
     reconstruction negative log-likelihood (recon NLL, lower is better; negative once the
-    decoder's density of the normalised observations exceeds 1) and the KL terms."""
+    decoder's density of the normalised observations exceeds 1) and the KL terms.
+
+    Under torchrun (torchrun --nproc_per_node=N -m lssm_cli fit-model ...) it trains with
+    DistributedDataParallel, each process on its share of every batch; rank 0 alone writes
+    the checkpoint, metrics.jsonl, TensorBoard and messages (docs/scaling.md)."""
     from lssm_cli.models.checkpoint import read_checkpoint  # torch: imported by the command, not by --help
+    from lssm_cli.models.distributed import World
     from lssm_cli.models.train import fit, recorded_fit_config
     from lssm_cli.run.relabel import env_relabeller
 
@@ -92,8 +98,10 @@ def fit_model(
     robot_config = None
     if robot is not None:
         robot_config = load_robot_config(robot)
+    main = World.from_env().main  # under torchrun rank 0 alone writes and speaks
+    quiet, json_out = quiet or not main, json_out and main
 
-    with output_lock(out):  # from the checkpoint's first read to its last write
+    with output_lock(out) if main else nullcontext():  # from the checkpoint's first read to its last write
         start = 0
         if resume and not out.exists():  # the first run of a cron job
             if not quiet:
@@ -114,7 +122,8 @@ def fit_model(
             result = fit(data, out, fit_config, steps, seed=seed, resume=resume, tensorboard=tensorboard,
                          on_step=on_step, robot=robot_config, on_bad_sample=on_bad_sample.value,
                          make_relabeller=env_relabeller)
-    report_dropped(result.dropped_episodes)
+    if main:
+        report_dropped(result.dropped_episodes)
     if json_out:
         print_json(result.as_dict())
     elif not quiet:

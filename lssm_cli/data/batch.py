@@ -25,3 +25,7 @@ class Batch:
 
     def to(self, device: torch.device | str) -> "Batch":
         return Batch(*(t.to(device) for t in (self.x, self.u, self.r, self.g, self.u_prev)))
+
+    def rows(self, rows: slice) -> "Batch":
+        """The windows ``rows`` of the batch."""
+        return Batch(*(t[rows] for t in (self.x, self.u, self.r, self.g, self.u_prev)))

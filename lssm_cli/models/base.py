@@ -16,6 +16,8 @@ what ``imagine`` propagates (SLDS-DVBF: [z, s]; RSSM: [h, z]; LSTM: [h, c]).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -64,6 +66,29 @@ class LatentModel(nn.Module, ABC):
         super().__init__()
         self.params = params
         self.obs_dim, self.act_dim, self.goal_dim = obs_dim, act_dim, goal_dim
+        self.noise_rows: tuple[slice, int] | None = None  # see ``global_noise``
+
+    @contextmanager
+    def global_noise(self, rows: slice, batch_size: int) -> Iterator[None]:
+        """For the block, the loss's noise is drawn for a global batch of ``batch_size`` rows
+        and ``rows`` of it kept (data-parallel training: N processes draw what one would)."""
+        self.noise_rows = (rows, batch_size)
+        try:
+            yield
+        finally:
+            self.noise_rows = None
+
+    def noise(self, shape: tuple[int, ...], like: Tensor, batch_dim: int = 0, uniform: bool = False) -> Tensor:
+        """Standard normal (or, with ``uniform``, U[0, 1)) noise of the loss, with ``like``'s
+        dtype and device, from torch's CPU generator (so a checkpoint's RNG state resumes it on
+        any device); inside ``global_noise`` drawn for the global batch (along ``batch_dim``)."""
+        if self.noise_rows is not None:
+            rows, size = self.noise_rows
+            shape = (*shape[:batch_dim], size, *shape[batch_dim + 1 :])
+        out = (torch.rand if uniform else torch.randn)(shape, dtype=like.dtype)
+        if self.noise_rows is not None:
+            out = out[(slice(None),) * batch_dim + (rows,)]
+        return out.to(like.device)
 
     @property
     @abstractmethod

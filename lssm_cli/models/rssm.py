@@ -88,9 +88,8 @@ class RSSM(LatentModel):
     def _posterior(self, h: Tensor, emb: Tensor) -> tuple[Tensor, Tensor]:
         return self._gaussian(self.post_net(torch.cat([h, emb], -1)))
 
-    @staticmethod
-    def _pick(mean: Tensor, std: Tensor, sample: bool) -> Tensor:
-        return mean + std * torch.randn_like(std) if sample else mean
+    def _pick(self, mean: Tensor, std: Tensor, sample: bool) -> Tensor:
+        return mean + std * self.noise(std.shape, std) if sample else mean
 
     def _std(self, log_std: Tensor) -> Tensor:
         return log_std.clamp(self.params.log_std_min, self.params.log_std_max).exp()

@@ -8,7 +8,7 @@ tree (``--set``, ``--print-config``): ``kind``, ``preset``, ``model.<param>``,
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
@@ -36,6 +36,7 @@ class TrainParams(BaseModel):
     checkpoint_every: int = Field(200, ge=1, description="Steps between checkpoints.")
     grad_clip: float = Field(100.0, gt=0, description="Gradient norm clip.")
     threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default). Small models run fastest on 1.")
+    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="Where to train: auto (CUDA where torch sees a GPU, else the CPU), cpu or cuda; under torchrun each process takes the GPU of its LOCAL_RANK. The C++ loops of the fused SLDS-DVBF recursion are CPU-only: on a GPU it runs its Python loops.")
     relabel_goals: float = Field(0.0, ge=0, le=1, description="Share of training windows whose goal is replaced by one recorded elsewhere in the data, rewards recomputed by the env's compute_reward (thesis 3.5.1).")
     relabel_hindsight: float = Field(0.0, ge=0, le=1, description="Of the relabelled windows, the share whose goal is the one the robot achieves at a random step of the same window (the env's achieved_goal) instead of one recorded elsewhere: steps at and near the goal, which random goals rarely give.")
 

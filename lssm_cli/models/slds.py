@@ -208,17 +208,21 @@ class SLDSDVBF(LatentModel):
         """KL(Concrete(q, temp_post) || Concrete(p, temp_prior)) by Monte Carlo with
         ``kl_samples`` reparameterised samples, in log space (Maddison et al., 2017)."""
         t_prior, t_post = self.temperatures()
-        q = ExpRelaxedCategorical(torch.tensor(t_post), logits=q_logits)
-        p = ExpRelaxedCategorical(torch.tensor(t_prior), logits=p_logits)
-        ys = q.rsample((self.params.kl_samples,))
+        q = ExpRelaxedCategorical(q_logits.new_tensor(t_post), logits=q_logits)
+        p = ExpRelaxedCategorical(q_logits.new_tensor(t_prior), logits=p_logits)
+        # q.rsample((kl_samples,)) with the noise of ``noise`` (rows along dim 2: (K, T, B, M))
+        eps = torch.finfo(q_logits.dtype).eps
+        uniforms = self.noise((self.params.kl_samples, *q.logits.shape), q_logits, 2, uniform=True).clamp(eps, 1 - eps)
+        scores = (q.logits - uniforms.log().neg().log()) / q.temperature
+        ys = scores - scores.logsumexp(-1, keepdim=True)
         return (q.log_prob(ys) - p.log_prob(ys)).mean(0)
 
-    def _noise(self, shape: tuple[int, ...], like: Tensor) -> Tensor:
+    def _noise(self, shape: tuple[int, ...], like: Tensor, batch_dim: int = 0) -> Tensor:
         """Noise of the switching sample: Gumbel (Concrete) or standard normal."""
         if self.concrete:
-            u = torch.rand(shape, dtype=like.dtype).clamp_(1e-10, 1 - 1e-7)
+            u = self.noise(shape, like, batch_dim, uniform=True).clamp_(1e-10, 1 - 1e-7)
             return -torch.log(-torch.log(u))
-        return torch.randn(shape, dtype=like.dtype)
+        return self.noise(shape, like, batch_dim)
 
     def initial(self, x: Tensor, u: Tensor, sample: bool) -> tuple[Tensor, Tensor]:
         """z_1 = t(h), h ~ q(h | x_{1:k}, u_{1:k-1}); returns (z_1, KL(q(h) || N(0, I)))."""
@@ -226,7 +230,7 @@ class SLDSDVBF(LatentModel):
         inp = torch.cat([x[:, :k].flatten(1), u[:, : k - 1].flatten(1)], -1)
         raw = self.q_init(inp)
         m, v = raw[:, : self.z_dim], self._var(raw[:, self.z_dim :])
-        h = m + v.sqrt() * torch.randn_like(m) if sample else m
+        h = m + v.sqrt() * self.noise(m.shape, m) if sample else m
         return self.t_init(h), kl_normal(m, v, torch.zeros_like(m), torch.ones_like(v))
 
     def _measure(self, x: Tensor, u_lstm: Tensor, lstm_state=None, reverse: bool = False):
@@ -288,7 +292,7 @@ class SLDSDVBF(LatentModel):
         if t_len > 1:
             steps = [t.transpose(0, 1).contiguous() for t in (*z_meas, *s_meas, g_u, u_prev)]  # (T, B, .)
             if sample:
-                noise = (self._noise((t_len, b, self.s_dim), x), torch.randn(t_len, b, self.z_dim, dtype=x.dtype))
+                noise = (self._noise((t_len, b, self.s_dim), x, 1), self.noise((t_len, b, self.z_dim), x, 1))
             else:
                 noise = (x.new_zeros(t_len, b, self.s_dim), x.new_zeros(t_len, b, self.z_dim))
             fused = self.params.fused and t_len > 2
@@ -352,7 +356,7 @@ class SLDSDVBF(LatentModel):
         return self._run(x, u, sample=sample, kl=False)[0]
 
     def initial_belief(self, batch_size: int) -> Belief:
-        return Belief(state=torch.zeros(batch_size, self.state_dim), memory=(), t=0)
+        return Belief(state=self.log_std_r.new_zeros(batch_size, self.state_dim), memory=(), t=0)
 
     def filter_step(self, belief: Belief, u_prev: Tensor, x: Tensor, sample: bool = False) -> Belief:
         """Online filter (forward q_meas(s) only). For t < init_steps the observations are

@@ -248,7 +248,9 @@ class FusedRecursion(torch.autograd.Function):
         z0, s0, g_u, u_prev, zpm, zp, sa, sb, ns, nz, wg_z, wg_s, w_out, b_out, w_mix, b_mix, w_sys, q_inf, *blocks = args
         # everything goes through save_for_backward: outputs kept as ctx attributes would form a
         # reference cycle (output -> grad_fn -> ctx -> output) that is never freed
-        inputs = (u_prev, sa, sb, ns, nz, wg_z, wg_s, w_out, w_sys, q_inf, *(() if w_mix is None else (w_mix,)), *blocks)
+        # the C++ backward reads the per-step inputs as contiguous (T, B, .) buffers
+        steps = (t.contiguous() for t in (u_prev, sa, sb, ns, nz))
+        inputs = (*steps, wg_z, wg_s, w_out, w_sys, q_inf, *(() if w_mix is None else (w_mix,)), *blocks)
         keys = ("szu", "vq", "cz", "mean", "ptz", "alpha", "each", "raw", "s2", "cs", "pts", "xf", "xin", "h1")
         ctx.cfg, ctx.keys, ctx.n_inputs = cfg, keys, len(inputs)
         ctx.save_for_backward(*inputs, *(o[k] for k in keys))

@@ -28,6 +28,7 @@ from lssm_cli.errors import UsageError
 from lssm_cli.models import model_class
 from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import Checkpoint, CheckpointError, ModelDims, ModelMeta, load_weights, read_checkpoint
+from lssm_cli.models.distributed import World, data_parallel, device_for, mean_over, process_group
 from lssm_cli.models.nn import check_fits_in_memory
 from lssm_cli.models.settings import FitConfig, TrainParams  # noqa: F401 (the fit's settings)
 from lssm_cli.models.trainer import Diverged, OnStep, Trainer, restore
@@ -124,7 +125,7 @@ def evaluate_loss(model: LatentModel, data: Sequences, train: TrainParams, seed:
         return {}
     rng = np.random.default_rng(seed + 1)
     length = data.window_length(train.max_window)
-    batch = data.sample(rng, train.val_windows, length)
+    batch = data.sample(rng, train.val_windows, length).to(next(model.parameters()).device)
     model.eval()
     with torch.random.fork_rng():  # leaves the training noise stream untouched
         torch.manual_seed(seed + 1)
@@ -136,13 +137,20 @@ def evaluate_loss(model: LatentModel, data: Sequences, train: TrainParams, seed:
 class ELBOUpdate:
     """Model fitting's update rule for ``Trainer``: one Adam step on the negative ELBO of a
     batch of random windows (learning rate decayed exponentially, gradient norm clipped;
-    appendix A.1.2), goals relabelled where asked; validation at every record."""
+    appendix A.1.2), goals relabelled where asked; validation at every record.
+
+    Data-parallel over ``world`` (``lssm_cli.models.distributed``): every process draws the
+    same global batch (and relabels it) and the loss's noise for all of it, and trains on
+    its rows; DDP averages the gradients and the metrics are averaged over the processes,
+    so N processes take the steps one would (within float rounding)."""
 
     def __init__(self, model: LatentModel, train: TrainParams, train_data: Sequences, val_data: Sequences,
                  seed: int, rng: np.random.Generator, meta: ModelMeta, relabeller: GoalRelabeller | None = None,
-                 reward_env: Any = None):
+                 reward_env: Any = None, world: World = World(), device: torch.device = torch.device("cpu")):
         self.model, self.train, self.train_data, self.val_data = model, train, train_data, val_data
         self.seed, self.rng, self.meta, self.relabeller, self.reward_env = seed, rng, meta, relabeller, reward_env
+        self.world, self.device, self.rows = world, device, world.rows(train.batch_size)
+        self.net = data_parallel(model, world, device)
         self.opt = torch.optim.Adam(model.parameters(), lr=train.lr)
         self.val: dict[str, float] = {}
 
@@ -158,10 +166,16 @@ class ELBOUpdate:
         batch = data.batch(list(zip(eps, starts)), length)
         if self.relabeller is not None:
             batch = self.relabeller(batch, [data.ids[e] for e in eps], starts, self.rng)
-        loss, metrics = self.model.loss(batch, step)
-        if not math.isfinite(loss.item()):
+        batch = batch.rows(self.rows).to(self.device)
+        with self.model.global_noise(self.rows, train.batch_size):
+            loss, metrics = self.net(batch, step)
+        value = loss.item()
+        if self.world.size > 1:  # every process sees the same figures (and stops together)
+            means = mean_over(self.world, torch.tensor([value, *metrics.values()], dtype=torch.float64, device=self.device)).tolist()
+            value, metrics = means[0], dict(zip(metrics, means[1:]))
+        if not math.isfinite(value):
             finite = all(bool(torch.isfinite(t).all()) for t in (batch.x, batch.u, batch.r, batch.g))
-            raise Diverged("loss", loss.item(), finite, "try a lower train.lr or train.grad_clip" if finite else "")
+            raise Diverged("loss", value, finite, "try a lower train.lr or train.grad_clip" if finite else "")
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), train.grad_clip)
@@ -181,7 +195,7 @@ class ELBOUpdate:
             self.reward_env.close()
 
 
-@locks_output("out")
+@locks_output("out", when=lambda: World.from_env().main)
 def fit(
     datasets: Sequence[str | Path],
     out: str | Path,
@@ -206,8 +220,13 @@ def fit(
     ``output_lock(out)`` throughout; drops the records of ``out`` in ``metrics.jsonl`` logged
     after the step it starts from (a resumed fit logs them again). ``make_relabeller``: builds the goal
     relabeller ``train.relabel_goals`` asks for (``lssm_cli.run.relabel.env_relabeller``,
-    from the datasets' env)."""
+    from the datasets' env).
+
+    Under ``torchrun`` (``World.from_env``) each process trains on its share of every batch
+    (DDP; see ``ELBOUpdate``) and rank 0 alone holds the lock and writes the checkpoint and
+    the log; the result is each process's (the validation figures rank 0's)."""
     out = Path(out)
+    world = World.from_env()
     start_step = 0
     if resume:
         ck = read_checkpoint(out, kind="model")
@@ -224,27 +243,32 @@ def fit(
         raise UsageError("episodes are shorter than the model's init_steps")
     if train.threads:
         torch.set_num_threads(train.threads)
+    device = device_for(train.device, world)
+    world.rows(train.batch_size)  # refused before any allocation
     torch.manual_seed(seed)
     # refused before any allocation when training it would not fit in memory (a fit only:
     # the check builds the model once more on the meta device, seconds on first use)
     check_fits_in_memory(lambda: build_model(config, data.obs_dim, data.act_dim, data.goal_dim), f"the {config.model} model")
-    model = build_model(config, data.obs_dim, data.act_dim, data.goal_dim)
+    model = build_model(config, data.obs_dim, data.act_dim, data.goal_dim).to(device)
     meta = model_meta(config, data.robot, model, seed=seed, step=start_step, datasets=[str(p) for p in datasets],
                       train_episodes=len(train_data), val_episodes=len(val_data), split=split_record(train_data, val_data))
-    update = ELBOUpdate(model, train, train_data, val_data, seed, np.random.default_rng(seed), meta)
-    if resume:
-        load_weights(model, ck.model_state, out)
-        restore(ck, update.opt, update.rng)
     if steps < start_step:
         raise UsageError(f"--steps {steps} is below the checkpoint's step {start_step}")
     if train.relabel_goals > 0 and make_relabeller is None:
         raise UsageError("train.relabel_goals needs a relabeller built from the datasets' env (make_relabeller)")
-    if train.relabel_goals > 0:
-        update.relabeller, update.reward_env = make_relabeller(datasets, data, train.relabel_goals, train.relabel_hindsight)
-    model.train()
-    model.warm_up()  # a first-use build (the native loops) stays out of the timings
-    trainer = Trainer(out, start_step, resume, train.log_every, train.checkpoint_every, {"model": config.model}, tensorboard, on_step)
-    last = trainer.run(update, steps, save_if_idle=not resume)
+    if resume:
+        load_weights(model, ck.model_state, out)
+    with process_group(world, device):
+        update = ELBOUpdate(model, train, train_data, val_data, seed, np.random.default_rng(seed), meta, world=world, device=device)
+        if resume:
+            restore(ck, update.opt, update.rng)
+        if train.relabel_goals > 0:
+            update.relabeller, update.reward_env = make_relabeller(datasets, data, train.relabel_goals, train.relabel_hindsight)
+        model.train()
+        model.warm_up()  # a first-use build (the native loops) stays out of the timings
+        trainer = Trainer(out, start_step, resume, train.log_every, train.checkpoint_every, {"model": config.model}, tensorboard,
+                          on_step if world.main else None, writes=world.main)
+        last = trainer.run(update, steps, save_if_idle=not resume)
     val = (ck.meta.val or {}) if resume and steps == start_step else update.val  # nothing trained: as it was
     return FitResult(str(out), config.model, steps, start_step, trainer.seconds, last, val, len(train_data), len(val_data),
                      data.dropped)

@@ -20,6 +20,8 @@ from a start step to a total the same way for all (model fitting, MBAC; the SAC 
 - Non-finite objectives: ``Algorithm.step`` raises ``Diverged`` before updating; the fit stops
   with one line saying whether the data or the optimisation caused it and which checkpoint
   is left.
+- Data parallelism: a trainer that does not ``write`` (ranks other than 0 under torchrun)
+  takes the same steps and writes no checkpoint and no log (nor takes their records).
 """
 
 from __future__ import annotations
@@ -157,6 +159,7 @@ class Trainer:
     tensorboard: str | Path | None = None
     on_step: OnStep | None = None
     seconds: float = 0.0
+    writes: bool = True
 
     def __post_init__(self) -> None:
         self.saved: int | None = self.start_step if self.resumed else None  # the step ``out`` holds of this fit
@@ -175,7 +178,7 @@ class Trainer:
         fresh fit, or state that changed on resume). Closes the log and ``algo`` however it
         ends; ``seconds`` is the time it took."""
         last: dict[str, float] = {}
-        log = TrainingLog(self.out, self.start_step, self.tag, self.tensorboard)
+        log = TrainingLog(self.out, self.start_step, self.tag, self.tensorboard) if self.writes else None
         t0 = window_t0 = time.perf_counter()
         window_start = self.start_step
         try:
@@ -187,17 +190,18 @@ class Trainer:
                 done = step + 1
                 if self.on_step is not None:
                     self.on_step(done, last)
-                if done % self.log_every == 0 or done == steps:
+                if log is not None and (done % self.log_every == 0 or done == steps):
                     now = time.perf_counter()
                     rate = (done - window_start) / max(now - window_t0, 1e-9)
                     log.write(done, algo.record(done, last, rate))
                     window_t0, window_start = time.perf_counter(), done
-                if done % self.checkpoint_every == 0 or done == steps:
+                if self.writes and (done % self.checkpoint_every == 0 or done == steps):
                     self.save(algo, done)
-            if steps <= self.start_step and save_if_idle:
+            if steps <= self.start_step and save_if_idle and self.writes:
                 self.save(algo, self.start_step)
         finally:
             self.seconds = time.perf_counter() - t0
-            log.close()
+            if log is not None:
+                log.close()
             algo.close()
         return last

@@ -168,3 +168,21 @@ def test_native_build_failure_falls_back_to_python_with_one_warning(monkeypatch,
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert native.fused_ops() is None  # turned off: no warning
+
+
+@pytest.mark.parametrize("concrete,sigmoid,blocks", CONFIGS)
+@pytest.mark.parametrize("use_native", [False, pytest.param(True, marks=needs_compiler)])
+def test_per_step_inputs_with_other_strides_give_the_same_gradients(concrete, sigmoid, blocks, use_native):
+    """The backward reads its saved (T, B, .) inputs as contiguous buffers: views laid out
+    batch-major (as a shard of a global noise draw is) must give the same gradients."""
+    cfg, inputs = _inputs(concrete, sigmoid, blocks, b=4)
+    cfg = cfg._replace(native=use_native)
+    strided = [x.transpose(0, 1).contiguous().transpose(0, 1) if 2 <= i <= 9 else x for i, x in enumerate(inputs)]
+    assert not strided[8].is_contiguous()
+    leaves = [x for x in inputs if x is not None and x.requires_grad]
+    grads = []
+    for args in (inputs, strided):
+        outs = FusedRecursion.apply(cfg, *args)
+        grads.append(torch.autograd.grad(sum(o.sum() for o in outs), leaves))
+    for a, b in zip(*grads):
+        torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12)
