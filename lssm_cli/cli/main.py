@@ -128,6 +128,7 @@ from lssm_cli.cli import fit_model as _fit_model  # noqa: E402
 from lssm_cli.cli import fit_policy as _fit_policy  # noqa: E402
 from lssm_cli.cli import info as _info  # noqa: E402
 from lssm_cli.cli import train as _train  # noqa: E402
+from lssm_cli.cli import sweep as _sweep  # noqa: E402
 
 app.command("collect", cls=_PlainMetavars)(_collect.collect)
 app.command("fit-model", cls=_PlainMetavars)(_fit_model.fit_model)
@@ -137,6 +138,7 @@ app.command("explore", cls=_PlainMetavars)(_explore.explore)
 app.command("train", cls=_PlainMetavars)(_train.train)
 app.command("info", cls=_PlainMetavars)(_info.info)
 app.command("export-minari", cls=_PlainMetavars)(_export.export_minari)
+app.command("sweep", cls=_PlainMetavars)(_sweep.sweep)
 
 
 def run() -> None:
