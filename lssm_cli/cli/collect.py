@@ -47,6 +47,7 @@ def collect(
         None, "--seed", min=0, max=SEED_MAX, help="Base seed (0 to 2**63-1); episode i is seeded from (seed, i). Drawn at random and recorded when omitted."
     ),
     workers: int = typer.Option(1, "--workers", "-w", min=1, max=256, help="Environment processes; the data does not depend on it."),
+    ray: Optional[str] = typer.Option(None, "--ray", metavar="ADDRESS", help="Run the episodes as Ray actors: local (a new local Ray instance), auto (the running cluster) or HOST:PORT; --workers caps the actors (default: Ray's CPUs). Same data as without. Needs pip install 'lssm\\[ray]'."),
     append: bool = typer.Option(False, "--append", help="Add episodes to an existing dataset (robot config and env must match)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset (the old one stays until the first episode is committed)."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="Robot config file (YAML, TOML or JSON); defaults to the env's own."),
@@ -88,7 +89,7 @@ def collect(
             rate = steps[0] / max(time.perf_counter() - t0, 1e-9)
             bar.update(task, advance=1, rate=f"{rate:,.0f} steps/s")
 
-        result = collect_episodes(writer, spec, episodes, workers=workers, on_episode=on_episode)
+        result = collect_episodes(writer, spec, episodes, workers=workers, on_episode=on_episode, ray=ray)
     if json_out:
         print_json(result.as_dict())
     elif not quiet:

@@ -2,7 +2,8 @@
 
 Episode ``i`` of a run with base seed ``S`` always gets the seeds derived from
 ``SeedSequence([S, i])``, for the env reset and for the policy alike, so the data does not
-depend on the number of worker processes; episodes are committed in index order.
+depend on the number of worker processes, nor on whether they run on Ray
+(``RayEpisodes``); episodes are committed in index order by the driver alone.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from lssm_cli.config.robot import RobotConfig
 from lssm_cli.control.runtime import make_collection_policy
 from lssm_cli.data.store import DatasetWriter, Episode
 from lssm_cli.envs import make_env
+from lssm_cli.errors import LssmError, MissingExtraError
 
 
 @dataclass(frozen=True)
@@ -118,8 +120,70 @@ def _work(index: int) -> Episode:
     return _WORKER.episode(index)
 
 
-def generate_episodes(spec: CollectSpec, indices: range, workers: int = 1) -> Iterator[Episode]:
-    """Episodes for ``indices``, in order, computed by ``workers`` processes."""
+class RayEpisodes:
+    """Episodes computed by Ray actors, each holding one env and policy (``_Worker``), on the
+    Ray instance at ``address`` (``local``: a new local one, ``auto``: the cluster
+    ``RAY_ADDRESS`` or ``ray start`` names) or on one already initialised; ``actors``
+    (default: the CPUs Ray offers) at most. A worker process that dies is restarted and
+    its episode run again (Ray's ``max_restarts``, ``max_task_retries``): the same episode,
+    as it is seeded from its index. Needs the ``ray`` extra."""
+
+    def __init__(self, spec: CollectSpec, address: str = "local", actors: int | None = None):
+        try:
+            import ray
+        except ImportError:
+            raise MissingExtraError("--ray", "ray") from None
+        self.ray, self.spec, self.started = ray, spec, not ray.is_initialized()
+        if self.started:
+            try:
+                ray.init(address=None if address == "local" else address, include_dashboard=False,
+                         log_to_driver=False, configure_logging=False)
+            except (ConnectionError, ValueError, RuntimeError) as e:
+                raise LssmError(f"--ray {address}: cannot reach Ray: {e}") from None
+        self.size = actors or max(int(ray.available_resources().get("CPU", 1)), 1)
+        self.remote = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=-1)(_Worker)
+        self.actors: list[Any] = []
+
+    def episodes(self, indices: range) -> Iterator[Episode]:
+        """Episodes for ``indices``, in order; at most two in flight per actor."""
+        ray = self.ray
+        self.actors = [self.remote.remote(self.spec) for _ in range(min(self.size, len(indices)))]
+        todo, pending, done = iter(indices), {}, {}
+        try:
+            def submit(actor) -> None:
+                i = next(todo, None)
+                if i is not None:
+                    pending[actor.episode.remote(i)] = (i, actor)
+
+            for actor in self.actors * 2:
+                submit(actor)
+            for want in indices:
+                while want not in done:
+                    ready, _ = ray.wait(list(pending), num_returns=1)
+                    i, actor = pending.pop(ready[0])
+                    done[i] = ray.get(ready[0])
+                    submit(actor)
+                yield done.pop(want)
+        finally:
+            for actor in self.actors:
+                ray.kill(actor, no_restart=True)
+            self.actors = []
+
+    def close(self) -> None:
+        if self.started and self.ray.is_initialized():
+            self.ray.shutdown()
+
+
+def generate_episodes(spec: CollectSpec, indices: range, workers: int = 1, ray: str | None = None) -> Iterator[Episode]:
+    """Episodes for ``indices``, in order, computed by ``workers`` processes, or by Ray
+    actors on the instance ``ray`` names (``RayEpisodes``)."""
+    if ray is not None:
+        source = RayEpisodes(spec, ray, actors=None if workers <= 1 else workers)
+        try:
+            yield from source.episodes(indices)
+        finally:
+            source.close()
+        return
     if workers <= 1 or len(indices) <= 1:
         w = _Worker(spec)
         try:
@@ -173,8 +237,10 @@ def collect(
     episodes: int,
     workers: int = 1,
     on_episode: Callable[[int, Episode], None] | None = None,
+    ray: str | None = None,
 ) -> CollectResult:
-    """Collect ``episodes`` new episodes into ``writer``; each is committed as it arrives.
+    """Collect ``episodes`` new episodes into ``writer``; each is committed as it arrives
+    (by this process alone, Ray's workers included: see ``generate_episodes``).
 
     Episode indices continue the dataset's numbering, so appending with the same base seed
     adds new episodes rather than repeating old ones.
@@ -182,7 +248,7 @@ def collect(
     first = writer.num_episodes
     start = time.perf_counter()
     steps = 0
-    for ep in generate_episodes(spec, range(first, first + episodes), workers):
+    for ep in generate_episodes(spec, range(first, first + episodes), workers, ray):
         i = writer.add(ep)
         steps += ep.num_steps
         if on_episode is not None:
