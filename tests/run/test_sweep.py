@@ -185,3 +185,25 @@ def test_without_optuna_a_sweep_names_the_extra(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "optuna", None)
     with pytest.raises(MissingExtraError, match=r"pip install 'lssm\[sweep\]'"):
         Sweep(config(), tmp_path, tmp_path / "sw")
+
+
+def test_lssm_sweep_prints_a_line_per_trial_resumes_and_refuses_another_config(tmp_path, fake):
+    from typer.testing import CliRunner
+
+    from lssm_cli.cli.main import app
+
+    cfg = tmp_path / "sw.yaml"
+    cfg.write_text(yaml.safe_dump(config().model_dump(mode="json")))
+    runner = CliRunner()
+    first = runner.invoke(app, ["sweep", str(cfg), "--trials", "2", "--out", str(tmp_path / "sw")])
+    assert first.exit_code == 0, first.output
+    assert "trial 0: complete, model.mse.5 = " in first.stderr and "2 trials -> " in first.stderr
+    again = runner.invoke(app, ["sweep", str(cfg), "--trials", "3", "--out", str(tmp_path / "sw"), "--json"])
+    assert again.exit_code == 0, again.output
+    assert "resuming the sweep (2 of 3 trials finished)" in again.stderr
+    assert json.loads(again.stdout)["trials"] == 3 and json.loads(again.stdout)["states"] == {"complete": 3}
+    cfg.write_text(yaml.safe_dump(config(direction="maximize").model_dump(mode="json")))
+    refused = runner.invoke(app, ["sweep", str(cfg), "--trials", "3", "--out", str(tmp_path / "sw")])
+    assert refused.exit_code == 2 and "holds a sweep of another config" in refused.stderr
+    fresh = runner.invoke(app, ["sweep", str(cfg), "--trials", "1", "--out", str(tmp_path / "sw"), "--overwrite", "--json"])
+    assert fresh.exit_code == 0 and json.loads(fresh.stdout)["trials"] == 1
