@@ -131,6 +131,7 @@ from lssm_cli.cli import import_log as _import_log  # noqa: E402
 from lssm_cli.cli import info as _info  # noqa: E402
 from lssm_cli.cli import report as _report  # noqa: E402
 from lssm_cli.cli import train as _train  # noqa: E402
+from lssm_cli.cli import sweep as _sweep  # noqa: E402
 
 app.command("collect", cls=_PlainMetavars)(_collect.collect)
 app.command("fit-model", cls=_PlainMetavars)(_fit_model.fit_model)
@@ -143,6 +144,7 @@ app.command("export-minari", cls=_PlainMetavars)(_export.export_minari)
 app.command("import", cls=_PlainMetavars)(_import_log.import_log)
 app.command("report", cls=_PlainMetavars)(_report.report)
 app.command("export", cls=_PlainMetavars)(_export_policy.export)
+app.command("sweep", cls=_PlainMetavars)(_sweep.sweep)
 
 
 def run() -> None:
