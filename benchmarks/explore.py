@@ -7,26 +7,29 @@ Measured in the same run:
   * baseline: a straightforward per-action, unbatched Algorithm 2 -- recompute the whole
     predictive, compute E^T(s), then for each action copy the counts, update, rebuild the
     T-step channel and run Blahut-Arimoto on it alone (same stopping rule, uniform start);
-  * lssm explore's EG (batched Blahut-Arimoto over all candidates, exact reuse of solved
-    problems), the thesis's procedure and the default;
+  * lssm explore's EG (batched Blahut-Arimoto over all candidates in the compiled loop,
+    exact reuse of solved problems), the thesis's procedure and the default (LSSM_NATIVE=0:
+    the numpy loop instead);
   * the same with --warm-start (opt-in; not the uniform start of the thesis).
 Both run ``--steps`` steps unless ``--baseline-steps`` shortens the baseline, and the rates
 are compared over the same (first) steps: later steps are slower, as Blahut-Arimoto needs
 more iterations once the model knows more. The actions the baseline chose are checked
 against the batched run's (they agree step for step: both build each candidate model
-explicitly, and batched Blahut-Arimoto gives the same bits as one problem at a time).
-The full benchmark takes about 40 minutes on one core.
+explicitly, both use the tie rule of lssm explore, and the compiled loop's values agree with
+numpy's to about 1e-14). Wall-clock and CPU-time rates are both printed, with the load.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 
-from lssm_cli.explore.explorers import equivalent_candidates
+from lssm_cli.explore import native
+from lssm_cli.explore.explorers import EG_TIE_TOL, equivalent_candidates, first_best
 from lssm_cli.explore.grid import GridEnv, load_grid
 from lssm_cli.explore.run import ExplorationRun, ExploreConfig
 
@@ -58,13 +61,17 @@ def channel(pred: np.ndarray, s: int, horizon: int) -> np.ndarray:
     return chan
 
 
-def baseline(world, horizon: int, steps: int, seed: int, alpha: float = 0.01) -> tuple[float, np.ndarray]:
+def _clocks() -> np.ndarray:
+    return np.array([time.perf_counter(), time.process_time()])
+
+
+def baseline(world, horizon: int, steps: int, seed: int, alpha: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
     """Per-action, unbatched Algorithm 2 (deterministic layouts: one sample per action)."""
     s_n, a_n = world.num_states, world.num_actions
     env = GridEnv(world, np.random.default_rng(seed))
     counts = np.zeros((s_n, a_n, s_n))
     actions = np.zeros(steps, dtype=np.int64)
-    t0 = time.perf_counter()
+    t0 = _clocks()
     for t in range(steps):
         s = env.state
         pred = (counts + alpha) / (counts.sum(-1, keepdims=True) + s_n * alpha)
@@ -79,25 +86,25 @@ def baseline(world, horizon: int, steps: int, seed: int, alpha: float = 0.01) ->
             pred2 = (c2 + alpha) / (c2.sum(-1, keepdims=True) + s_n * alpha)
             e_new[i] = ba_single(channel(pred2, s, horizon))
         gains = e_new[inv] - e_old
-        best = int(np.argmax(gains))
+        best = first_best(gains, EG_TIE_TOL)  # the same tie rule as lssm explore
         s2, _ = env.step(best)
         counts[s, best, s2] += 1
         actions[t] = best
-    return steps / (time.perf_counter() - t0), actions
+    return steps / (_clocks() - t0), actions
 
 
 def lssm_run(world, horizon: int, steps: int, seed: int, warm: bool, prefix: int):
-    """steps/s over all steps and over the first ``prefix`` steps, actions, visits."""
+    """(wall, CPU) steps/s over all steps and over the first ``prefix`` steps, actions, visits."""
     run = ExplorationRun(world, ExploreConfig(criterion="eg", horizon=horizon, steps=steps, seed=seed, warm_start=warm))
     at_prefix = []
 
     def mark(done, total, rate):
         if done == prefix and not at_prefix:
-            at_prefix.append(time.perf_counter())
+            at_prefix.append(_clocks())
 
-    t0 = time.perf_counter()
+    t0 = _clocks()
     run.advance(on_progress=mark, progress_every=0.0)
-    t1 = time.perf_counter()
+    t1 = _clocks()
     return steps / (t1 - t0), prefix / (at_prefix[0] - t0), run.actions.astype(np.int64), run.visit_counts()
 
 
@@ -116,21 +123,32 @@ def main() -> None:
     rate, rate_nb, actions, visits = lssm_run(world, args.horizon, args.steps, args.seed, warm=False, prefix=nb)
     agree = int(np.argmax(np.r_[base_actions != actions[:nb], True]))
     print(f"EG, horizon {args.horizon}, {world.name} ({world.num_states} states), seed {args.seed}")
-    print(f"{'case':<42}{'steps':>8}{'steps/s':>10}{'ratio':>8}")
-    print(f"{'per-action unbatched baseline':<42}{nb:>8}{base_rate:>10.1f}{1.0:>8.2f}")
-    print(f"{'lssm explore (batched, uniform start)':<42}{nb:>8}{rate_nb:>10.1f}{rate_nb / base_rate:>8.2f}")
+    print(f"Blahut-Arimoto loop: {'compiled' if native.kernel() is not None else 'numpy (no compiled loop)'};"
+          f" load before: {os.getloadavg()[0]:.2f}")
+    print("steps/s by the wall clock and per CPU-second of this process (the CPU figure is the")
+    print("steadier one on a shared machine); ratios against the baseline of this run")
+    print(f"{'case':<42}{'steps':>8}{'steps/s':>10}{'ratio':>8}{'CPU':>10}{'ratio':>8}")
+
+    def row(name, n, r, ratio=True):
+        tail = f"{r[0] / base_rate[0]:>8.2f}{r[1]:>10.1f}{r[1] / base_rate[1]:>8.2f}" if ratio else f"{'':>8}{r[1]:>10.1f}"
+        print(f"{name:<42}{n:>8}{r[0]:>10.1f}" + tail)
+
+    row("per-action unbatched baseline", nb, base_rate)
+    row("lssm explore (batched, uniform start)", nb, rate_nb)
     if nb != args.steps:
-        print(f"{'lssm explore (batched, uniform start)':<42}{args.steps:>8}{rate:>10.1f}{'':>8}")
+        row("lssm explore (batched, uniform start)", args.steps, rate, ratio=False)
     if not args.no_warm:
         wrate, wrate_nb, _, wvisits = lssm_run(world, args.horizon, args.steps, args.seed, warm=True, prefix=nb)
-        print(f"{'lssm explore --warm-start':<42}{nb:>8}{wrate_nb:>10.1f}{wrate_nb / base_rate:>8.2f}")
+        row("lssm explore --warm-start", nb, wrate_nb)
         if nb != args.steps:
-            print(f"{'lssm explore --warm-start':<42}{args.steps:>8}{wrate:>10.1f}{'':>8}")
+            row("lssm explore --warm-start", args.steps, wrate, ratio=False)
     print(f"the batched run chose the baseline's action in the first {agree} of {nb} steps" + (" (all)" if agree == nb else ""))
     print(f"cells visited in {args.steps} steps: {int((visits > 0).sum())} of {world.num_states}"
           + (f"; with --warm-start {int((wvisits > 0).sum())}" if not args.no_warm else ""))
-    print(f"speed-up over the baseline on the same {nb} steps: {rate_nb / base_rate:.2f}x"
-          + (f" (--warm-start: {wrate_nb / base_rate:.2f}x)" if not args.no_warm else ""))
+    print(f"speed-up over the baseline on the same {nb} steps: {rate_nb[0] / base_rate[0]:.2f}x"
+          f" (CPU time: {rate_nb[1] / base_rate[1]:.2f}x)"
+          + (f"; --warm-start: {wrate_nb[0] / base_rate[0]:.2f}x" if not args.no_warm else "")
+          + f"; load after: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lssm_cli.explore import native as _native
+
 BA_TOL = 1e-6
 """Stop when the capacity estimate changes by less than this between iterations (A.3.3)."""
 BA_MAX_ITER = 1000
@@ -38,7 +40,9 @@ class BAResult:
     iterations: np.ndarray
 
 
-def blahut_arimoto(channel, tol: float = BA_TOL, max_iter: int = BA_MAX_ITER, init=None) -> BAResult:
+def blahut_arimoto(
+    channel, tol: float = BA_TOL, max_iter: int = BA_MAX_ITER, init=None, native: bool = True
+) -> BAResult:
     """Capacity of discrete memoryless channels ``p(y | x)``, by default from the uniform input.
 
     Iterates ``D_i = KL(p(. | x_i) || r)``, ``r = q p``, ``q_i <- q_i exp(D_i) / Z``; the
@@ -51,6 +55,8 @@ def blahut_arimoto(channel, tol: float = BA_TOL, max_iter: int = BA_MAX_ITER, in
         init: optional (..., N) positive input distributions to start from (a warm start;
             the result then differs from the uniform start by up to the error the stopping
             rule leaves).
+        native: run the iterations in the compiled loop (``blahut_arimoto.cpp``; the same
+            iterations, values equal to this numpy loop's to rounding) where it is built.
 
     Returns:
         BAResult with capacity (...), source (..., N), iterations (...).
@@ -61,20 +67,24 @@ def blahut_arimoto(channel, tol: float = BA_TOL, max_iter: int = BA_MAX_ITER, in
     batch, (n, m) = c.shape[:-2], c.shape[-2:]
     c = c.reshape(-1, n, m)
     b = len(c)
-    positive = bool((c > 0).all())
-    neg_h = (c * np.log(np.where(c > 0, c, 1.0))).sum(-1)  # (B, N), 0 ln 0 = 0
     capacity = np.empty(b)
     source = np.empty((b, n))
     iterations = np.zeros(b, dtype=np.int64)
     if b == 0:
         return BAResult(capacity.reshape(batch), source.reshape(*batch, n), iterations.reshape(batch))
-    active = np.arange(b)
-    ca, nha = c, neg_h
     if init is None:
         q = np.full((b, n), 1.0 / n)
     else:
-        q = np.array(np.broadcast_to(init, (*batch, n)), dtype=np.float64).reshape(b, n)
+        q = np.array(np.broadcast_to(init, (*batch, n)), dtype=np.float64, order="C").reshape(b, n)
         q /= q.sum(-1, keepdims=True)
+    kernel = _native.kernel() if native and max_iter >= 1 else None
+    if kernel is not None:
+        kernel(np.ascontiguousarray(c), b, n, m, tol, max_iter, q, capacity, iterations)
+        return BAResult(capacity.reshape(batch), q.reshape(*batch, n), iterations.reshape(batch))
+    positive = bool((c > 0).all())
+    neg_h = (c * np.log(np.where(c > 0, c, 1.0))).sum(-1)  # (B, N), 0 ln 0 = 0
+    active = np.arange(b)
+    ca, nha = c, neg_h
     prev = None
     for it in range(max_iter + 1):
         logr = np.matmul(q[:, None, :], ca)  # (b, 1, M) output marginal r

@@ -3,7 +3,8 @@ action-sequence variant (appendix A.3.4, eq. A.3), information gain, novelty and
 
 Every explorer scores candidates (single actions, or action sequences for the A.3.4
 variant) in the current state and picks the highest score; ties go to the first candidate
-(``np.argmax``, exact comparison). Scores are natural-log quantities where they are
+(exact comparison, except that empowerment gains within ``EG_TIE_TOL`` of the best tie: see
+``first_best``). Scores are natural-log quantities where they are
 information measures. The readings chosen where the thesis is ambiguous are listed in
 ``docs/explore.md``.
 """
@@ -23,6 +24,20 @@ CRITERIA = ("eg", "ig", "novelty", "surprise")
 """Names accepted by ``make_explorer``."""
 
 _CHUNK_FLOATS = 4_000_000  # channel elements built and solved at once (about 32 MB)
+
+EG_TIE_TOL = 1e-12
+"""Empowerment gains (nats) this close to the best tie with it. Blahut-Arimoto's compiled and
+numpy loops agree to about 1e-14 nats but not in the last bits, so gains that are equal in
+exact arithmetic (candidates equal by a symmetry of the map) would otherwise be ordered by
+rounding; 1e-12 is a million times below the stopping rule's 1e-6."""
+
+
+def first_best(scores: np.ndarray, tol: float = 0.0) -> int:
+    """Index of the first score within ``tol`` of the largest (``np.argmax`` for tol = 0)."""
+    scores = np.asarray(scores)
+    if tol <= 0:
+        return int(np.argmax(scores))
+    return int(np.argmax(scores >= scores.max() - tol))
 
 
 @dataclass
@@ -53,6 +68,7 @@ class Explorer:
     """
 
     name = "base"
+    tie_tol = 0.0  # scores this close to the best tie with it (``first_best``)
 
     def __init__(self, world: GridWorld, env: GridEnv, model: DirichletModel, visits: np.ndarray, samples: int):
         self.world, self.env, self.model, self.visits, self.samples = world, env, model, visits, int(samples)
@@ -60,7 +76,7 @@ class Explorer:
 
     def decide(self, s: int) -> Decision:
         scores = self.scores(s)
-        choice = int(np.argmax(scores))
+        choice = first_best(scores, self.tie_tol)
         return Decision(plan=[int(a) for a in self.candidates[choice]], scores=scores, choice=choice)
 
     def scores(self, s: int) -> np.ndarray:
@@ -155,6 +171,7 @@ class EmpowermentGain(Explorer):
     """
 
     name = "eg"
+    tie_tol = EG_TIE_TOL
 
     def __init__(
         self, world, env, model, visits, samples, horizon: int = 1, tol: float = BA_TOL,
@@ -242,6 +259,7 @@ class SequenceEmpowermentGain(Explorer):
     Costs A^T candidate models per decision (thesis: "exponentially more expensive")."""
 
     name = "eg-sequences"
+    tie_tol = EG_TIE_TOL
 
     def __init__(
         self, world, env, model, visits, samples, horizon: int = 2, tol: float = BA_TOL,

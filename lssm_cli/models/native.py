@@ -39,13 +39,19 @@ def cache_dir() -> Path:
     return Path(root) / "native"
 
 
+def compiler() -> str:
+    """The C++ compiler: ``CXX``, else ``c++`` or ``g++`` on PATH (RuntimeError if none)."""
+    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+    if cxx is None:
+        raise RuntimeError("no C++ compiler found (c++ or g++; set CXX)")
+    return cxx
+
+
 def _compile_command(src: Path, out: Path) -> list[str]:
     import torch
     from torch.utils import cpp_extension
 
-    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
-    if cxx is None:
-        raise RuntimeError("no C++ compiler found (c++ or g++; set CXX)")
+    cxx = compiler()
     abi = int(torch._C._GLIBCXX_USE_CXX11_ABI)
     lib = cpp_extension.library_paths()[0]
     return [cxx, "-O3", "-std=c++20", "-fPIC", "-shared", "-fopenmp", f"-D_GLIBCXX_USE_CXX11_ABI={abi}",
@@ -54,7 +60,8 @@ def _compile_command(src: Path, out: Path) -> list[str]:
 
 
 @lru_cache(maxsize=None)
-def _compiler_version(cxx: str) -> str:
+def compiler_version(cxx: str) -> str:
+    """The compiler's ``--version`` output (its identity in a build key)."""
     try:
         return subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=30).stdout
     except (OSError, subprocess.SubprocessError):
@@ -71,7 +78,7 @@ def build_key() -> str:
 
     cmd = _compile_command(SOURCE, Path("out.so"))
     flags = [a for a in cmd[1:] if not a.startswith(("-I", "-L", "-Wl,-rpath")) and a not in (str(SOURCE), "out.so")]
-    parts = [SOURCE.read_bytes(), _compiler_version(cmd[0]).encode(), " ".join(flags).encode(), torch.__version__.encode()]
+    parts = [SOURCE.read_bytes(), compiler_version(cmd[0]).encode(), " ".join(flags).encode(), torch.__version__.encode()]
     return hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
 
 
@@ -81,16 +88,21 @@ def _library_path() -> Path:
 
 def build() -> Path:
     """Compile ``slds_fused.cpp`` unless this build of it is cached."""
-    path = _library_path()
+    return build_cached(_library_path(), _compile, BUILD_MESSAGE)
+
+
+def build_cached(path: Path, compile_to: Callable[[Path], None], message: str) -> Path:
+    """``path`` if it exists, else ``compile_to(tmp)`` announced with ``message`` to the
+    ``on_build`` callbacks, and ``tmp`` renamed to ``path`` (nothing left on failure)."""
     if path.exists():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     for callback in _build_callbacks:
-        callback(BUILD_MESSAGE)
+        callback(message)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
     os.close(fd)
     try:
-        _compile(Path(tmp))
+        compile_to(Path(tmp))
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -98,14 +110,19 @@ def build() -> Path:
     return path
 
 
-def _compile(out: Path) -> None:
+def run_compiler(command: list[str], name: str) -> None:
+    """Run a compile ``command`` (RuntimeError naming ``name`` and the first error line)."""
     try:
-        res = subprocess.run(_compile_command(SOURCE, out), capture_output=True, text=True)
+        res = subprocess.run(command, capture_output=True, text=True)
     except OSError as e:  # the compiler named by CXX cannot be run
         raise RuntimeError(f"cannot run the C++ compiler: {e}") from e
     if res.returncode != 0:
         first = next((ln for ln in res.stderr.splitlines() if "error" in ln), res.stderr.strip()[:200])
-        raise RuntimeError(f"compiling {SOURCE.name} failed: {first}")
+        raise RuntimeError(f"compiling {name} failed: {first}")
+
+
+def _compile(out: Path) -> None:
+    run_compiler(_compile_command(SOURCE, out), SOURCE.name)
 
 
 def fused_ops():

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from lssm_cli.explore.empowerment import blahut_arimoto, empowerment, t_step_channels
+from lssm_cli.explore.explorers import EG_TIE_TOL
 from lssm_cli.explore.grid import load_grid, parse_grid
 from lssm_cli.explore.model import expected_information_gain
 from lssm_cli.explore.run import ExplorationRun, ExploreConfig, lava_visit_ratio
@@ -154,14 +155,16 @@ def test_ig_novelty_surprise_scores():
 
 def test_ties_go_to_the_first_action():
     # in a fresh state every criterion sees equal scores for the 8 right actions (and IG,
-    # surprise and EG for all 9): the first one wins, exactly
+    # surprise and EG for all 9): the first one wins, exactly (EG: within EG_TIE_TOL)
     for crit in ("ig", "surprise", "eg", "novelty"):
         _, run = explore("chain", crit, 1)
-        assert run.choices[0] == int(np.argmax(run.scores[0]))
+        tol = EG_TIE_TOL if crit == "eg" else 0.0
         best = run.scores[0].max()
-        assert run.choices[0] == int(np.flatnonzero(run.scores[0] == best)[0])
+        assert run.choices[0] == int(np.flatnonzero(run.scores[0] >= best - tol)[0])
     _, run = explore("chain", "eg", 1)
     assert len(set(run.scores[0][1:].tolist())) == 1  # the 8 right candidates tie exactly
+    # left (to s4) and right (stay in s5) are equal by the chain's symmetry, up to rounding
+    assert abs(run.scores[0][0] - run.scores[0][1]) < 1e-15 and run.choices[0] == 0
 
 
 def test_batched_channels_and_blahut_arimoto_match_one_model_at_a_time():

@@ -28,7 +28,7 @@ def test_the_cache_key_is_the_same_in_every_virtual_environment(monkeypatch, tmp
     assert _key_in_venv(monkeypatch, "/home/a/.venv/lib/python3.12") != a
     monkeypatch.undo()
     monkeypatch.setenv("CXX", sys.executable)
-    monkeypatch.setattr(native, "_compiler_version", lambda cxx: "g++ (GCC) 99.1")
+    monkeypatch.setattr(native, "compiler_version", lambda cxx: "g++ (GCC) 99.1")
     assert _key_in_venv(monkeypatch, "/home/a/.venv/lib/python3.12") != a
 
 
