@@ -19,8 +19,9 @@ Readings of the thesis made here:
   between the arm and the floor and between non-adjacent arm links are checked with a
   ``SAFETY_MARGIN`` of 1.5 cm (collision meshes are pybullet's convex hulls); when it is
   violated the joints are stopped and the episode terminates, so the arm never
-  penetrates. Pairs that cannot reach the margin within the substep (by a joint-speed
-  bound) are skipped; that only saves time and does not change results.
+  penetrates. Each pair keeps a slack, its last measured distance beyond the margin less
+  what a joint-speed bound (verified after every substep) lets it lose since; only pairs
+  whose slack is used up are queried. That only saves time and does not change results.
 * Joint limits are the real Panda's (Table 3.5), set on the simulated joints; the URDF's
   wider limits bound the observation space.
 """
@@ -104,6 +105,11 @@ _RIGID_PAIRS = {(-1, 0), (0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 6),
 _COLLISION_LINKS = (-1, 0, 1, 2, 3, 4, 5, 6, 8, 9, 10)
 """Links with a collision shape (``panda_link8`` and the grasp target have none)."""
 
+_LOOKAHEAD = 1.0
+"""Distance (m) beyond the safety margin up to which a checked pair's distance is read."""
+_EXACT = 1e-3
+"""Pairs read this close to the margin (m) are decided by the margin query itself."""
+
 
 def _check_config(config: RobotConfig) -> None:
     """Raise ``ConfigError`` unless ``config`` describes what this env records."""
@@ -153,6 +159,7 @@ class PandaReachEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     safety_margin = SAFETY_MARGIN
+    prune_safety_check = True  # False: every pair after every substep (the reference)
     render_size = (160, 120)
 
     def __init__(
@@ -201,7 +208,8 @@ class PandaReachEnv(gymnasium.Env):
         self.goal_orientation = DOWN_QUAT.copy()
         self.goal_joint_angles: np.ndarray | None = None
         self._steps = 0
-        self._prev_action: np.ndarray | None = None
+        self._prev_u_n: np.ndarray | None = None
+        self._goal_n: tuple[bytes, tuple[np.ndarray, np.ndarray]] | None = None
 
     # ---------------------------------------------------------------- simulation set-up
 
@@ -238,10 +246,9 @@ class PandaReachEnv(gymnasium.Env):
         # joints that change a pair's distance: a+1 .. min(b, 6); for the floor 1 .. a
         # (joint 1 turns about the vertical and keeps heights)
         last = ARM_JOINTS[-1]
-        self._pair_joints = [
-            (1, min(a, last) + 1) if b is None else (a + 1, min(b, last) + 1)
-            for a, b in self._pairs
-        ]
+        lo_hi = [(1, min(a, last) + 1) if b is None else (a + 1, min(b, last) + 1) for a, b in self._pairs]
+        self._pair_lo, self._pair_hi = (np.array(x) for x in zip(*lo_hi))
+        self._slack = np.zeros(len(self._pairs))  # distance beyond the margin each pair surely keeps
         self._marker = -1
         if self.render_mode == "rgb_array":
             shape = p.createVisualShape(
@@ -258,6 +265,7 @@ class PandaReachEnv(gymnasium.Env):
     def _set_arm(self, q: np.ndarray) -> None:
         """Teleport the arm to joint angles ``q`` at rest (fingers open)."""
         cid = self._cid
+        self._slack[:] = 0.0  # distances unknown: check every pair after the next substep
         for j in ARM_JOINTS:
             p.resetJointState(self._robot, j, float(q[j]), 0.0, physicsClientId=cid)
         for j in FINGER_JOINTS:
@@ -318,28 +326,24 @@ class PandaReachEnv(gymnasium.Env):
         """Assumed bound on the joint speeds during a step (rad/s), verified per substep."""
         return 1.1 * np.maximum(np.abs(u), np.abs(qdot)) + 0.05
 
-    def _pair_schedule(self, u: np.ndarray, qdot: np.ndarray) -> list[tuple[float, tuple]]:
-        """Pairs (with the time they may first reach the margin) to check this step.
+    def _pair_rates(self, bound: np.ndarray) -> np.ndarray:
+        """(pairs,) bound (m/s) on how fast each checked pair can approach, from joint speeds
+        ``bound``: only the joints between two links (or a link and the floor) change their
+        distance, at most at ``sum_j |qdot_j| * _REACH[j]``."""
+        cum = np.concatenate([[0.0], np.cumsum(bound * _REACH)])
+        return cum[self._pair_hi] - cum[self._pair_lo]
 
-        Only the joints between two links (or a link and the floor) change their distance,
-        at most at ``sum_j |qdot_j| * _REACH[j]`` with
-        ``|qdot_j| <= 1.1 max(|u_j|, |qdot_j(0)|) + 0.05``;
-        a pair further away than that over the step is skipped, a nearer one is checked
-        from the substep time it could first reach the margin. ``step`` checks every pair
-        once a joint breaks the speed bound.
-        """
-        speed = self._speed_bound(u, qdot) * _REACH
-        cum = np.concatenate([[0.0], np.cumsum(speed)])
-        horizon = self.substeps / PHYSICS_HZ
-        schedule = []
-        margin = self.safety_margin
-        for (a, b), (j0, j1) in zip(self._pairs, self._pair_joints):
-            rate = cum[j1] - cum[j0]
-            pts = self._distance_points(a, b, margin + rate * horizon)
-            if pts:
-                d = min(pt[8] for pt in pts)
-                schedule.append(((d - margin) / rate if rate > 0 else math.inf, (a, b)))
-        return schedule
+    def _refresh_slack(self, i: int) -> bool:
+        """Whether pair ``i`` is within the margin; when not, its slack becomes its distance
+        beyond the margin (at most ``_LOOKAHEAD``). One query up to ``_LOOKAHEAD``; a pair
+        found within ``_EXACT`` of the margin gets ``_too_close``'s own query to decide."""
+        a, b = self._pairs[i]
+        pts = self._distance_points(a, b, self.safety_margin + _LOOKAHEAD)
+        slack = min(pt[8] for pt in pts) - self.safety_margin if pts else _LOOKAHEAD
+        if slack <= _EXACT and self._distance_points(a, b, self.safety_margin):
+            return True
+        self._slack[i] = slack
+        return False
 
     # ---------------------------------------------------------------- task sampling
 
@@ -368,6 +372,7 @@ class PandaReachEnv(gymnasium.Env):
                     self._robot, j, float(q_saved[j]), float(v_saved[j]),
                     physicsClientId=self._cid,
                 )
+            self._slack[:] = 0.0
 
     def _ik(self, pos, orn, rest, null_rounds: int) -> np.ndarray | None:
         lo = list(JOINT_LOW) + [0.0, 0.0]
@@ -445,7 +450,7 @@ class PandaReachEnv(gymnasium.Env):
                 physicsClientId=self._cid,
             )
         self._steps = 0
-        self._prev_action = None
+        self._prev_u_n = None
         obs = self._observation()
         return obs, self._info(obs, collision=False)
 
@@ -458,29 +463,38 @@ class PandaReachEnv(gymnasium.Env):
             )
         u = np.clip(u, self.action_low, self.action_high)
         _, qdot = self._joint_state()
-        schedule = self._pair_schedule(u, qdot)
         bound = self._speed_bound(u, qdot)
+        fall = self._pair_rates(bound) / PHYSICS_HZ  # slack a pair can lose per substep
+        bounds = bound.tolist()
         self._command(u)
         collision = False
-        cid = self._cid
-        for k in range(1, self.substeps + 1):
+        cid, robot, joints = self._cid, self._robot, list(ARM_JOINTS)
+        check_all = not self.prune_safety_check
+        for _ in range(self.substeps):
             p.stepSimulation(physicsClientId=cid)
-            t = k / PHYSICS_HZ
-            if schedule is not None and np.any(np.abs(self._joint_state()[1]) > bound):
-                schedule = None  # speed bound broken (e.g. a joint hit its limit): check all
-            pairs = None if schedule is None else [pr for t0, pr in schedule if t0 <= t]
-            if self._too_close(pairs):
-                collision = True
+            if not check_all:
+                states = p.getJointStates(robot, joints, physicsClientId=cid)
+                check_all = any(abs(st[1]) > b for st, b in zip(states, bounds))
+            if check_all:  # speed bound broken (e.g. a joint hit its limit): check all
+                self._slack[:] = 0.0
+                collision = self._too_close()
+            else:
+                self._slack -= fall
+                collision = any(self._refresh_slack(i) for i in np.flatnonzero(self._slack <= 0.0).tolist())
+            if collision:
                 q, _ = self._joint_state()
                 for j in ARM_JOINTS:
                     p.resetJointState(self._robot, j, float(q[j]), 0.0, physicsClientId=cid)
                 self._command(np.zeros(len(ARM_JOINTS)))
+                self._slack[:] = 0.0
                 break
         self._steps += 1
         obs = self._observation()
-        u_n, u_prev = self._reward_actions(u, self._prev_action)
-        reward = self._reward(obs["ee_position"], obs["ee_orientation"], obs["goal_position"], obs["goal_orientation"], u_n, u_prev)
-        self._prev_action = u
+        u_n = self.normaliser.normalise_action(u)  # the previous step's is kept: the same values
+        u_prev = np.zeros_like(u_n) if self._prev_u_n is None else self._prev_u_n
+        reward = self._reward(obs["ee_position"], obs["ee_orientation"], obs["goal_position"], obs["goal_orientation"],
+                              u_n, u_prev, goal_n=self._normalised_goal())
+        self._prev_u_n = u_n
         truncated = self._steps >= self.episode_steps and not collision
         return obs, reward, collision, truncated, {**self._info(obs, collision), "reward_action": u_n, "reward_prev_action": u_prev}
 
@@ -505,16 +519,28 @@ class PandaReachEnv(gymnasium.Env):
         return self._reward(obs["ee_position"], obs["ee_orientation"], obs["goal_position"], obs["goal_orientation"],
                             *self._reward_actions(action, prev_action))
 
+    def _normalised_goal(self) -> tuple[np.ndarray, np.ndarray]:
+        """The goal pose normalised, computed once per goal."""
+        key = self.goal_position.tobytes() + self.goal_orientation.tobytes()
+        if self._goal_n is None or self._goal_n[0] != key:
+            n = self.normaliser
+            self._goal_n = (key, (n.normalise("goal_position", self.goal_position),
+                                  n.normalise("goal_orientation", self.goal_orientation)))
+        return self._goal_n[1]
+
     def _reward_actions(self, action, prev_action) -> tuple[np.ndarray, np.ndarray]:
         """u_n and u'_n of eq. 3.16: the action and the previous one normalised (zeros for None)."""
         u_n = self.normaliser.normalise_action(action)
         return u_n, np.zeros_like(u_n) if prev_action is None else self.normaliser.normalise_action(prev_action)
 
-    def _reward(self, ee_position, ee_orientation, goal_position, goal_orientation, u_n, u_prev):
-        """Eq. 3.16 from raw poses and normalised actions (``compute_reward``)."""
+    def _reward(self, ee_position, ee_orientation, goal_position, goal_orientation, u_n, u_prev, goal_n=None):
+        """Eq. 3.16 from raw poses and normalised actions (``compute_reward``); ``goal_n``:
+        the goal pose already normalised (``_normalised_goal``)."""
         n = self.normaliser
-        dp = n.normalise("ee_position", ee_position) - n.normalise("goal_position", goal_position)
-        do = n.normalise("ee_orientation", ee_orientation) - n.normalise("goal_orientation", goal_orientation)
+        gp, go = goal_n if goal_n is not None else (n.normalise("goal_position", goal_position),
+                                                    n.normalise("goal_orientation", goal_orientation))
+        dp = n.normalise("ee_position", ee_position) - gp
+        do = n.normalise("ee_orientation", ee_orientation) - go
         r = -(
             np.sum(dp**2, axis=-1)
             + np.mean(do**2, axis=-1)

@@ -269,8 +269,7 @@ def test_terminates_before_self_collision(env):
 
 def test_pruned_safety_check_matches_full_check():
     class Full(P.PandaReachEnv):
-        def _pair_schedule(self, u, qdot):
-            return [(-math.inf, pair) for pair in self._pairs]
+        prune_safety_check = False
 
     fast, full = P.PandaReachEnv(), Full()
     rng = np.random.default_rng(0)
