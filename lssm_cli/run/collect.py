@@ -90,19 +90,20 @@ def run_episode(env, policy, env_seed: int, rng: np.random.Generator) -> Episode
 
 
 class _Worker:
-    """One environment and policy, built once per process."""
+    """One environment and policy, built once per process (or given: then not closed)."""
 
-    def __init__(self, spec: CollectSpec):
-        self.spec = spec
-        self.env = make_env(spec.env, robot_config=spec.robot_config)
-        self.policy = make_collection_policy(spec.policy, spec.robot_config, spec.policy_params)
+    def __init__(self, spec: CollectSpec, env=None, policy=None):
+        self.spec, self._own_env = spec, env is None
+        self.env = make_env(spec.env, robot_config=spec.robot_config) if env is None else env
+        self.policy = make_collection_policy(spec.policy, spec.robot_config, spec.policy_params) if policy is None else policy
 
     def episode(self, index: int) -> Episode:
         env_seed, rng = episode_seeds(self.spec.seed, index)
         return run_episode(self.env, self.policy, env_seed, rng)
 
     def close(self) -> None:
-        self.env.close()
+        if self._own_env:
+            self.env.close()
 
 
 _WORKER: Optional[_Worker] = None
@@ -118,10 +119,13 @@ def _work(index: int) -> Episode:
     return _WORKER.episode(index)
 
 
-def generate_episodes(spec: CollectSpec, indices: range, workers: int = 1) -> Iterator[Episode]:
-    """Episodes for ``indices``, in order, computed by ``workers`` processes."""
+def generate_episodes(spec: CollectSpec, indices: range, workers: int = 1, env=None, policy=None) -> Iterator[Episode]:
+    """Episodes for ``indices``, in order, computed by ``workers`` processes. In-process
+    (one worker), ``env`` and ``policy`` may be given instead of built from ``spec`` (every
+    episode starts from ``reset(seed=...)`` and ``policy.reset(rng, ...)``, so the episodes
+    are the same)."""
     if workers <= 1 or len(indices) <= 1:
-        w = _Worker(spec)
+        w = _Worker(spec, env, policy)
         try:
             for i in indices:
                 yield w.episode(i)
@@ -173,16 +177,19 @@ def collect(
     episodes: int,
     workers: int = 1,
     on_episode: Callable[[int, Episode], None] | None = None,
+    env=None,
+    policy=None,
 ) -> CollectResult:
     """Collect ``episodes`` new episodes into ``writer``; each is committed as it arrives.
 
     Episode indices continue the dataset's numbering, so appending with the same base seed
-    adds new episodes rather than repeating old ones.
+    adds new episodes rather than repeating old ones. ``env``, ``policy``: built already
+    (one worker; see ``generate_episodes``).
     """
     first = writer.num_episodes
     start = time.perf_counter()
     steps = 0
-    for ep in generate_episodes(spec, range(first, first + episodes), workers):
+    for ep in generate_episodes(spec, range(first, first + episodes), workers, env, policy):
         i = writer.add(ep)
         steps += ep.num_steps
         if on_episode is not None:

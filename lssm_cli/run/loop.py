@@ -114,9 +114,8 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
 
     save_state()
     robot = default_robot_config(env_id)
-    probe = make_env(env_id)
-    episode_steps = int(getattr(probe.unwrapped, "episode_steps", 50))
-    probe.close()
+    env = make_env(env_id)  # one env for every collection and evaluation (each episode starts from its seed)
+    episode_steps = int(getattr(env.unwrapped, "episode_steps", 50))
     data, model_ckpt, policy_ckpt = out / "data.h5", out / "model.ckpt", out / "policy.ckpt"
     metrics = MetricsLog(out / "metrics.jsonl")
     model_robot = load_robot_config(params.robot) if params.robot else None
@@ -149,7 +148,7 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
             spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params={}, seed=seed)
             first = w.num_episodes
             report = progress(phase, missing)
-            collect(w, spec, missing, on_episode=(lambda i, ep: report(i + 1 - first)) if report else None)
+            collect(w, spec, missing, on_episode=(lambda i, ep: report(i + 1 - first)) if report else None, env=env, policy=pol)
 
     if "initial_episodes" not in state:  # within the budget; kept, so a resumed run does not add to it
         state["initial_episodes"] = _episodes_for(min(params.initial_steps, params.env_steps), episode_steps)
@@ -162,7 +161,7 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
         save_state()
     cycle = int(state["cycle"])
     last: dict[str, Any] = {}
-    eval_env = make_env(env_id)
+    model_step = read_checkpoint(model_ckpt, kind="model").meta.step if model_ckpt.exists() else 0
     relabel = fit_config.resolve()[1].relabel_goals > 0  # keep the raw episodes for it
     hindsight = params.mbac(env_id).hindsight_goals > 0  # and for this
     seqs = Sequences.from_datasets([data], robot=model_robot, keep_raw=relabel or hindsight)
@@ -171,10 +170,10 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
             steps_now = read_header(data).total_steps
             buffer = seqs.latest(params.buffer_capacity)
             model_target = params.initial_model_steps + (cycle + 1) * params.iterations
-            model_step = read_checkpoint(model_ckpt, kind="model").meta.step if model_ckpt.exists() else 0
             if model_step < model_target:
                 fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists(), data=buffer,
                     on_step=progress(f"cycle {cycle}: fit model", model_target), make_relabeller=env_relabeller)
+                model_step = model_target
             policy_target = (cycle + 1) * params.iterations
             fit_policy(model_ckpt, [data], policy_ckpt, policy_target, preset=params.policy_preset,
                        overrides=params.policy, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,
@@ -186,7 +185,7 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
             else:
                 due = cycle == 0 or steps_now // params.eval_every > (steps_now - params.collect_steps) // params.eval_every
                 if due or steps_now >= params.env_steps:
-                    summary, _ = evaluate_policy(MBACRuntime.from_checkpoint(policy_ckpt), eval_env, params.eval_episodes, seed=10_000 + seed,
+                    summary, _ = evaluate_policy(MBACRuntime.from_checkpoint(policy_ckpt), env, params.eval_episodes, seed=10_000 + seed,
                                                  on_episode=progress(f"cycle {cycle}: evaluate", params.eval_episodes))
                     line["eval_return_mean"] = summary["return_mean"]
                 emit(line)
@@ -202,7 +201,7 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
             state.update(cycle=cycle, collect_until=None)
             save_state()
     finally:
-        eval_env.close()
+        env.close()
     files = {"data": data, "model": model_ckpt, "policy": policy_ckpt, "metrics": out / "metrics.jsonl", "state": state_file}
     return {"run": str(out), "env": env_id, "budget": params.env_steps, **{k: v for k, v in last.items() if k != "time"},
             "seconds": round(time.perf_counter() - t0, 2), "files": {k: str(v) for k, v in files.items()}}

@@ -159,3 +159,39 @@ def test_run_loop_reports_progress_from_the_start(tmp_path):
     assert seen[0] == ("collect (random policy)", 1, 5) and ("collect (random policy)", 5, 5) in seen
     assert ("cycle 0: fit model", 15, 15) in seen and ("cycle 0: fit policy", 5, 5) in seen
     assert ("cycle 0: evaluate", 2, 2) in seen
+
+
+def test_one_env_and_the_collection_policy_shared_give_the_same_run(tmp_path, monkeypatch):
+    """The loop builds one env for every collection and evaluation and hands collection the
+    policy it loaded for the dataset header: the same data and metrics as building both
+    afresh for each collection (the loop before)."""
+    import numpy as np
+
+    from lssm_cli.data.store import load_episodes
+    from lssm_cli.run import loop
+    from lssm_cli.run.collect import collect
+
+    from lssm_cli.run import collect as collect_module
+
+    params = loop.LoopParams(env_steps=140, initial_steps=100, collect_steps=20, iterations=10, initial_model_steps=20,
+                             eval_every=20, eval_episodes=2)
+    built = []
+    for module in (loop, collect_module):
+        monkeypatch.setattr(module, "make_env", lambda *a, _make=module.make_env, **k: built.append(a) or _make(*a, **k))
+    loop.run_loop("point-mass", tmp_path / "shared", params)
+    assert len(built) == 1  # before: one to probe, one to evaluate, one per collection
+    monkeypatch.undo()
+    monkeypatch.setattr(loop, "collect", lambda *a, env=None, policy=None, **k: collect(*a, **k))  # build afresh
+    loop.run_loop("point-mass", tmp_path / "fresh", params)
+    strip = [{k: v for k, v in r.items() if k not in ("time", "seconds", "steps_per_s")}
+             for r in _records(tmp_path / "shared") if "cycle" in r]
+    assert strip == [{k: v for k, v in r.items() if k not in ("time", "seconds", "steps_per_s")}
+                     for r in _records(tmp_path / "fresh") if "cycle" in r]
+    assert sum("eval_return_mean" in r for r in strip) >= 3
+    shared, fresh = load_episodes(tmp_path / "shared" / "data.h5"), load_episodes(tmp_path / "fresh" / "data.h5")
+    assert len(shared) == len(fresh) == 7
+    for a, b in zip(shared, fresh):
+        for k in a.observations:
+            np.testing.assert_array_equal(a.observations[k], b.observations[k])
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
