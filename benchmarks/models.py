@@ -17,6 +17,15 @@ they build; ``LSSM_NATIVE=0`` measures the Python loops); pairing (a) also shows
 The baseline of each ratio is the RSSM measured in the same run; the target is SLDS/RSSM
 >= 1.5.
 
+Arithmetic: the dense matmul peak of the machine (float32 ``torch.mm``, 1024 x 1024, the same
+threads, best of a few) and each model's achieved GFLOP/s per training step (matmul FLOPs of
+one forward + backward counted by ``torch.utils.flop_counter.FlopCounterMode``, times the
+measured steps/s), side by side. The fused SLDS-DVBF node runs its loops in C++ custom ops,
+which the counter cannot see: its FLOPs are counted on the same step with the node's
+Python reference loops (``slds_fused._forward_loop`` / ``_backward_loop``, the same
+``addmm`` / ``mm`` / ``bmm`` calls the C++ loops make), the timing is the C++ one. Only
+matmul-like ops are counted (the counter's convention); elementwise work is not.
+
 Latency: one online filter step at batch 1 of the default (small) SLDS-DVBF on one thread,
 steady state (t >= init_steps): eager ``filter_step`` under ``torch.inference_mode``, the
 same step traced with TorchScript (frozen, and optimised for inference), and ``FastFilter``
@@ -83,6 +92,37 @@ class Trainer:
         return n * b * t / (time.perf_counter() - t0)
 
 
+def matmul_peak(threads: int, n: int = 1024, repeats: int = 5) -> float:
+    """GFLOP/s of a float32 (n, n) @ (n, n) torch.mm on ``threads`` threads, best of ``repeats``."""
+    torch.set_num_threads(threads)
+    a, b = torch.rand(n, n), torch.rand(n, n)
+    a @ b  # warm-up
+    best = 0.0
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(4):
+            a @ b
+        best = max(best, 4 * 2 * n**3 / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
+def step_flops(model: LatentModel, batch: Batch) -> int:
+    """Matmul FLOPs of one training step's forward + backward (the fused SLDS-DVBF node counted
+    on its Python reference loops, which make the same matmul calls as the C++ ones)."""
+    from unittest import mock
+
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from lssm_cli.models import slds_fused
+
+    model.zero_grad(set_to_none=True)
+    with mock.patch.object(slds_fused, "fused_ops", lambda: None), FlopCounterMode(display=False) as counter:
+        loss, _ = model.loss(batch, 0)
+        loss.backward()
+    model.zero_grad(set_to_none=True)
+    return counter.get_total_flops()
+
+
 def best_rates(models: dict[str, LatentModel], batch: Batch, steps: int, repeats: int) -> dict[str, float]:
     """Best rate of each model over ``repeats`` rounds, the models alternating in each."""
     torch.manual_seed(0)
@@ -114,9 +154,12 @@ def training(args) -> None:
         },
     }
     loops = "C++ (slds_fused.cpp)" if fused_ops() is not None else "Python (C++ loops off or not built)"
+    peak = matmul_peak(args.threads)
     print(f"training throughput: batch {args.batch} x {args.window} steps, {args.threads} torch threads, "
           f"best of {args.repeats} x {args.train_steps} Adam steps; fused recursion loops: {loops}")
-    print(f"{'model':<34}{'state':>6}{'params':>10}{'seq steps/s':>13}{'SLDS/this':>11}")
+    print(f"dense matmul peak (float32 1024 x 1024 torch.mm, {args.threads} threads): {peak:.1f} GFLOP/s")
+    print(f"{'model':<34}{'state':>6}{'params':>10}{'seq steps/s':>13}{'SLDS/this':>11}"
+          f"{'GFLOP/step':>12}{'GFLOP/s':>9}{'of peak':>9}")
     for title, models in pairings.items():
         rates = best_rates(models, batch, args.train_steps, args.repeats)
         (slds_name, slds_rate), *others = rates.items()
@@ -125,7 +168,10 @@ def training(args) -> None:
             m = models[name]
             n_params = sum(p.numel() for p in m.parameters())
             ratio = "" if name == slds_name else f"{slds_rate / rate:>11.2f}"
-            print(f"  {name:<32}{m.state_dim:>6}{n_params:>10}{rate:>13.0f}{ratio}")
+            gflop = step_flops(m, batch) / 1e9
+            achieved = gflop * rate / (args.batch * args.window)
+            print(f"  {name:<32}{m.state_dim:>6}{n_params:>10}{rate:>13.0f}{ratio:>11}"
+                  f"{gflop:>12.3f}{achieved:>9.1f}{achieved / peak:>9.0%}")
         for name, rate in others:
             if name.startswith("SLDS"):
                 continue
