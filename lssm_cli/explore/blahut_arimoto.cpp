@@ -8,29 +8,31 @@
 // and r are normalised by Z = sum_i q'_i after the pass (numpy normalises q first, then
 // multiplies: the values agree to rounding, about 1e-15). Rows are copied into blocks of 8
 // doubles padded with zeros (a zero column or a row with q_i = 0 adds exact zeros), exp and
-// log are glibc's vector versions (libmvec, -fopenmp-simd), and the function is compiled for AVX-512,
-// AVX2 and plain x86-64, picked at load time. Build: see lssm_cli/explore/native.py.
+// log are glibc's vector versions (libmvec, -fopenmp-simd), and the loop is compiled for
+// AVX-512 (blocks of 8), AVX2 and plain x86-64 (blocks of 4), picked by the CPU at run time;
+// the block width only changes the order of the sums. Build: see lssm_cli/explore/native.py.
 #include <cmath>
 #include <cstdint>
 #include <vector>
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && defined(__linux__)
-#define LSSM_CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#define LSSM_X86_LEVELS 1
 extern "C" {  // libmvec's vector exp and log where a loop vectorises (linked with -lmvec)
 #pragma omp declare simd notinbranch
 double exp(double);
 #pragma omp declare simd notinbranch
 double log(double);
 }
-#else
-#define LSSM_CLONES
 #endif
 
 namespace {
 
 constexpr double kTiny = 1e-300;
-constexpr int64_t kW = 8;  // doubles per block
-typedef double v8 __attribute__((vector_size(64), aligned(8)));  // unaligned loads
+
+template <int W>  // W doubles per block; unaligned loads
+struct Block {
+    typedef double type __attribute__((vector_size(W * 8), aligned(8)));
+};
 
 struct Work {
     std::vector<double> c;   // (n8, mv blocks) padded rows
@@ -47,14 +49,22 @@ __attribute__((always_inline)) inline void log_marginal(double* __restrict r, in
     for (int64_t j = 0; j < m; ++j) r[j] = log(r[j]);
 }
 
-__attribute__((always_inline)) inline double hsum(v8 a) {
-    return ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7]));
+template <int W, typename V>
+__attribute__((always_inline)) inline double hsum(const V& a) {
+    if constexpr (W == 8)
+        return ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7]));
+    else
+        return (a[0] + a[2]) + (a[1] + a[3]);
 }
 
 // One channel c (n, m), row-major. q (n): the start distribution on entry, the source at
 // the stopping iteration on exit.
-LSSM_CLONES void solve_one(const double* __restrict c, int64_t n, int64_t m, double tol, int64_t max_iter,
-               double* __restrict q_io, double* capacity, int64_t* iterations, Work& w) {
+template <int W>
+__attribute__((always_inline)) inline void solve_one(const double* __restrict c, int64_t n, int64_t m, double tol,
+                                                     int64_t max_iter, double* __restrict q_io, double* capacity,
+                                                     int64_t* iterations, Work& w) {
+    typedef typename Block<W>::type v8;
+    constexpr int64_t kW = W;
     const int64_t mv = (m + kW - 1) / kW, n8 = (n + kW - 1) / kW * kW;
     w.c.assign(n8 * mv * kW, 0.0);
     w.lr.assign(mv * kW, 0.0);
@@ -95,7 +105,7 @@ LSSM_CLONES void solve_one(const double* __restrict c, int64_t n, int64_t m, dou
                 const v8* ci = cp + i * mv;
                 v8 acc = ci[0] * lrv[0];
                 for (int64_t v = 1; v < mv; ++v) acc += ci[v] * lrv[v];
-                d[i] = neg_h[i] - hsum(acc);
+                d[i] = neg_h[i] - hsum<W>(acc);
             }
             for (int64_t i = i0; i < i0 + kW; ++i) est += q[i] * d[i];
             // r >= q_i c_i gives D_i <= -ln q_i, so q_i exp(D_i) <= 1 never overflows
@@ -128,6 +138,15 @@ LSSM_CLONES void solve_one(const double* __restrict c, int64_t n, int64_t m, dou
     }
 }
 
+#define LSSM_SOLVE_ARGS                                                                                 \
+    const double *c, int64_t n, int64_t m, double tol, int64_t max_iter, double *q, double *cap, int64_t *its, \
+        Work &w
+#ifdef LSSM_X86_LEVELS  // AVX-512 blocks of 8 where the CPU has them, else AVX2 or SSE2 blocks of 4
+__attribute__((target("arch=x86-64-v4"))) void solve_v4(LSSM_SOLVE_ARGS) { solve_one<8>(c, n, m, tol, max_iter, q, cap, its, w); }
+__attribute__((target("arch=x86-64-v3"))) void solve_v3(LSSM_SOLVE_ARGS) { solve_one<4>(c, n, m, tol, max_iter, q, cap, its, w); }
+#endif
+void solve_base(LSSM_SOLVE_ARGS) { solve_one<4>(c, n, m, tol, max_iter, q, cap, its, w); }
+
 }  // namespace
 
 extern "C" {
@@ -138,8 +157,16 @@ extern "C" {
 // share out on busy cores (a second thread made a step slower on 2 shared cores).
 void lssm_blahut_arimoto(const double* channel, int64_t b, int64_t n, int64_t m, double tol, int64_t max_iter,
                          double* source, double* capacity, int64_t* iterations) {
+    auto solve = solve_base;
+#ifdef LSSM_X86_LEVELS
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("x86-64-v4"))
+        solve = solve_v4;
+    else if (__builtin_cpu_supports("x86-64-v3"))
+        solve = solve_v3;
+#endif
     Work work;
     for (int64_t k = 0; k < b; ++k)
-        solve_one(channel + k * n * m, n, m, tol, max_iter, source + k * n, capacity + k, iterations + k, work);
+        solve(channel + k * n * m, n, m, tol, max_iter, source + k * n, capacity + k, iterations + k, work);
 }
 }
