@@ -23,8 +23,10 @@ one forward + backward counted by ``torch.utils.flop_counter.FlopCounterMode``, 
 measured steps/s), side by side. The fused SLDS-DVBF node runs its loops in C++ custom ops,
 which the counter cannot see: its FLOPs are counted on the same step with the node's
 Python reference loops (``slds_fused._forward_loop`` / ``_backward_loop``, the same
-``addmm`` / ``mm`` / ``bmm`` calls the C++ loops make), the timing is the C++ one. Only
-matmul-like ops are counted (the counter's convention); elementwise work is not.
+``addmm`` / ``mm`` / ``bmm`` calls the C++ loops make), the timing is the C++ one. Torch's
+fused LSTM kernel (q_meas of the SLDS-DVBF) has no formula in the counter: LSTM layers are
+counted analytically, 8 H (I + H) per step and sample forward and twice that backward. Only
+matmul-like work is counted (the counter's convention); elementwise work is not.
 
 Latency: one online filter step at batch 1 of the default (small) SLDS-DVBF on one thread,
 steady state (t >= init_steps): eager ``filter_step`` under ``torch.inference_mode``, the
@@ -115,12 +117,27 @@ def step_flops(model: LatentModel, batch: Batch) -> int:
 
     from lssm_cli.models import slds_fused
 
+    lstm_flops = []
+
+    def count_lstm(module, args, out):  # the counter has no formula for torch's fused LSTM kernel
+        x = args[0]
+        steps = x.shape[0] * x.shape[1] if x.dim() == 3 else x.shape[0]
+        h, size = module.hidden_size, module.input_size
+        per_step = sum(8 * h * ((size if layer == 0 else h * (1 + module.bidirectional)) + h)
+                       for layer in range(module.num_layers)) * (1 + module.bidirectional)
+        lstm_flops.append(3 * per_step * steps)  # forward, and backward twice that
+
+    hooks = [m.register_forward_hook(count_lstm) for m in model.modules() if isinstance(m, torch.nn.LSTM)]
     model.zero_grad(set_to_none=True)
-    with mock.patch.object(slds_fused, "fused_ops", lambda: None), FlopCounterMode(display=False) as counter:
-        loss, _ = model.loss(batch, 0)
-        loss.backward()
+    try:
+        with mock.patch.object(slds_fused, "fused_ops", lambda: None), FlopCounterMode(display=False) as counter:
+            loss, _ = model.loss(batch, 0)
+            loss.backward()
+    finally:
+        for hook in hooks:
+            hook.remove()
     model.zero_grad(set_to_none=True)
-    return counter.get_total_flops()
+    return counter.get_total_flops() + sum(lstm_flops)
 
 
 def best_rates(models: dict[str, LatentModel], batch: Batch, steps: int, repeats: int) -> dict[str, float]:
