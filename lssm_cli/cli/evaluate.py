@@ -85,6 +85,7 @@ def evaluate(
     planner: Optional[str] = typer.Option(None, "--planner", help="MBAC policy: plan every action in its model (mppi: MPPI warm-started from the policy, scored by imagined rewards and the learned value)."),
     set_: Optional[list[str]] = set_option("with --planner mppi: planner.samples=256, planner.horizon=5, planner.iterations=4"),
     protocol: Protocol = typer.Option(Protocol.auto, "--protocol", help="Policy: episodes (fixed seeds), fly-to-marker (thesis 3.5.2, the drone's nine start/goal pairs), or auto (fly-to-marker on drone-sim)."),
+    probe: Optional[list[str]] = typer.Option(None, "--probe", help="Model: also read this hidden quantity (a key of the episodes' infos, e.g. a velocity or a physics parameter) out of the filtered latent state: ridge R² (continuous) or logistic F1 (events) from z, s, [z, s] and the raw observations, fitted on training episodes, scored on held-out ones (repeatable; see docs/dataset-format.md).", show_default=False),
     on_bad_sample: BadSample = on_bad_sample_option(),
     json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
@@ -107,7 +108,7 @@ def evaluate(
             checkpoint, data or [], env, protocol=protocol.value, episodes=episodes, success_cm=success_cm, success_deg=success_deg,
             filter_steps=filter_steps, horizons=_horizons(horizons), samples=samples, max_windows=max_windows, seed=seed,
             split=split.value if split else None, plots=plots, on_bad_sample=on_bad_sample.value, on_progress=on_progress,
-            planner=planner, planner_params=planner_settings(set_))
+            planner=planner, planner_params=planner_settings(set_), probes=probe or ())
     for warning in result.warnings:  # after the work, so that an error stays one line
         warn(warning)
     m = result.metrics
@@ -120,6 +121,8 @@ def evaluate(
         print_json(m)
     elif result.protocol == "prediction":
         _print_model(m, filter_steps)
+        if "probes" in m:
+            _print_probes(m["probes"])
     elif result.protocol == "episodes":
         _print_episodes(m, episodes, seed)
     else:
@@ -138,6 +141,21 @@ def _print_model(m: dict, filter_steps: int) -> None:
                   f"{cal['within_1std'][h]:.2f}", f"{cal['within_2std'][h]:.2f}")
     out.print(t)
     out.print(f"filter reconstruction MSE {m['filter']['mse']:.4g}; calibration ideal 0.68 / 0.95")
+
+
+def _print_probes(p: dict) -> None:
+    keys = p["keys"]
+    sets = list(next(iter(keys.values()))["scores"])
+    t = Table(title=f"latent probes ({p['split']}, from step {p['skip']})", title_justify="left")
+    for col in ("quantity", "score", *sets):
+        t.add_column(col)
+    for key, e in keys.items():
+        t.add_row(key, e["metric"].upper(), *(f"{e['scores'][s]:.3f}" for s in sets))
+    console().print(t)
+    for key, e in keys.items():
+        if "correlation" in e:
+            c = e["correlation"]
+            console().print(f"{key}: most correlated {c['part']}[{c['best_dim']}], r = {c['best']:.3f}")
 
 
 def _print_episodes(m: dict, episodes: int, seed: int) -> None:

@@ -70,6 +70,11 @@ class LatentModel(nn.Module, ABC):
     def state_dim(self) -> int:
         """Width of the flat latent state."""
 
+    def state_parts(self) -> dict[str, slice]:
+        """Named column ranges of the state that probes read separately
+        (``evaluate.probes``); the whole state by default."""
+        return {"state": slice(0, self.state_dim)}
+
     def warm_up(self) -> None:
         """Build or load now what the first training step would (compiled loops), so
         timings start after it. Nothing by default."""

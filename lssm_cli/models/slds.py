@@ -121,6 +121,10 @@ class SLDSDVBF(LatentModel):
     def state_dim(self) -> int:
         return self.z_dim + self.s_dim
 
+    def state_parts(self) -> dict[str, slice]:
+        """z, s and [z, s], the read-outs of thesis 2.4.1 and figure 2.10."""
+        return {"z": slice(0, self.z_dim), "s": slice(self.z_dim, self.state_dim), "z,s": slice(0, self.state_dim)}
+
     def warm_up(self) -> None:
         """Build (or load) the native loops of the fused recursion."""
         if self.params.fused:

@@ -22,6 +22,8 @@ from lssm_cli.envs import DRONE_SIM_ID, default_robot_config, make_env, resolve_
 from lssm_cli.errors import UsageError
 from lssm_cli.evaluate.model_eval import evaluate_model, prediction_examples
 from lssm_cli.evaluate.plots import plot_predictions
+from lssm_cli.evaluate.probe_plots import plot_probe_correlations
+from lssm_cli.evaluate.probes import probe_data, probe_sides, score_probes
 from lssm_cli.evaluate.policy_plots import plot_flights, plot_policy_quiver, plot_returns, plot_trajectories
 from lssm_cli.evaluate.protocols import PAIRS, policy_quiver
 from lssm_cli.evaluate.split import EvaluationSplit, evaluation_split
@@ -84,6 +86,7 @@ def evaluate(
     on_progress: Progress | None = None,
     planner: str | None = None,
     planner_params: dict | None = None,
+    probes: Sequence[str] = (),
 ) -> EvaluationResult:
     """Evaluate a model checkpoint on ``data`` or a policy (a checkpoint, or a scripted
     baseline's name) in ``env`` (a learned policy: default its own) with ``protocol``;
@@ -92,7 +95,8 @@ def evaluate(
     episodes protocol's; ``filter_steps``, ``horizons``, ``samples`` and ``max_windows`` the
     model's (``evaluate_model``). With data, a drone MBAC policy's quiver plot averages over
     them (default: its training data). ``planner`` (``mppi``, with ``planner_params``) plans
-    an MBAC policy's every action in its model (``control.planner``)."""
+    an MBAC policy's every action in its model (``control.planner``). ``probes``, keys of
+    the episodes' infos, adds a model's latent probes (``evaluate.probes``)."""
     if protocol not in PROTOCOLS:
         raise UsageError(f"protocol must be auto, episodes or fly-to-marker, got {protocol!r}")
     planning = {"planner": planner, "planner_params": planner_params}
@@ -103,12 +107,14 @@ def evaluate(
     ck = read_checkpoint(target)
     if (planner is None and planner_params) or (planner is not None and ck.meta.kind != "mbac-policy"):
         raise UsageError("a planner (mppi, with its settings) is for MBAC policies")
+    if probes and ck.meta.kind != "model":
+        raise UsageError("probes read hidden quantities out of a model's latent state; they need a model checkpoint")
     if ck.meta.kind == "model":
         if not data:
             raise UsageError("evaluating a model needs datasets")
         if env is not None:
             raise UsageError("a model is evaluated on datasets, not in an env")
-        return _model(ck, data, filter_steps, horizons, samples, max_windows, seed, split, plots, on_bad_sample)
+        return _model(ck, data, filter_steps, horizons, samples, max_windows, seed, split, plots, on_bad_sample, probes)
     if data and ck.meta.kind != "mbac-policy":
         raise UsageError("a policy is evaluated in an env; datasets are for models (and drone MBAC policies' quiver plots)")
     if split is not None:
@@ -116,10 +122,12 @@ def evaluate(
     return _policy(str(target), ck, data, env, protocol, episodes, success_cm, success_deg, seed, plots, on_progress, planning)
 
 
-def _model(ck: Checkpoint, data, filter_steps, horizons, samples, max_windows, seed, split, plots, on_bad_sample) -> EvaluationResult:
-    """Open-loop prediction after filtering (``evaluate_model``) on the split's episodes."""
+def _model(ck: Checkpoint, data, filter_steps, horizons, samples, max_windows, seed, split, plots, on_bad_sample,
+           probes=()) -> EvaluationResult:
+    """Open-loop prediction after filtering (``evaluate_model``) on the split's episodes,
+    and the latent probes asked for."""
     model, meta = load_model(ck)
-    every = Sequences.from_datasets(data, robot=meta.robot, on_bad_sample=on_bad_sample)
+    every = Sequences.from_datasets(data, robot=meta.robot, on_bad_sample=on_bad_sample, keep_raw=bool(probes))
     chosen = evaluation_split(every, meta, split)
     seqs = chosen.data
     hs = list(horizons)
@@ -129,7 +137,16 @@ def _model(ck: Checkpoint, data, filter_steps, horizons, samples, max_windows, s
     if plots is not None:
         examples = prediction_examples(model, seqs, filter_steps=filter_steps, horizon=max(hs), samples=samples, seed=seed)
         metrics["plots"] = [str(p) for p in plot_predictions(examples, plots, control_period=seqs.robot.control_period)]
-    return EvaluationResult(str(ck.path), "prediction", metrics, chosen, list(chosen.warnings))
+    warnings = list(chosen.warnings)
+    if probes:
+        sides = probe_sides(every, meta, seed)
+        test = probe_data(model, sides.test, probes, skip=filter_steps)
+        scores = score_probes(model, probe_data(model, sides.train, probes, skip=filter_steps), test)
+        metrics["probes"] = {"split": sides.how, "skip": filter_steps, "keys": scores}
+        warnings += sides.warnings
+        if plots is not None:
+            metrics["plots"] += [str(p) for p in plot_probe_correlations(scores, test, plots)]
+    return EvaluationResult(str(ck.path), "prediction", metrics, chosen, warnings)
 
 
 def _policy(target: str, ck: Checkpoint | None, data, env, protocol, episodes, success_cm, success_deg, seed, plots,
