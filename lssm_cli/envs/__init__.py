@@ -2,7 +2,9 @@
 
 ``lssm/PandaReach-v0`` is the Panda reaching task of thesis section 3.6 (``panda-sim``).
 ``lssm/DroneSim-v0`` is the quadrotor flying to a goal marker of thesis 3.4-3.5 (``drone-sim``).
-pybullet is imported only when an env is built, so importing ``lssm_cli`` stays fast.
+``lssm/PendulumTV-v0`` is dm_control's pendulum with time-varying physics of thesis 2.4.6
+(``pendulum-tv``, the ``dmc`` extra).
+pybullet and dm_control are imported only when an env is built, so importing ``lssm_cli`` stays fast.
 """
 
 from __future__ import annotations
@@ -20,15 +22,20 @@ POINT_MASS_ID = "lssm/PointMass-v0"
 
 DRONE_SIM_ID = "lssm/DroneSim-v0"
 
-ENV_ALIASES = {"panda-sim": PANDA_REACH_ID, "point-mass": POINT_MASS_ID, "drone-sim": DRONE_SIM_ID}
+PENDULUM_TV_ID = "lssm/PendulumTV-v0"
+
+ENV_ALIASES = {"panda-sim": PANDA_REACH_ID, "point-mass": POINT_MASS_ID, "drone-sim": DRONE_SIM_ID,
+               "pendulum-tv": PENDULUM_TV_ID}
 """Short names accepted by ``make_env`` (the builtin robot config of the same name)."""
 
 _ENTRY_POINTS = {
     PANDA_REACH_ID: "lssm_cli.envs.panda:PandaReachEnv",
     POINT_MASS_ID: "lssm_cli.envs.point_mass:PointMassEnv",
     DRONE_SIM_ID: "lssm_cli.envs.drone:DroneSimEnv",
+    PENDULUM_TV_ID: "lssm_cli.envs.pendulum_tv:TimeVaryingPendulumEnv",
 }
-_ROBOT_CONFIGS = {PANDA_REACH_ID: "panda-sim", POINT_MASS_ID: "point-mass", DRONE_SIM_ID: "drone-sim"}
+_ROBOT_CONFIGS = {PANDA_REACH_ID: "panda-sim", POINT_MASS_ID: "point-mass", DRONE_SIM_ID: "drone-sim",
+                  PENDULUM_TV_ID: "pendulum-tv"}
 
 for _id, _entry in _ENTRY_POINTS.items():
     if _id not in gymnasium.registry:
