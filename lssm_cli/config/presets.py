@@ -16,6 +16,10 @@ MODEL_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                       temp_init=2.0, temp_anneal_steps=20, kl_samples=4),
         "thesis": dict(z_dim=64, s_dim=64, num_systems=64, hidden=256, blocks=2, lstm_hidden=256),
     },
+    "dvbf-fusion": {  # the SLDS-DVBF's sizes, one base system, a vestigial s (it enters nothing)
+        "small": dict(z_dim=8, s_dim=1, hidden=32, blocks=1, lstm_hidden=4),
+        "thesis": dict(z_dim=64, s_dim=1, hidden=256, blocks=2, lstm_hidden=4),
+    },
     "rssm": {
         "small": dict(z_dim=8, h_dim=32, hidden=32, blocks=1),
         "thesis": dict(z_dim=64, h_dim=256, hidden=256, blocks=2),

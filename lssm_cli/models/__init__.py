@@ -1,4 +1,4 @@
-"""Latent state-space models: the SLDS-DVBF (chapter 2) and the RSSM and LSTM baselines,
+"""Latent state-space models: the SLDS-DVBF (chapter 2) and the DVBF-Fusion, RSSM and LSTM baselines,
 sharing one interface (``base.LatentModel``), data pipeline, trainer and evaluator."""
 
 from __future__ import annotations
@@ -9,6 +9,7 @@ from lssm_cli.errors import UsageError
 
 MODELS = {
     "slds-dvbf": "lssm_cli.models.slds:SLDSDVBF",
+    "dvbf-fusion": "lssm_cli.models.slds:DVBFFusion",
     "rssm": "lssm_cli.models.rssm:RSSM",
     "lstm": "lssm_cli.models.lstm:LSTMModel",
 }

@@ -411,3 +411,23 @@ class SLDSDVBF(LatentModel):
     def reward(self, state: Tensor, u: Tensor, g: Tensor, u_prev: Tensor) -> Tensor:
         u, u_prev = self.reward_action_inputs(u, u_prev)
         return self.reward_head(torch.cat([state[..., : self.z_dim], u, u_prev, g], -1)).squeeze(-1)
+
+
+class FusionParams(SLDSParams):
+    """Hyperparameters of DVBF-Fusion: the SLDS-DVBF with one base system."""
+
+    num_systems: Literal[1] = Field(1, description="One linear system (A, B, Q): DVBF-Fusion does not switch.")
+    mixing: Literal["softmax"] = Field("softmax", description="softmax over one system is 1, so s never enters the transition (sigmoid would scale it).")
+    beta: float = Field(0.0, ge=0, description="Scale of the switching KL: 0, so the unused switching networks do not shape q_meas(z) through the features they share.")
+
+
+class DVBFFusion(SLDSDVBF):
+    """DVBF-Fusion (Karl et al., 2019), the thesis's closest baseline (Table 2.2): the same
+    filter, fusion of q_meas(z_t) and q_trans(z_t), with a single linear system, z_t =
+    A z_{t-1} + B u_{t-1} + noise. It is the SLDS-DVBF with ``num_systems=1``: alpha(s) = 1
+    whatever s, so the switching variables (kept, tiny, for one code path) affect nothing but
+    their own KL, which ``beta=0`` leaves out."""
+
+    name = "dvbf-fusion"
+    Params = FusionParams
+    presets = MODEL_PRESETS["dvbf-fusion"]
