@@ -5,7 +5,8 @@ The pendulum of the DeepMind Control Suite (a 1 kg point-like sphere on a massle
 (cos theta, sin theta) only: the angular velocity is left out of the observations. Its
 mass, pole length and hinge damping are drawn at every reset, and after every step they are
 redrawn together with probability ``change_prob`` (thesis: 0.005), each uniformly in
-``scale_range`` times its default (50-200%).
+``scale_range`` times its default (50-200%). Table 2.2's evaluation episodes instead change
+them once, after ``change_at`` steps (50), with ``change_prob=0``.
 
 A change rebuilds the model from the suite's XML with the new values and carries the state
 (``qpos``, ``qvel``, time) over: MuJoCo's compiler then derives everything that depends on
@@ -60,7 +61,7 @@ class TimeVaryingPendulumEnv(gymnasium.Env):
     metadata = {"render_modes": [], "render_fps": 50}
 
     def __init__(self, robot_config: RobotConfig | None = None, episode_steps: int = 500, change_prob: float = 0.005,
-                 scale_range: tuple[float, float] = (0.5, 2.0)):
+                 scale_range: tuple[float, float] = (0.5, 2.0), change_at: int | None = None):
         self.robot_config = robot_config or builtin_robot_config("pendulum-tv")
         names = [s.name for s in self.robot_config.streams]
         if names != ["orientation"] or self.robot_config.stream("orientation").dim != 2 or self.robot_config.action_dim != 1:
@@ -75,6 +76,7 @@ class TimeVaryingPendulumEnv(gymnasium.Env):
             if self._xml.count(old) != 1:
                 raise LssmError(f"pendulum-tv: this dm_control's pendulum XML has no unique {old!r}; the env needs updating")
         self.episode_steps, self.change_prob, self.scale_range = episode_steps, change_prob, tuple(scale_range)
+        self.change_at = change_at
         self.observation_space = spaces.Dict({"orientation": spaces.Box(-1.0, 1.0, (2,), np.float64)})
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.parameters = dict(DEFAULTS)
@@ -106,7 +108,8 @@ class TimeVaryingPendulumEnv(gymnasium.Env):
             physics.data.time = old.data.time
         self.physics, self.parameters = physics, new
 
-    def _draw_parameters(self) -> dict[str, float]:
+    def draw_parameters(self) -> dict[str, float]:
+        """New mass, length and damping, each uniform in ``scale_range`` times its default."""
         lo, hi = self.scale_range
         return {k: float(v * self.np_random.uniform(lo, hi)) for k, v in DEFAULTS.items()}
 
@@ -119,7 +122,7 @@ class TimeVaryingPendulumEnv(gymnasium.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        self.set_parameters(**self._draw_parameters())
+        self.set_parameters(**self.draw_parameters())
         with self.physics.reset_context():  # the suite's swing-up start: any angle, at rest
             self.physics.named.data.qpos["hinge"] = self.np_random.uniform(-np.pi, np.pi)
             self.physics.data.qvel[:] = 0.0
@@ -133,6 +136,6 @@ class TimeVaryingPendulumEnv(gymnasium.Env):
         self.physics.step()
         self.t += 1
         reward = float(self._suite.rewards.tolerance(self.physics.pole_vertical(), (UPRIGHT_COSINE, 1)))
-        if self.change_prob and self.np_random.random() < self.change_prob:
-            self.set_parameters(**self._draw_parameters())
+        if self.t == self.change_at or (self.change_prob and self.np_random.random() < self.change_prob):
+            self.set_parameters(**self.draw_parameters())
         return self._obs(), reward, False, self.t >= self.episode_steps, self._info()

@@ -86,3 +86,11 @@ def test_missing_dm_control_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "dm_control.suite", None)
     with pytest.raises(MissingExtraError, match=r"lssm\[dmc\]"):
         TimeVaryingPendulumEnv()
+
+
+def test_the_evaluation_protocol_changes_the_physics_once():
+    env = TimeVaryingPendulumEnv(episode_steps=90, change_prob=0.0, change_at=50)
+    _, info = env.reset(seed=3)
+    masses = [info["mass"]] + [env.step(np.zeros(1, np.float32))[4]["mass"] for _ in range(90)]
+    # infos[t] holds the physics of the step after observation t: observations 0-50 are the old physics's
+    assert len(set(masses[:50])) == 1 and len(set(masses[50:])) == 1 and masses[49] != masses[50]
