@@ -79,9 +79,9 @@ def ridge_r2(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_tes
     w = np.linalg.solve(gram, a.T @ (y - y_mean))
     pred = b @ w + y_mean
     t = y_test.astype(np.float64)
-    sst = ((t - t.mean()) ** 2).sum()
-    if sst <= 0:
+    if _constant(t):
         return float("nan")  # a constant target on the held-out steps: R² undefined
+    sst = ((t - t.mean()) ** 2).sum()
     return float(1 - ((t - pred) ** 2).sum() / sst)
 
 
@@ -118,13 +118,22 @@ def f1_score(truth: np.ndarray, pred: np.ndarray) -> float:
     return float("nan") if denom == 0 else 2 * tp / denom
 
 
+def _constant(v: np.ndarray, axis=None) -> np.ndarray | bool:
+    """Whether values are constant up to rounding (float sums of equal values differ in the
+    last bits, which would make R² and correlations of a constant huge or random)."""
+    return np.ptp(v, axis=axis) <= 1e-9 * np.maximum(1.0, np.abs(v).max(axis=axis))
+
+
 def correlations(features: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Pearson correlation of each column of ``features`` (N, d) with ``y`` (N,); 0 where a
     column or the target is constant."""
     f = features.astype(np.float64) - features.mean(0)
     t = y.astype(np.float64) - y.mean()
+    if _constant(y.astype(np.float64)):
+        return np.zeros(f.shape[1])
     denom = np.sqrt((f**2).sum(0) * (t**2).sum())
-    return np.divide(f.T @ t, denom, out=np.zeros(f.shape[1]), where=denom > 0)
+    ok = ~_constant(features.astype(np.float64), axis=0) & (denom > 0)
+    return np.divide(f.T @ t, denom, out=np.zeros(f.shape[1]), where=ok)
 
 
 @torch.no_grad()

@@ -22,6 +22,8 @@ def test_ridge_recovers_a_planted_linear_signal_and_not_a_random_one():
     w = rng.standard_normal(6)
     assert ridge_r2(a, a @ w + 3 + 0.01 * rng.standard_normal(len(a)), b, b @ w + 3) > 0.99
     assert abs(ridge_r2(a, rng.standard_normal(len(a)), b, rng.standard_normal(len(b)))) < 0.02
+    # a parameter constant on the held-out steps (summed, it differs in the last bits): undefined, not -1e30
+    assert np.isnan(ridge_r2(a, a @ w, b, np.full(len(b), 0.1 * 3)))
 
 
 def test_logistic_f1_on_a_planted_event():
@@ -42,6 +44,7 @@ def test_f1_and_correlations_closed_forms():
     assert np.isnan(f1_score(np.zeros(3, bool), np.zeros(3, bool)))
     x = np.stack([np.arange(5.0), -np.arange(5.0), np.ones(5)], 1)
     assert correlations(x, np.arange(5.0)) == pytest.approx([1, -1, 0])
+    assert correlations(x, np.full(5, 0.1 * 3)) == pytest.approx([0, 0, 0])
     assert is_binary(np.array([0.0, 1.0, 1.0])) and is_binary(np.zeros(3, bool)) and not is_binary(np.array([0.0, 0.5]))
 
 

@@ -1,0 +1,144 @@
+"""Thesis Table 2.2 on the time-varying pendulum (section 2.4.6), at a small scale, and the
+latent probes of figure 2.10.
+
+Run: nice -n 10 python benchmarks/chapter2.py [--episodes 200] [--episode-steps 250]
+     [--steps 1500] [--seeds 0,1] [--eval-episodes 100] [--out DIR]
+
+Data: ``--episodes`` episodes of ``--episode-steps`` steps of ``pendulum-tv`` (orientation
+only; mass, length, damping redrawn with probability 0.005 per step in 50-200%) under the
+thesis's Ornstein-Uhlenbeck exploration (damping 0.05, std 0.2), collection seed 0. The
+thesis used 1000 episodes of 500 steps.
+
+Models: SLDS-DVBF, DVBF-Fusion (the SLDS-DVBF with one base system), RSSM and LSTM, each the
+``small`` preset (SLDS-DVBF: z 8, s 4, 4 base systems; the thesis's pendulum: z 16, s 32),
+trained ``--steps`` Adam steps on windows of 32-48 steps, batch 32, one torch thread, one
+run per seed of ``--seeds`` (the thesis: batch 256, 10 runs).
+
+Protocol (Table 2.2): ``--eval-episodes`` fresh episodes of 89 steps (evaluation seed 1),
+the physics drawn at reset, changed once after 50 steps and then fixed (``change_at=50``,
+no random changes); each model filters the first 80 observations and predicts the next 10
+open loop under the recorded actions (20 sampled rollouts, their mean); RMSE at 1, 5 and 10
+steps on the normalised observations (cos, sin of the angle), mean ± std over the runs.
+
+Probes (``evaluate.probes``): on the held-out episodes of the training data (the models'
+validation split), ridge R² of the angular velocity and of the mass, length and damping,
+from each part of the state and from the observations, and the best correlation of a
+dimension of s with each parameter; from step 10 on.
+
+Writes ``DIR/results.json`` and prints the tables in markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lssm_cli.control.runtime import make_collection_policy
+from lssm_cli.data.sequences import Sequences
+from lssm_cli.data.store import DatasetWriter
+from lssm_cli.envs import PENDULUM_TV_ID, default_robot_config, make_env
+from lssm_cli.evaluate.model_eval import evaluate_model
+from lssm_cli.evaluate.probes import probe_data, probe_sides, score_probes
+from lssm_cli.models.train import FitConfig, fit, load_model
+from lssm_cli.run.collect import episode_seeds, run_episode
+
+MODELS = ("slds-dvbf", "dvbf-fusion", "rssm", "lstm")
+THESIS_PENDULUM = {"lstm": (0.063, 0.032), "rssm": (0.053, 0.019), "dvbf-fusion": (0.044, 0.006), "slds-dvbf": (0.037, 0.005)}
+"""Table 2.2, pendulum column: RMSE at 10 steps, mean ± std over 10 training runs."""
+TRAIN = {"threads": 1, "batch_size": 32, "min_window": 32, "max_window": 48, "log_every": 250, "checkpoint_every": 100_000,
+         "val_windows": 32}
+PROBES = ("velocity", "mass", "length", "damping")
+FILTER, HORIZONS, EVAL_STEPS, CHANGE_AT = 80, (1, 5, 10), 89, 50
+
+
+def record(path: Path, episodes: int, seed: int, **env_kwargs) -> None:
+    """``episodes`` OU episodes of ``pendulum-tv`` built with ``env_kwargs``, seeded as ``lssm
+    collect --seed`` seeds them."""
+    robot = default_robot_config("pendulum-tv")
+    env = make_env("pendulum-tv", **env_kwargs)
+    policy = make_collection_policy("ou", robot, {})
+    with DatasetWriter(path, robot_config=robot, env_id=PENDULUM_TV_ID, policy="ou", seed=seed, durable=False) as w:
+        for i in range(episodes):
+            w.add(run_episode(env, policy, *episode_seeds(seed, i)))
+    env.close()
+
+
+def probes(ckpt: Path, data: Path) -> dict:
+    model, meta = load_model(ckpt)
+    every = Sequences.from_datasets([data], robot=meta.robot, keep_raw=True)
+    sides = probe_sides(every, meta)
+    return score_probes(model, probe_data(model, sides.train, PROBES, skip=10), probe_data(model, sides.test, PROBES, skip=10))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--episode-steps", type=int, default=250)
+    ap.add_argument("--eval-episodes", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--out", type=Path, default=Path("chapter2-bench"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    train, evaluation = args.out / "train.h5", args.out / "eval.h5"
+    t0 = time.perf_counter()
+    if not train.exists():
+        record(train, args.episodes, 0, episode_steps=args.episode_steps)
+    if not evaluation.exists():
+        record(evaluation, args.eval_episodes, 1, episode_steps=EVAL_STEPS, change_prob=0.0, change_at=CHANGE_AT)
+    print(f"data: {time.perf_counter() - t0:.0f} s")
+    eval_data = Sequences.from_datasets([evaluation])
+    results: dict = {"settings": {k: str(v) for k, v in vars(args).items()}, "train": TRAIN, "runs": {}}
+    for kind in args.models.split(","):
+        for seed in (int(s) for s in args.seeds.split(",")):
+            ckpt = args.out / f"{kind}-{seed}.ckpt"
+            t1 = time.perf_counter()
+            if not ckpt.exists():
+                fit([train], ckpt, FitConfig(model=kind, preset="small", train=TRAIN), steps=args.steps, seed=seed)
+            fit_s = time.perf_counter() - t1
+            model, _ = load_model(ckpt)
+            m = evaluate_model(model, eval_data, filter_steps=FILTER, horizons=HORIZONS, samples=20, seed=0, max_windows=0)
+            run = {"rmse": m["model"]["rmse"], "static_rmse": m["static"]["rmse"], "fit_seconds": fit_s,
+                   "probes": probes(ckpt, train)}
+            results["runs"][f"{kind}-{seed}"] = run
+            print(f"{kind} seed {seed}: RMSE@10 {run['rmse']['10']:.4f} (static {run['static_rmse']['10']:.4f}), "
+                  f"fit {fit_s:.0f} s", flush=True)
+            (args.out / "results.json").write_text(json.dumps(results, indent=2))
+    report(results, args.models.split(","))
+
+
+def report(results: dict, kinds) -> None:
+    runs = results["runs"]
+    print("\n| model | RMSE@1 | RMSE@5 | RMSE@10 | thesis RMSE@10 |\n|---|---|---|---|---|")
+    for kind in kinds:
+        mine = [r for k, r in runs.items() if k.rsplit("-", 1)[0] == kind]
+        cells = [f"{np.mean([r['rmse'][h] for r in mine]):.4f} ± {np.std([r['rmse'][h] for r in mine]):.4f}" for h in ("1", "5", "10")]
+        t = THESIS_PENDULUM.get(kind)
+        print(f"| {kind} | " + " | ".join(cells) + f" | {t[0]:.3f} ± {t[1]:.3f} |")
+    static = next(iter(runs.values()))["static_rmse"]
+    print(f"| static (last observation) | {static['1']:.4f} | {static['5']:.4f} | {static['10']:.4f} | - |")
+    print("\nprobes (held-out training episodes; R², mean over runs; corr: best |r| of one dimension of s)")
+    print("| model | quantity | from z / state | from s | from [z, s] | from observations | best s corr |\n|---|---|---|---|---|---|---|")
+    for kind in kinds:
+        mine = [r["probes"] for k, r in runs.items() if k.rsplit("-", 1)[0] == kind]
+        for q in PROBES:
+            sc = [p[q]["scores"] for p in mine]
+            first = "z" if "z" in sc[0] else "state"
+
+            def cell(name, sc=sc):
+                return f"{np.mean([s[name] for s in sc]):.2f}" if name in sc[0] else "-"
+
+            corr = [abs(p[q]["correlation"]["best"]) for p in mine if p[q]["correlation"]["part"] == "s"]
+            print(f"| {kind} | {q} | {cell(first)} | {cell('s')} | {cell('z,s')} | {cell('observations')} | "
+                  f"{np.mean(corr):.2f} |" if corr else f"| {kind} | {q} | {cell(first)} | - | - | {cell('observations')} | - |")
+
+
+if __name__ == "__main__":
+    main()
