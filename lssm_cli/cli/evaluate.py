@@ -146,7 +146,7 @@ def _print_model(m: dict, filter_steps: int) -> None:
 def _print_probes(p: dict) -> None:
     keys = p["keys"]
     sets = list(next(iter(keys.values()))["scores"])
-    t = Table(title=f"latent probes ({p['split']}, from step {p['skip']})", title_justify="left")
+    t = Table(title=f"latent probes ({p['split']}, each after {p['skip']} observations)", title_justify="left")
     for col in ("quantity", "score", *sets):
         t.add_column(col)
     for key, e in keys.items():

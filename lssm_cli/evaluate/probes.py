@@ -4,7 +4,7 @@ filtered state (thesis 2.4.1, 2.4.2, figure 2.10).
 A probe key names a per-step series of the episodes' ``infos`` (velocities, physics
 parameters, contact flags). The model filters every episode (posterior means, ``filter``
 with ``sample=False``); the state after observing x_{0..t} is paired with ``infos[key][t]``,
-leaving out the first ``skip`` steps while the filter settles. Read-outs are fitted on the
+from the state that has seen ``skip`` observations on (the filter settles first). Read-outs are fitted on the
 training episodes and scored on held-out ones, from each part of the state
 (``LatentModel.state_parts``: z, s and [z, s] for the SLDS-DVBF) and, as the reference of
 what the latent adds, from the raw observation x_t:
