@@ -43,7 +43,7 @@ def plot_probe_correlations(scores: dict, test: ProbeData, out_dir: str | Path) 
         right.plot(test.steps[rows], slope * feature + icpt, color="tab:red", lw=1.0, label=f"{part}[{best}] (scaled)")
         right.set_xlabel("step", fontsize=8)
         right.legend(fontsize=7, loc="best")
-        right.set_title(f"held-out episode {int(show)}: correlation {corr['best']:.2f}", fontsize=9)
+        right.set_title(f"held-out episode {int(show)} (correlation over all held-out steps: {corr['best']:.2f})", fontsize=9)
         for ax in (left, right):
             ax.tick_params(labelsize=7)
         fig.tight_layout()
