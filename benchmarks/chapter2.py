@@ -43,7 +43,7 @@ from lssm_cli.data.sequences import Sequences
 from lssm_cli.data.store import DatasetWriter
 from lssm_cli.envs import PENDULUM_TV_ID, default_robot_config, make_env
 from lssm_cli.evaluate.model_eval import evaluate_model
-from lssm_cli.evaluate.probes import probe_data, probe_sides, score_probes
+from lssm_cli.evaluate.probes import probe_model
 from lssm_cli.models.train import FitConfig, fit, load_model
 from lssm_cli.run.collect import episode_seeds, run_episode
 
@@ -71,8 +71,7 @@ def record(path: Path, episodes: int, seed: int, **env_kwargs) -> None:
 def probes(ckpt: Path, data: Path) -> dict:
     model, meta = load_model(ckpt)
     every = Sequences.from_datasets([data], robot=meta.robot, keep_raw=True)
-    sides = probe_sides(every, meta)
-    return score_probes(model, probe_data(model, sides.train, PROBES, skip=10), probe_data(model, sides.test, PROBES, skip=10))
+    return probe_model(model, every, meta, PROBES, skip=10)[0]["keys"]
 
 
 def main() -> None:

@@ -242,3 +242,14 @@ def probe_sides(data: Sequences, meta: ModelMeta, seed: int = 0) -> ProbeSides:
     train, test = data.split(0.5, seed)
     return ProbeSides(train, test, f"fitted on {len(train)} episodes, scored on the other {len(test)}",
                       [f"the model {which}, so the probes split the episodes in halves (seed {seed})"])
+
+
+def probe_model(model: LatentModel, data: Sequences, meta: ModelMeta, keys: Sequence[str], skip: int = 1,
+                seed: int = 0) -> tuple[dict, ProbeData, list[str]]:
+    """The probes of ``keys`` on ``data`` (read with ``keep_raw``) for the model of checkpoint
+    metadata ``meta``: the metrics (``split``: how the episodes were chosen, ``skip``,
+    ``keys``: ``score_probes``), the held-out data (for plots) and warnings."""
+    sides = probe_sides(data, meta, seed)
+    test = probe_data(model, sides.test, keys, skip=skip)
+    scores = score_probes(model, probe_data(model, sides.train, keys, skip=skip), test)
+    return {"split": sides.how, "skip": skip, "keys": scores}, test, sides.warnings

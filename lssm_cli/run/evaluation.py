@@ -22,9 +22,9 @@ from lssm_cli.envs import DRONE_SIM_ID, default_robot_config, make_env, resolve_
 from lssm_cli.errors import UsageError
 from lssm_cli.evaluate.model_eval import evaluate_model, prediction_examples
 from lssm_cli.evaluate.plots import plot_predictions
-from lssm_cli.evaluate.probe_plots import plot_probe_correlations
-from lssm_cli.evaluate.probes import probe_data, probe_sides, score_probes
 from lssm_cli.evaluate.policy_plots import plot_flights, plot_policy_quiver, plot_returns, plot_trajectories
+from lssm_cli.evaluate.probe_plots import plot_probe_correlations
+from lssm_cli.evaluate.probes import probe_model
 from lssm_cli.evaluate.protocols import PAIRS, policy_quiver
 from lssm_cli.evaluate.split import EvaluationSplit, evaluation_split
 from lssm_cli.models.checkpoint import Checkpoint, read_checkpoint
@@ -139,13 +139,10 @@ def _model(ck: Checkpoint, data, filter_steps, horizons, samples, max_windows, s
         metrics["plots"] = [str(p) for p in plot_predictions(examples, plots, control_period=seqs.robot.control_period)]
     warnings = list(chosen.warnings)
     if probes:
-        sides = probe_sides(every, meta, seed)
-        test = probe_data(model, sides.test, probes, skip=filter_steps)
-        scores = score_probes(model, probe_data(model, sides.train, probes, skip=filter_steps), test)
-        metrics["probes"] = {"split": sides.how, "skip": filter_steps, "keys": scores}
-        warnings += sides.warnings
+        metrics["probes"], test, more = probe_model(model, every, meta, probes, skip=filter_steps, seed=seed)
+        warnings += more
         if plots is not None:
-            metrics["plots"] += [str(p) for p in plot_probe_correlations(scores, test, plots)]
+            metrics["plots"] += [str(p) for p in plot_probe_correlations(metrics["probes"]["keys"], test, plots)]
     return EvaluationResult(str(ck.path), "prediction", metrics, chosen, warnings)
 
 
