@@ -1,8 +1,10 @@
 """Thesis Table 2.2 on the time-varying pendulum (section 2.4.6), at a small scale, and the
 latent probes of figure 2.10.
 
-Run: nice -n 10 python benchmarks/chapter2.py [--episodes 200] [--episode-steps 250]
-     [--steps 1500] [--seeds 0,1] [--eval-episodes 100] [--out DIR]
+Run: nice -n 10 python benchmarks/chapter2.py [--episodes 150] [--episode-steps 250]
+     [--steps 3000] [--seeds 0,1] [--eval-episodes 100] [--models slds-dvbf,...] [--out DIR]
+(the README's figures: these defaults, and ``--steps 1000``). Data and checkpoints already in
+``DIR`` are reused.
 
 Data: ``--episodes`` episodes of ``--episode-steps`` steps of ``pendulum-tv`` (orientation
 only; mass, length, damping redrawn with probability 0.005 per step in 50-200%) under the
@@ -76,10 +78,10 @@ def probes(ckpt: Path, data: Path) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--episodes", type=int, default=150)
     ap.add_argument("--episode-steps", type=int, default=250)
     ap.add_argument("--eval-episodes", type=int, default=100)
-    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--models", default=",".join(MODELS))
     ap.add_argument("--out", type=Path, default=Path("chapter2-bench"))
