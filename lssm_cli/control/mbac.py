@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -96,9 +96,11 @@ class Value(nn.Module):
 class MBACAgent(nn.Module):
     """The frozen model, policy, value function and its target: one checkpointable module."""
 
-    def __init__(self, model: LatentModel, p: MBACParams, command_range: Sequence[Sequence[float]] | None = None):
+    def __init__(self, model: LatentModel, p: MBACParams, command_range: Sequence[Sequence[float]] | None = None,
+                 reward_fn: RewardFn | None = None):
         super().__init__()
         self.model = model
+        self.reward_fn = reward_fn  # scores decoded next states (``reward=decoded``); None: the reward head
         for q in model.parameters():
             q.requires_grad_(False)
         self.prev_actions = p.prev_actions
@@ -138,6 +140,13 @@ class MBACAgent(nn.Module):
         c_last = u_last[:, -self.command_dim :]
         w = torch.arange(1, self.ramp + 1, dtype=c.dtype).div_(self.ramp).view(1, -1, 1)
         return (c_last.unsqueeze(1) + w * (c - c_last).unsqueeze(1)).flatten(1)
+
+    def reward(self, state: Tensor, u: Tensor, goal: Tensor, u_last: Tensor, next_state: Tensor) -> Tensor:
+        """The imagined reward of taking ``u`` in ``state``: the reward head's r(z_t, u_t, u_{t-1}, g)
+        (eq. 3.6), or with ``reward_fn`` the env's reward of the decoded ``next_state``."""
+        if self.reward_fn is None:
+            return self.model.reward(state, u, goal, u_last)
+        return self.reward_fn(self.model.decode(next_state)[0].clamp(-1.0, 1.0), goal, u, u_last)
 
     def shift(self, prev: Tensor, u: Tensor) -> Tensor:
         """The previous-action window after taking ``u``."""
@@ -194,11 +203,12 @@ def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int,
             u = agent.act(state, conds[-1], u_last, sample=policy_noise, generator=generator)
         else:
             u = agent.command_action(commands[:, h], u_last)
-        r = agent.model.reward(state, u, goal, u_last)
+        next_state = agent.model.imagine(state, u, sample=model_noise)
+        r = agent.reward(state, u, goal, u_last, next_state)
         rewards.append(r if reward_range is None else r.clamp(*reward_range))
         u_last = u
         actions.append(u)
-        state = agent.model.imagine(state, u, sample=model_noise)
+        state = next_state
         prev = agent.shift(prev, u)
         states.append(state)
         conds.append(agent.condition(goal, prev))
@@ -306,7 +316,40 @@ def build_agent(meta: MBACPolicyMeta, path: str | Path) -> MBACAgent:
     """An agent with the architecture the metadata of the policy checkpoint at ``path``
     describes (random weights)."""
     model = recorded_model(meta.model_fit_config, meta.model_dims, path, "model_fit_config")
-    return MBACAgent(model, recorded_params(meta, path), meta.command_range)
+    params = recorded_params(meta, path)
+    return MBACAgent(model, params, meta.command_range, reward_function(params, meta.env_id, meta.robot))
+
+
+RewardFn = Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]
+"""r(decoded next state x (B, obs_dim), goal (B, goal_dim), u_t, u_{t-1}) on normalised quantities."""
+
+
+def _feature_slices(robot: RobotConfig, goal: bool) -> dict[str, slice]:
+    out, i = {}, 0
+    for s in robot.streams:
+        if s.goal == goal:
+            out[s.name] = slice(i, i + robot.step_feature_dim(s))
+            i += robot.step_feature_dim(s)
+    return out
+
+
+def reward_function(params: MBACParams, env_id: str | None, robot: RobotConfig) -> RewardFn | None:
+    """``reward=decoded``: the env's ``feature_reward`` (eq. 3.16 for panda-sim) on the decoded
+    state and goal streams; None for ``reward=head``. One line where the env has none."""
+    if params.reward == "head":
+        return None
+    try:
+        fn = getattr(env_class(env_id), "feature_reward", None) if env_id else None
+    except UsageError:
+        fn = None
+    if fn is None:
+        raise UsageError(f"mbac.reward=decoded: the data's env {env_id!r} defines no feature_reward; use mbac.reward=head")
+    state, goal = _feature_slices(robot, False), _feature_slices(robot, True)
+
+    def reward(x: Tensor, g: Tensor, u: Tensor, u_prev: Tensor) -> Tensor:
+        return fn({n: x[..., c] for n, c in state.items()}, {n: g[..., c] for n, c in goal.items()}, u, u_prev)
+
+    return reward
 
 
 def recorded_params(meta: MBACPolicyMeta, path: str | Path) -> MBACParams:
@@ -431,7 +474,7 @@ def fit_policy(
             meta.command_range = data_command_range(data.u, params.ramp)
         check_fits_in_memory(lambda: MBACAgent(model, params, meta.command_range), "the MBAC policy and value networks")
         torch.manual_seed(seed)  # the initial weights: torch's own seed differs per process
-        agent = MBACAgent(model, params, meta.command_range)
+        agent = MBACAgent(model, params, meta.command_range, reward_function(params, env_id, meta.robot))
     agent.model.eval()
     pool = filtered_start_states(agent.model, data, params.prev_actions)
     hindsight = None
@@ -439,7 +482,7 @@ def fit_policy(
         hindsight = achieved_goal_pool(data, _achieved_goal_fn(meta.env_id, data), getattr(agent.model.params, "init_steps", 1))
     rewards_seen = np.concatenate(data.r)
     seen = (float(rewards_seen.min()), float(rewards_seen.max()))
-    reward_range = seen if params.clip_reward else None
+    reward_range = seen if params.clip_reward and params.reward == "head" else None
     # discounted sums of such rewards: the values a policy can bootstrap from (and not beyond)
     value_range = tuple(r / (1.0 - params.gamma) for r in seen) if params.clip_value and params.gamma < 1 else (-math.inf, math.inf)
     torch.manual_seed(seed + start_step)  # MBAC's resume rule: the random streams start from (seed, step)

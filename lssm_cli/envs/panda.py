@@ -513,15 +513,20 @@ class PandaReachEnv(gymnasium.Env):
     def _reward(self, ee_position, ee_orientation, goal_position, goal_orientation, u_n, u_prev):
         """Eq. 3.16 from raw poses and normalised actions (``compute_reward``)."""
         n = self.normaliser
-        dp = n.normalise("ee_position", ee_position) - n.normalise("goal_position", goal_position)
-        do = n.normalise("ee_orientation", ee_orientation) - n.normalise("goal_orientation", goal_orientation)
-        r = -(
-            np.sum(dp**2, axis=-1)
-            + np.mean(do**2, axis=-1)
-            + 0.25 * np.sum(u_n**2, axis=-1)
-            + np.sum((u_n - u_prev) ** 2, axis=-1)
-        )
+        r = self.feature_reward({"ee_position": n.normalise("ee_position", ee_position),
+                                 "ee_orientation": n.normalise("ee_orientation", ee_orientation)},
+                                {"goal_position": n.normalise("goal_position", goal_position),
+                                 "goal_orientation": n.normalise("goal_orientation", goal_orientation)}, u_n, u_prev)
         return float(r) if np.ndim(r) == 0 else r
+
+    @staticmethod
+    def feature_reward(x: Mapping[str, Any], g: Mapping[str, Any], u_n, u_prev):
+        """Eq. 3.16 on normalised features: ``x`` the state streams after the step, ``g`` the
+        goal streams, u_n and u_prev the normalised actions; numpy arrays or torch tensors
+        (MBAC's ``reward=decoded`` scores decoded imagined states with it)."""
+        dp = x["ee_position"] - g["goal_position"]
+        do = x["ee_orientation"] - g["goal_orientation"]
+        return -((dp**2).sum(-1) + (do**2).mean(-1) + 0.25 * (u_n**2).sum(-1) + ((u_n - u_prev) ** 2).sum(-1))
 
     # ---------------------------------------------------------------- goal-env view (envs.goal)
 
