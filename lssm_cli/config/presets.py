@@ -46,6 +46,9 @@ ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "drone": {
         "mbac": dict(prev_actions=2, ramp=8, action_range="data", hindsight_goals=0.5, batch_size=128, horizon=10),
     },
+    "panda": {
+        "mbac": dict(reward="decoded", horizon=10, gamma=0.99),
+    },
 }
 """Tuning for the data of one robot, per section, applied over the size preset.
 
@@ -59,10 +62,16 @@ policy chose throttles of -0.95 and 1 that the PID's flights never show (-0.27 t
 99% of them). Half the imagined rollouts aim for a pose the recording reached soon after
 their start (``hindsight_goals``), so the policy learns to hold a position. Batch 128 as
 Table A.4's drone column, but a horizon of 10 instead of its 5: on the same model and data
-horizon 5 succeeded in 2 of 9 fly-to-marker flights, 10 in 8 of 9."""
+horizon 5 succeeded in 2 of 9 fly-to-marker flights, 10 in 8 of 9.
+
+``panda``: imagined steps scored by eq. 3.16 of the decoded next state (``reward``): on the
+quick start's random data the reward head's goal-distance part correlated 0.38 with the true
+one (its action terms are 98% of the variance), so the policy had no pull to the goal;
+Table A.4's horizon 10 and discount 0.99 (README, "Where the error comes from")."""
 
 ENV_PRESET_OF: dict[str, str] = {
     "lssm/DroneSim-v0": "drone",
+    "lssm/PandaReach-v0": "panda",
 }
 """The preset of ``ENV_PRESETS`` that data recorded on an env id chooses."""
 

@@ -215,6 +215,18 @@ def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int,
     return torch.stack(states, 1), torch.stack(actions, 1), torch.stack(rewards, 1), torch.stack(conds, 1)
 
 
+@torch.no_grad()
+def imagined_goal_distance(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int, achieved: slice, target: slice,
+                           prev: Tensor | None = None, u_last: Tensor | None = None) -> Tensor:
+    """How far the policy's mean rollout gets from its goal inside the model (the model's mean
+    transitions): the distance between the decoded features ``achieved`` (e.g. the end
+    effector's position) and the goal features ``target``, in normalised units, at every
+    state of the rollout, (B, horizon + 1). With panda-sim's ranges a normalised position
+    unit is a metre."""
+    states, *_ = imagine_rollout(agent, state, goal, horizon, prev, u_last, policy_noise=False, model_noise=False)
+    return (agent.model.decode(states)[0][..., achieved] - goal[:, None, target]).norm(dim=-1)
+
+
 def pool_order(data: Sequences, k: int):
     """The order of the start-state pool: (length, chunk of episode indices) batches of
     equal-length episodes, each episode's steps k-1 .. T-1 in turn."""
@@ -345,6 +357,11 @@ def reward_function(params: MBACParams, env_id: str | None, robot: RobotConfig) 
     if fn is None:
         raise UsageError(f"mbac.reward=decoded: the data's env {env_id!r} defines no feature_reward; use mbac.reward=head")
     state, goal = _feature_slices(robot, False), _feature_slices(robot, True)
+    try:
+        fn({n: torch.zeros(1, c.stop - c.start) for n, c in state.items()},
+           {n: torch.zeros(1, c.stop - c.start) for n, c in goal.items()}, torch.zeros(1, robot.action_dim), torch.zeros(1, robot.action_dim))
+    except KeyError as e:
+        raise UsageError(f"mbac.reward=decoded: the robot config has no stream {e.args[0]!r} that {env_id}'s reward needs; use mbac.reward=head") from None
 
     def reward(x: Tensor, g: Tensor, u: Tensor, u_prev: Tensor) -> Tensor:
         return fn({n: x[..., c] for n, c in state.items()}, {n: g[..., c] for n, c in goal.items()}, u, u_prev)

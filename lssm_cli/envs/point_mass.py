@@ -50,8 +50,16 @@ class PointMassEnv(gymnasium.Env):
         u = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
         self.p = float(np.clip(self.p + self.dt * u, -1.0, 1.0))
         self.t += 1
-        reward = -((self.p - self.g) ** 2) - self.action_cost * u**2
+        reward = float(self.feature_reward({"position": self.p}, {"goal_position": self.g}, u, 0.0, self.action_cost))
         return self._obs(), reward, False, self.t >= self.episode_steps, self._info()
+
+    @staticmethod
+    def feature_reward(x, g, u, u_prev, action_cost: float = 0.01):
+        """The reward on normalised features (here the physical values): ``x`` the position
+        after the step, ``g`` the goal; numpy or torch (MBAC's ``reward=decoded``; ``u_prev``
+        unused). Features of shape (..., 1) give (...,); scalars a scalar."""
+        cost = (x["position"] - g["goal_position"]) ** 2 + action_cost * u**2
+        return cost.sum(-1) * -1 if getattr(cost, "ndim", 0) else -cost
 
     def optimal_action(self) -> float:
         """argmin_u (p + dt u - g)^2 + c u^2 within the limits."""

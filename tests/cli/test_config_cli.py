@@ -87,9 +87,9 @@ def test_the_drones_tuning_comes_with_its_data_or_env(inputs):
 
     drone = mbac("fit-policy", inputs / "m.ckpt", "--data", inputs / "drone.h5", "--out", inputs / "p.ckpt")
     panda = mbac("fit-policy", inputs / "m.ckpt", "--data", inputs / "d.h5", "--out", inputs / "p.ckpt")
-    assert drone["env_preset"] == "drone" and panda["env_preset"] is None
+    assert drone["env_preset"] == "drone" and panda["env_preset"] == "panda"
     assert (drone["mbac"]["prev_actions"], drone["mbac"]["ramp"], drone["mbac"]["horizon"], drone["mbac"]["batch_size"]) == (2, 8, 10, 128)
-    assert (panda["mbac"]["prev_actions"], panda["mbac"]["horizon"], panda["mbac"]["batch_size"]) == (0, 5, 64)
+    assert (panda["mbac"]["prev_actions"], panda["mbac"]["horizon"], panda["mbac"]["batch_size"], panda["mbac"]["reward"]) == (0, 10, 64, "decoded")
     loop = mbac("train", "--env", "drone-sim", "--out", inputs / "run", "--set", "mbac.batch_size=32")
     assert loop["mbac"]["prev_actions"] == 2 and loop["mbac"]["action_range"] == "data" and loop["mbac"]["batch_size"] == 32
 

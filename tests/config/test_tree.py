@@ -108,7 +108,8 @@ def test_the_drone_preset_is_chosen_by_env_id_in_one_place():
     drone = resolve_params("small", {}, env_id=DRONE_SIM_ID)
     panda = resolve_params("small", {}, env_id="lssm/PandaReach-v0")
     assert (drone.horizon, drone.prev_actions, drone.ramp, drone.action_range, drone.batch_size) == (10, 2, 8, "data", 128)
-    assert (panda.horizon, panda.prev_actions, panda.batch_size) == (5, 0, 64) and env_preset_values(None, "mbac") == {}
+    assert (panda.horizon, panda.gamma, panda.reward, panda.prev_actions, panda.batch_size) == (10, 0.99, "decoded", 0, 64)
+    assert env_preset_values(None, "mbac") == {}
     assert resolve_params("small", {"horizon": 3}, env_id=DRONE_SIM_ID).horizon == 3  # overrides win over the env's preset
     assert resolve_params("thesis", {}).horizon == 10 and MBAC_PRESETS["small"]["horizon"] == 5
 
@@ -136,6 +137,6 @@ def test_horizon_and_critic_are_defined_once_plus_preset_values():
     horizon = _keyword_definitions("horizon")
     others = ("explore", "control/planner.py")  # the empowerment horizon, the run-time planner's own
     assert [p.split(":")[0] for p in horizon if not any(o in p for o in others)] == [
-        "lssm_cli/config/presets.py", "lssm_cli/config/presets.py", "lssm_cli/control/settings.py"], horizon
+        "lssm_cli/config/presets.py", "lssm_cli/config/presets.py", "lssm_cli/config/presets.py", "lssm_cli/control/settings.py"], horizon
     critic = _keyword_definitions("critic")
     assert [p.split(":")[0] for p in critic] == ["lssm_cli/control/settings.py"], critic

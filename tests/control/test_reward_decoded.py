@@ -1,0 +1,83 @@
+"""MBAC's ``reward=decoded``: imagined steps scored by the env's own reward of the decoded
+next state (issue 14: the reward head's goal-distance part is noise at the quick start's
+budget)."""
+
+import numpy as np
+import pytest
+import torch
+
+from lssm_cli.config import Normaliser, builtin_robot_config
+from lssm_cli.control.mbac import (
+    MBACParams,
+    MBACRuntime,
+    filtered_start_states,
+    fit_policy,
+    imagined_goal_distance,
+    reward_function,
+)
+from lssm_cli.data.sequences import Sequences
+from lssm_cli.data.store import DatasetWriter
+from lssm_cli.envs import DRONE_SIM_ID, PANDA_REACH_ID, POINT_MASS_ID, default_robot_config, make_env
+from lssm_cli.errors import UsageError
+from lssm_cli.models.train import FitConfig, fit
+from lssm_cli.run.collect import CollectSpec, collect
+
+torch.set_num_threads(1)
+
+
+def test_the_decoded_reward_of_panda_features_is_the_envs_reward():
+    robot = builtin_robot_config("panda-sim")
+    norm = Normaliser(robot)
+    fn = reward_function(MBACParams(reward="decoded"), PANDA_REACH_ID, robot)
+    env = make_env("panda-sim")
+    try:
+        rng = np.random.default_rng(0)
+        for _ in range(5):
+            obs, _ = env.reset(seed=int(rng.integers(1000)))
+            obs = {**obs, "ee_position": obs["ee_position"] + rng.normal(0, 0.1, 3)}  # away from the goal
+            action, prev = rng.uniform(-0.6, 0.6, (2, 7))
+            want = env.unwrapped.compute_reward(obs, action, prev)
+            x = torch.as_tensor(norm.flatten(obs, goal=False), dtype=torch.float32)[None]
+            g = torch.as_tensor(norm.flatten(obs, goal=True), dtype=torch.float32)[None]
+            u, up = (torch.as_tensor(norm.normalise_action(a), dtype=torch.float32)[None] for a in (action, prev))
+            got = float(fn(x, g, u, up)[0])
+            assert got == pytest.approx(want, rel=1e-5, abs=1e-5)
+    finally:
+        env.close()
+
+
+def test_an_env_without_a_feature_reward_is_refused_in_one_line():
+    robot = builtin_robot_config("drone-sim")
+    with pytest.raises(UsageError, match="mbac.reward=decoded.*no feature_reward"):
+        reward_function(MBACParams(reward="decoded"), DRONE_SIM_ID, robot)
+    assert reward_function(MBACParams(), DRONE_SIM_ID, robot) is None  # the head needs none
+
+
+def test_imagined_goal_distance_measures_decoded_features_against_the_goal():
+    from lssm_cli.control.mbac import MBACAgent
+    from lssm_cli.models.slds import SLDSDVBF, SLDSParams
+
+    torch.manual_seed(0)
+    model = SLDSDVBF(SLDSParams(**SLDSDVBF.presets["small"]), obs_dim=4, act_dim=2, goal_dim=3)
+    agent = MBACAgent(model, MBACParams(hidden=16))
+    z0, goal = torch.randn(3, model.state_dim), torch.randn(3, 3)
+    d = imagined_goal_distance(agent, z0, goal, 4, slice(1, 3), slice(0, 2))
+    assert d.shape == (3, 5)
+    want = (model.decode(z0)[0][:, 1:3] - goal[:, :2]).norm(dim=-1)
+    torch.testing.assert_close(d[:, 0], want.detach())
+
+
+@pytest.mark.slow
+def test_mbac_with_the_decoded_reward_reaches_the_goal_inside_the_model_on_the_point_mass(tmp_path):
+    robot = default_robot_config("point-mass")
+    with DatasetWriter(tmp_path / "pm.h5", robot_config=robot, env_id=POINT_MASS_ID, policy="random", seed=0, durable=False) as w:
+        collect(w, CollectSpec("point-mass", robot, "random", {}, 0), 150)
+    fit([tmp_path / "pm.h5"], tmp_path / "m.ckpt", FitConfig(train={"log_every": 200}), steps=800, seed=0)
+    fit_policy(tmp_path / "m.ckpt", [tmp_path / "pm.h5"], tmp_path / "p.ckpt", steps=400, seed=0, overrides={"reward": "decoded"})
+    agent = MBACRuntime.from_checkpoint(tmp_path / "p.ckpt").agent
+    data = Sequences.from_datasets([tmp_path / "pm.h5"], robot=robot)
+    z, g, prev, last = filtered_start_states(agent.model, data)
+    first = torch.arange(0, len(z), len(data.u[0]))  # each episode's first state
+    d = imagined_goal_distance(agent, z[first], g[first], 20, slice(0, 1), slice(0, 1), prev[first], last[first])
+    assert float(d[:, 0].median()) > 0.3  # random starts and goals are far apart
+    assert float(d[:, -1].median()) < 0.05, f"the policy ends {float(d[:, -1].median()):.3f} from its goal in the model"
