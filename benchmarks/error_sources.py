@@ -1,7 +1,7 @@
 """Where panda-sim's reaching error comes from, in centimetres (issue 14, "where the error
 comes from").
 
-Run: python benchmarks/error_sources.py MODEL.ckpt HELDOUT.h5 [--policy POLICY.ckpt] [--episodes 20]
+Run: python benchmarks/error_sources.py MODEL.ckpt HELDOUT.h5 [--policy POLICY.ckpt] [--episodes 20] [--reach-gain 0.4]
 
 1. The floor set by the model: the end-effector position decoded from the filtered state
    (posterior means) against the recorded one, on episodes the model never saw, by the
@@ -10,9 +10,17 @@ Run: python benchmarks/error_sources.py MODEL.ckpt HELDOUT.h5 [--policy POLICY.c
    (every 10th step of each episode), the position predicted 1, 5 and 10 steps ahead under the recorded actions (the model's
    mean transitions), against the recording; beside it the error of assuming the arm stays
    where it is (static).
-3. Imagination against reality (with ``--policy``): from the same first observation, the
+3. The reward head: on the held-out steps, its prediction against the recorded reward, and
+   the goal-distance part of each (the reward minus eq. 3.16's action terms, which the
+   recorded actions give): the part that pulls a policy to its goal.
+4. A reaching controller in the model: a joint-space P controller towards the env's IK goal
+   joint angles (gain ``--reach-gain``) runs ``--episodes`` episodes in the env; the same
+   actions run open loop through the model from the first filtered state. Its final
+   distance in the env against the model's prediction: what the model believes reaching
+   actions do, and its eq. 3.16 return in both.
+5. Imagination against reality (with ``--policy``): from the same first observation, the
    policy's final distance to the goal after the episode's 50 steps inside the model
-   (decoded) and in the env, on ``--episodes`` fixed seeds.
+   (decoded, ``imagined_goal_distance``) and in the env, on ``--episodes`` fixed seeds.
 """
 
 from __future__ import annotations
@@ -25,7 +33,16 @@ import torch
 
 from lssm_cli.config import Normaliser
 from lssm_cli.config.robot import RobotConfig
-from lssm_cli.control.mbac import MBACRuntime, imagine_rollout
+from lssm_cli.control.mbac import (
+    MBACAgent,
+    MBACParams,
+    MBACRuntime,
+    feature_slices,
+    filtered_start_states,
+    imagine_rollout,
+    imagined_goal_distance,
+    reward_function,
+)
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.envs import make_env
 from lssm_cli.models.train import load_model
@@ -43,15 +60,10 @@ def _stats(err_cm: np.ndarray) -> dict[str, float]:
 
 
 def _ee_slice(robot: RobotConfig) -> slice:
-    start = 0
-    for s in robot.streams:
-        if s.goal:
-            continue
-        width = robot.step_feature_dim(s)
-        if s.name == "ee_position":
-            return slice(start, start + width)
-        start += width
-    raise SystemExit("the model's robot config has no ee_position stream")
+    cut = feature_slices(robot, goal=False).get("ee_position")
+    if cut is None:
+        raise SystemExit("the model's robot config has no ee_position stream")
+    return cut
 
 
 @torch.no_grad()
@@ -86,11 +98,77 @@ def model_floor(model, data: Sequences, filter_steps: int, horizons=(1, 5, 10)) 
             "static_cm": {str(h): _stats(np.array(v)) for h, v in static.items()}}
 
 
+EQ316_ACTION_WEIGHTS = (0.25, 1.0)  # eq. 3.16: 0.25 |u_t|^2 + |u_t - u_{t-1}|^2 (normalised actions)
+
+
+def _action_terms(u: torch.Tensor, u_prev: torch.Tensor) -> torch.Tensor:
+    a, b = EQ316_ACTION_WEIGHTS
+    return a * (u**2).sum(-1) + b * ((u - u_prev) ** 2).sum(-1)
+
+
+@torch.no_grad()
+def reward_head(model, data: Sequences) -> dict:
+    """The reward head against the recorded rewards on ``data``: all of it and its
+    goal-distance part (both with eq. 3.16's action terms of the recorded actions added back)."""
+    z, g, _, last = filtered_start_states(model, data)
+    k = getattr(model.params, "init_steps", 1)
+    u = torch.from_numpy(np.concatenate([ui[k - 1 :] for ui in data.u]))
+    r = torch.from_numpy(np.concatenate([ri[k - 1 :] for ri in data.r]))
+    head = model.reward(z, u, g, last)
+    act = _action_terms(u, last)
+    corr = lambda a, b: round(float(np.corrcoef(a.numpy(), b.numpy())[0, 1]), 3)
+    rmse = lambda a, b: round(float(((a - b) ** 2).mean().sqrt()), 3)
+    return {"steps": len(r), "reward_corr": corr(head, r), "reward_rmse": rmse(head, r), "reward_std": round(float(r.std()), 3),
+            "action_terms_share_of_variance": round(float(act.var() / r.var()), 3),
+            "goal_part_corr": corr(head + act, r + act), "goal_part_rmse": rmse(head + act, r + act),
+            "goal_part_std": round(float((r + act).std()), 3)}
+
+
+@torch.no_grad()
+def reaching_controller(model_path: str, episodes: int, gain: float, seed: int = 7) -> dict:
+    """A joint-space P controller towards the env's IK goal joint angles, in the env and its
+    actions open loop in the model (``imagine_rollout`` with ``commands``, eq. 3.16 scored
+    by the model's decoded states: ``reward=decoded``)."""
+    model, meta = load_model(model_path)
+    model.eval()
+    robot = meta.robot
+    norm = Normaliser(robot)
+    agent = MBACAgent(model, MBACParams(hidden=1, layers=1), reward_fn=reward_function(MBACParams(reward="decoded"), "panda-sim", robot))
+    cut, goal_cut = _ee_slice(robot), feature_slices(robot, goal=True)["goal_position"]
+    env = make_env("panda-sim", robot_config=robot)
+    real, imagined, ret_env, ret_model = [], [], [], []
+    for i in range(episodes):
+        env_seed, _ = episode_seeds(seed, i)
+        obs, _ = env.reset(seed=env_seed)
+        x0 = torch.as_tensor(norm.flatten(obs, goal=False), dtype=torch.float32)[None]
+        g = torch.as_tensor(norm.flatten(obs, goal=True), dtype=torch.float32)[None]
+        us, total = [], 0.0
+        for _ in range(env.unwrapped.episode_steps):
+            u = np.clip(gain * (env.unwrapped.goal_joint_angles - obs["joint_angles"]), -0.6, 0.6)
+            us.append(norm.normalise_action(u))
+            obs, r, term, trunc, info = env.step(u)
+            total += r
+            if term or trunc:
+                break
+        belief = model.filter_step(model.initial_belief(1), torch.zeros(1, model.act_dim), x0)
+        cmd = torch.as_tensor(np.array(us), dtype=torch.float32)[None]
+        states, _, rewards, _ = imagine_rollout(agent, belief.state, g, len(us), commands=cmd, model_noise=False)
+        d = (model.decode(states[:, -1])[0][..., cut] - g[:, goal_cut]).norm(dim=-1)
+        real.append(info["position_error"] * 100)
+        imagined.append(float(d[0]) * 100)
+        ret_env.append(total)
+        ret_model.append(float(rewards.sum()))
+    env.close()
+    return {"episodes": episodes, "gain": gain, "final_distance_in_env_cm": _stats(np.array(real)),
+            "final_distance_in_model_cm": _stats(np.array(imagined)),
+            "return_in_env": round(float(np.mean(ret_env)), 2), "return_in_model": round(float(np.mean(ret_model)), 2)}
+
+
 @torch.no_grad()
 def imagination_gap(policy_path: str, episodes: int, seed: int = 7) -> dict:
     policy = MBACRuntime.from_checkpoint(policy_path)
     agent, norm = policy.agent, policy.norm
-    cut = _ee_slice(policy.robot_config)
+    cut, goal_cut = _ee_slice(policy.robot_config), feature_slices(policy.robot_config, goal=True)["goal_position"]
     env = make_env("panda-sim", robot_config=policy.robot_config)
     imagined, real = [], []
     for i in range(episodes):
@@ -100,9 +178,8 @@ def imagination_gap(policy_path: str, episodes: int, seed: int = 7) -> dict:
         x = torch.as_tensor(norm.flatten(obs0, goal=False), dtype=torch.float32)[None]
         g = torch.as_tensor(norm.flatten(obs0, goal=True), dtype=torch.float32)[None]
         belief = agent.model.filter_step(agent.model.initial_belief(1), torch.zeros(1, agent.model.act_dim), x)
-        states, *_ = imagine_rollout(agent, belief.state, g, ep.num_steps, policy_noise=False, model_noise=False)
-        ee = norm.denormalise("ee_position", agent.model.decode(states[:, -1])[0][..., cut].numpy())[0]
-        imagined.append(float(np.linalg.norm(ee - obs0["goal_position"]) * 100))
+        d = imagined_goal_distance(agent, belief.state, g, ep.num_steps, cut, goal_cut)  # normalised units: metres
+        imagined.append(float(d[0, -1]) * 100)
         real.append(float(ep.infos["position_error"][-1] * 100))
     env.close()
     return {"episodes": episodes, "final_distance_in_model_cm": _stats(np.array(imagined)),
@@ -116,12 +193,15 @@ def main() -> None:
     ap.add_argument("--policy")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--filter-steps", type=int, default=10)
+    ap.add_argument("--reach-gain", type=float, default=0.4, help="the reaching P controller's gain, (rad/s) per rad")
     args = ap.parse_args()
     torch.set_num_threads(1)
     model, meta = load_model(args.model)
     model.eval()
     data = Sequences.from_datasets([args.data], robot=meta.robot, keep_raw=True)
-    out = {"model": args.model, "data": args.data, "episodes": len(data.ids), **model_floor(model, data, args.filter_steps)}
+    out = {"model": args.model, "data": args.data, "episodes": len(data.ids), **model_floor(model, data, args.filter_steps),
+           "reward_head": reward_head(model, data),
+           "reaching_controller": reaching_controller(args.model, args.episodes, args.reach_gain)}
     if args.policy:
         out["imagination_vs_env"] = imagination_gap(args.policy, args.episodes)
     print(json.dumps(out, indent=2))

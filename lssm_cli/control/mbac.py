@@ -336,7 +336,9 @@ RewardFn = Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]
 """r(decoded next state x (B, obs_dim), goal (B, goal_dim), u_t, u_{t-1}) on normalised quantities."""
 
 
-def _feature_slices(robot: RobotConfig, goal: bool) -> dict[str, slice]:
+def feature_slices(robot: RobotConfig, goal: bool) -> dict[str, slice]:
+    """The columns of each state stream (``goal`` false) or goal stream (true) in the
+    normalised feature vectors."""
     out, i = {}, 0
     for s in robot.streams:
         if s.goal == goal:
@@ -356,7 +358,7 @@ def reward_function(params: MBACParams, env_id: str | None, robot: RobotConfig) 
         fn = None
     if fn is None:
         raise UsageError(f"mbac.reward=decoded: the data's env {env_id!r} defines no feature_reward; use mbac.reward=head")
-    state, goal = _feature_slices(robot, False), _feature_slices(robot, True)
+    state, goal = feature_slices(robot, False), feature_slices(robot, True)
     try:
         fn({n: torch.zeros(1, c.stop - c.start) for n, c in state.items()},
            {n: torch.zeros(1, c.stop - c.start) for n, c in goal.items()}, torch.zeros(1, robot.action_dim), torch.zeros(1, robot.action_dim))
