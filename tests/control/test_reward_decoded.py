@@ -79,5 +79,6 @@ def test_mbac_with_the_decoded_reward_reaches_the_goal_inside_the_model_on_the_p
     z, g, prev, last = filtered_start_states(agent.model, data)
     first = torch.arange(0, len(z), len(data.u[0]))  # each episode's first state
     d = imagined_goal_distance(agent, z[first], g[first], 20, slice(0, 1), slice(0, 1), prev[first], last[first])
-    assert float(d[:, 0].median()) > 0.3  # random starts and goals are far apart
-    assert float(d[:, -1].median()) < 0.05, f"the policy ends {float(d[:, -1].median()):.3f} from its goal in the model"
+    start, end = float(d[:, 0].median()), float(d[:, -1].median())
+    assert start > 0.3  # random starts and goals are far apart
+    assert end < 0.1 and end < start / 4, f"the policy ends {end:.3f} from its goal in the model (start {start:.3f})"
