@@ -74,7 +74,7 @@ def test_printed_configs_hold_every_setting_resolved(inputs):
     assert set(fit["train"]) == set(FitConfig().resolve()[1].model_dump())
     loop = json.loads(invoke("train", "--env", "panda-sim", "--out", inputs / "run", "--print-config", "--json").stdout)
     assert set(loop) == {"loop", "model", "train", "mbac"} and loop["loop"]["env_steps"] == 60000
-    assert loop["mbac"]["horizon"] == 5 and loop["mbac"]["critic"] == "value" and "policy" not in loop["loop"]
+    assert loop["mbac"]["horizon"] == 10 and loop["mbac"]["reward"] == "decoded" and loop["mbac"]["critic"] == "value" and "policy" not in loop["loop"]
     explore = json.loads(invoke("explore", "--env", CHAIN, "--out", inputs / "e.h5", "--horizon", 2, "--print-config", "--json").stdout)
     assert explore["explorer"]["horizon"] == 2 and explore["explorer"]["seed"] is None  # drawn when the run starts
 
