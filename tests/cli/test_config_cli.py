@@ -74,7 +74,7 @@ def test_printed_configs_hold_every_setting_resolved(inputs):
     assert set(fit["train"]) == set(FitConfig().resolve()[1].model_dump())
     loop = json.loads(invoke("train", "--env", "panda-sim", "--out", inputs / "run", "--print-config", "--json").stdout)
     assert set(loop) == {"loop", "model", "train", "mbac"} and loop["loop"]["env_steps"] == 60000
-    assert loop["mbac"]["horizon"] == 5 and loop["mbac"]["critic"] == "value" and "policy" not in loop["loop"]
+    assert loop["mbac"]["horizon"] == 10 and loop["mbac"]["reward"] == "decoded" and loop["mbac"]["critic"] == "value" and "policy" not in loop["loop"]
     explore = json.loads(invoke("explore", "--env", CHAIN, "--out", inputs / "e.h5", "--horizon", 2, "--print-config", "--json").stdout)
     assert explore["explorer"]["horizon"] == 2 and explore["explorer"]["seed"] is None  # drawn when the run starts
 
@@ -87,9 +87,9 @@ def test_the_drones_tuning_comes_with_its_data_or_env(inputs):
 
     drone = mbac("fit-policy", inputs / "m.ckpt", "--data", inputs / "drone.h5", "--out", inputs / "p.ckpt")
     panda = mbac("fit-policy", inputs / "m.ckpt", "--data", inputs / "d.h5", "--out", inputs / "p.ckpt")
-    assert drone["env_preset"] == "drone" and panda["env_preset"] is None
+    assert drone["env_preset"] == "drone" and panda["env_preset"] == "panda"
     assert (drone["mbac"]["prev_actions"], drone["mbac"]["ramp"], drone["mbac"]["horizon"], drone["mbac"]["batch_size"]) == (2, 8, 10, 128)
-    assert (panda["mbac"]["prev_actions"], panda["mbac"]["horizon"], panda["mbac"]["batch_size"]) == (0, 5, 64)
+    assert (panda["mbac"]["prev_actions"], panda["mbac"]["horizon"], panda["mbac"]["batch_size"], panda["mbac"]["reward"]) == (0, 10, 64, "decoded")
     loop = mbac("train", "--env", "drone-sim", "--out", inputs / "run", "--set", "mbac.batch_size=32")
     assert loop["mbac"]["prev_actions"] == 2 and loop["mbac"]["action_range"] == "data" and loop["mbac"]["batch_size"] == 32
 
