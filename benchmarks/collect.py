@@ -5,8 +5,9 @@ Run: python benchmarks/collect.py [--episodes N] [--env panda-sim] [--ray]
 Baselines measured in the same run: for panda-sim, raw pybullet stepping the same Panda
 (24 physics steps at 240 Hz under velocity control per control step, joint states and the
 end-effector pose read back, a reset of the joints every 50 steps: the physics alone);
-a bare env loop (random actions, no dataset) and one worker. Prints steps/s (wall clock
-and per CPU-second, the steadier figure on a shared machine) and ratios, with the load.
+a bare env loop (random actions, no dataset) and one worker. Prints steps/s and ratios,
+with the load (raw pybullet against the bare loop also per CPU-second, the steadier figure
+on a shared machine).
 ``--ray`` adds `collect --ray` on a local Ray instance of 2 CPUs (its start-up, printed
 apart, is not in the rate).
 """

@@ -18,6 +18,7 @@ from lssm_cli.cli.common import (
     stderr,
 )
 from lssm_cli.config import tree
+from lssm_cli.errors import UsageError
 from lssm_cli.outputs import check_output, output_lock
 from lssm_cli.report.settings import ReportParams, report_tree
 
@@ -48,7 +49,7 @@ def report(
         print_config({"report": params.model_dump()}, json_out)
         return
     if not paths:
-        raise typer.BadParameter("give at least one PATH", param_hint="PATHS")
+        raise UsageError("give at least one PATH (a dataset, checkpoint, explore run or train run folder)")
     check_output(out, [*paths, *(data or [])], "overwrite" if overwrite else "create", what="report")
     from lssm_cli.report.build import build_report, write_report  # torch: imported by the command, not by --help
 

@@ -9,6 +9,7 @@ import typer
 
 from lssm_cli.cli.common import COUNT_MAX, handle_errors, print_json, stderr
 from lssm_cli.config.loader import load_model
+from lssm_cli.errors import LssmError
 from lssm_cli.outputs import check_output, output_lock
 
 
@@ -27,21 +28,25 @@ def sweep(
     the evaluation; pruning on fit-model's metrics. Rerun to resume (a killed sweep loses no
     trial); best-model.yaml (and best-policy.yaml) hold the best trial's settings for --config.
     Needs the sweep extra (pip install 'lssm\\[sweep]')."""
-    from lssm_cli.run.sweep import JOURNAL, Sweep, SweepConfig, check_resumable, summary
+    from lssm_cli.run.sweep import JOURNAL, Sweep, SweepConfig, check_resumable, check_sweep_folder, summary
 
     settings = load_model(SweepConfig, config)
-    check_output(out, [config], "update", what="sweep folder", directory=True, parents=True)
+    out = out.resolve()  # the stages run in the sweep file's folder
+    check_output(out, [config, *settings.inputs(config.resolve().parent)], "overwrite" if overwrite else "update",
+                 what="sweep folder", directory=True, parents=True)
     with output_lock(out):
         if overwrite and out.exists():
+            check_sweep_folder(out)
             shutil.rmtree(out)
         out.mkdir(parents=True, exist_ok=True)
         if not overwrite:
             check_resumable(settings, out)
         resumed = (out / JOURNAL).exists()
 
-        def on_trial(number: int, state: str, value: float | None) -> None:
+        def on_trial(number: int, state: str, value: float | None, error: str | None) -> None:
             if not quiet:
-                stderr.print(f"trial {number}: {state}" + (f", {settings.objective} = {value:.6g}" if value is not None else ""))
+                stderr.print(f"trial {number}: {state}" + (f", {settings.objective} = {value:.6g}" if value is not None else "")
+                             + (f": {error}" if error else ""))
 
         run = Sweep(settings, config.resolve().parent, out, on_trial)
         if resumed and not quiet:
@@ -54,3 +59,5 @@ def sweep(
         best = result["best"]
         stderr.print(f"{result['trials']} trials -> {out}" + (
             f"; best: trial {best['trial']}, {settings.objective} = {best['value']:.6g} ({out / 'best-model.yaml'})" if best else "; no trial completed"))
+    if result["best"] is None:
+        raise LssmError(f"no trial of the sweep completed; each trial's stage logs are in {out}/trial-*/")

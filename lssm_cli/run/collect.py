@@ -11,7 +11,8 @@ from __future__ import annotations
 import multiprocessing as mp
 import time
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
@@ -126,23 +127,30 @@ class RayEpisodes:
     Ray instance at ``address`` (``local``: a new local one, ``auto``: the cluster
     ``RAY_ADDRESS`` or ``ray start`` names) or on one already initialised; ``actors``
     (default: the CPUs Ray offers) at most. A worker process that dies is restarted and
-    its episode run again (Ray's ``max_restarts``, ``max_task_retries``): the same episode,
-    as it is seeded from its index. Needs the ``ray`` extra."""
+    its episode run again (Ray's ``max_restarts``, ``max_task_retries``, at most
+    ``RAY_RETRIES`` times): the same episode, as it is seeded from its index. An error
+    inside an episode reaches the driver as one ``LssmError``. A policy checkpoint is passed
+    by its absolute path: on a cluster it must exist at that path on every node. Needs the
+    ``ray`` extra."""
+
+    RAY_RETRIES = 3
 
     def __init__(self, spec: CollectSpec, address: str = "local", actors: int | None = None):
         try:
             import ray
         except ImportError:
             raise MissingExtraError("--ray", "ray") from None
+        if Path(spec.policy).exists():
+            spec = replace(spec, policy=str(Path(spec.policy).resolve()))
         self.ray, self.spec, self.started = ray, spec, not ray.is_initialized()
         if self.started:
             try:
-                ray.init(address=None if address == "local" else address, include_dashboard=False,
+                ray.init(address=address, include_dashboard=False,
                          log_to_driver=False, configure_logging=False)
             except (ConnectionError, ValueError, RuntimeError) as e:
                 raise LssmError(f"--ray {address}: cannot reach Ray: {e}") from None
         self.size = actors or max(int(ray.available_resources().get("CPU", 1)), 1)
-        self.remote = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=-1)(_Worker)
+        self.remote = ray.remote(num_cpus=1, max_restarts=self.RAY_RETRIES, max_task_retries=self.RAY_RETRIES)(_Worker)
         self.actors: list[Any] = []
 
     def episodes(self, indices: range) -> Iterator[Episode]:
@@ -162,13 +170,26 @@ class RayEpisodes:
                 while want not in done:
                     ready, _ = ray.wait(list(pending), num_returns=1)
                     i, actor = pending.pop(ready[0])
-                    done[i] = ray.get(ready[0])
+                    done[i] = self._get(ready[0], i)
                     submit(actor)
                 yield done.pop(want)
         finally:
             for actor in self.actors:
                 ray.kill(actor, no_restart=True)
             self.actors = []
+
+    def _get(self, ref, index: int) -> Episode:
+        """The episode behind ``ref``; Ray's multi-line errors as one ``LssmError``."""
+        exc = self.ray.exceptions
+        try:
+            return self.ray.get(ref)
+        except exc.RayTaskError as e:
+            cause = e.cause
+            if isinstance(cause, LssmError):
+                raise cause from None
+            raise LssmError(f"episode {index}: {type(cause).__name__}: {' '.join(str(cause).split())}") from None
+        except exc.RayActorError:
+            raise LssmError(f"episode {index}: its Ray worker died {self.RAY_RETRIES + 1} times") from None
 
     def close(self) -> None:
         if self.started and self.ray.is_initialized():

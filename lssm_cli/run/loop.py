@@ -92,10 +92,15 @@ def run_loop(
     params.mbac(env_id)
     out.mkdir(parents=True, exist_ok=True)
     with output_lock(out):
-        return _run(env_id, out, params, seed, on_event, env_steps, on_progress, t0)
+        env = make_env(env_id)  # one env for every collection and evaluation (each episode starts from its seed)
+        try:
+            return _run(env, env_id, out, params, seed, on_event, env_steps, on_progress, t0)
+        finally:
+            env.close()
 
 
-def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_steps: int | None, on_progress, t0: float) -> dict[str, Any]:
+def _run(env, env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_steps: int | None, on_progress,
+         t0: float) -> dict[str, Any]:
     state_file = out / "loop.json"
     state: dict[str, Any] = {"env": env_id, "seed": seed, "params": None, "config": None, "cycle": 0, "collect_until": None}
     if state_file.exists():
@@ -114,7 +119,6 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
 
     save_state()
     robot = default_robot_config(env_id)
-    env = make_env(env_id)  # one env for every collection and evaluation (each episode starts from its seed)
     episode_steps = int(getattr(env.unwrapped, "episode_steps", 50))
     data, model_ckpt, policy_ckpt = out / "data.h5", out / "model.ckpt", out / "policy.ckpt"
     metrics = MetricsLog(out / "metrics.jsonl")
@@ -165,43 +169,40 @@ def _run(env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_st
     relabel = fit_config.resolve()[1].relabel_goals > 0  # keep the raw episodes for it
     hindsight = params.mbac(env_id).hindsight_goals > 0  # and for this
     seqs = Sequences.from_datasets([data], robot=model_robot, keep_raw=relabel or hindsight)
-    try:
-        while True:
-            steps_now = read_header(data).total_steps
-            buffer = seqs.latest(params.buffer_capacity)
-            model_target = params.initial_model_steps + (cycle + 1) * params.iterations
-            if model_step < model_target:
-                fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists(), data=buffer,
-                    on_step=progress(f"cycle {cycle}: fit model", model_target), make_relabeller=env_relabeller)
-                model_step = model_target
-            policy_target = (cycle + 1) * params.iterations
-            fit_policy(model_ckpt, [data], policy_ckpt, policy_target, preset=params.policy_preset,
-                       overrides=params.policy, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,
-                       data=buffer, on_step=progress(f"cycle {cycle}: fit policy", policy_target))
-            line: dict[str, Any] = {"cycle": cycle, "env_steps": steps_now, "model_step": model_target, "policy_step": policy_target}
-            logged = state.get("logged") or {}
-            if logged.get("cycle") == cycle and logged.get("env_steps") == steps_now:
-                line = logged  # a rerun after this cycle's record: not evaluated or logged again
-            else:
-                due = cycle == 0 or steps_now // params.eval_every > (steps_now - params.collect_steps) // params.eval_every
-                if due or steps_now >= params.env_steps:
-                    summary, _ = evaluate_policy(MBACRuntime.from_checkpoint(policy_ckpt), env, params.eval_episodes, seed=10_000 + seed,
-                                                 on_episode=progress(f"cycle {cycle}: evaluate", params.eval_episodes))
-                    line["eval_return_mean"] = summary["return_mean"]
-                emit(line)
-            last = line
-            if steps_now >= params.env_steps:
-                break
-            remaining = _episodes_for(params.env_steps - steps_now, episode_steps)  # the last collection: what is left
-            state["collect_until"] = episodes_in_data() + min(per_collect, remaining)
-            save_state()
-            collect_until(str(policy_ckpt), state["collect_until"], f"cycle {cycle}: collect (policy)")
-            seqs.extend_from(data)
-            cycle += 1
-            state.update(cycle=cycle, collect_until=None)
-            save_state()
-    finally:
-        env.close()
+    while True:
+        steps_now = read_header(data).total_steps
+        buffer = seqs.latest(params.buffer_capacity)
+        model_target = params.initial_model_steps + (cycle + 1) * params.iterations
+        if model_step < model_target:
+            fit([data], model_ckpt, fit_config, model_target, seed=seed, resume=model_ckpt.exists(), data=buffer,
+                on_step=progress(f"cycle {cycle}: fit model", model_target), make_relabeller=env_relabeller)
+            model_step = model_target
+        policy_target = (cycle + 1) * params.iterations
+        fit_policy(model_ckpt, [data], policy_ckpt, policy_target, preset=params.policy_preset,
+                   overrides=params.policy, seed=seed, resume=policy_ckpt.exists(), refresh_model=True,
+                   data=buffer, on_step=progress(f"cycle {cycle}: fit policy", policy_target))
+        line: dict[str, Any] = {"cycle": cycle, "env_steps": steps_now, "model_step": model_target, "policy_step": policy_target}
+        logged = state.get("logged") or {}
+        if logged.get("cycle") == cycle and logged.get("env_steps") == steps_now:
+            line = logged  # a rerun after this cycle's record: not evaluated or logged again
+        else:
+            due = cycle == 0 or steps_now // params.eval_every > (steps_now - params.collect_steps) // params.eval_every
+            if due or steps_now >= params.env_steps:
+                summary, _ = evaluate_policy(MBACRuntime.from_checkpoint(policy_ckpt), env, params.eval_episodes, seed=10_000 + seed,
+                                             on_episode=progress(f"cycle {cycle}: evaluate", params.eval_episodes))
+                line["eval_return_mean"] = summary["return_mean"]
+            emit(line)
+        last = line
+        if steps_now >= params.env_steps:
+            break
+        remaining = _episodes_for(params.env_steps - steps_now, episode_steps)  # the last collection: what is left
+        state["collect_until"] = episodes_in_data() + min(per_collect, remaining)
+        save_state()
+        collect_until(str(policy_ckpt), state["collect_until"], f"cycle {cycle}: collect (policy)")
+        seqs.extend_from(data)
+        cycle += 1
+        state.update(cycle=cycle, collect_until=None)
+        save_state()
     files = {"data": data, "model": model_ckpt, "policy": policy_ckpt, "metrics": out / "metrics.jsonl", "state": state_file}
     return {"run": str(out), "env": env_id, "budget": params.env_steps, **{k: v for k, v in last.items() if k != "time"},
             "seconds": round(time.perf_counter() - t0, 2), "files": {k: str(v) for k, v in files.items()}}

@@ -29,6 +29,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from lssm_cli.errors import LssmError, MissingExtraError, UsageError
+from lssm_cli.outputs import write_atomic
 
 STUDY = "lssm-sweep"
 JOURNAL = "journal.log"
@@ -43,10 +44,10 @@ class Param(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    low: float | None = Field(None, description="Lower bound of a range (integers: an int range).")
-    high: float | None = Field(None, description="Upper bound of a range (inclusive).")
+    low: int | float | None = Field(None, description="Lower bound of a range (both bounds written as integers, 0 not 0.0: an int range).")
+    high: int | float | None = Field(None, description="Upper bound of a range (inclusive).")
     log: bool = Field(False, description="Sample the range on a log scale.")
-    step: float | None = Field(None, description="Step of the range (none: continuous for floats, 1 for ints).")
+    step: int | float | None = Field(None, description="Step of the range (none: continuous for floats, 1 for ints).")
     choices: list[Any] | None = Field(None, description="Values to choose from, instead of a range.")
 
     @model_validator(mode="after")
@@ -83,6 +84,11 @@ class SweepConfig(BaseModel):
     direction: Literal["minimize", "maximize"] = Field("minimize", description="Minimise or maximise the objective.")
     prune: Prune | None = Field(None, description="Pruning on fit-model's metrics (none: no pruning).")
     seed: int = Field(0, ge=0, description="Seed of the sampler (Optuna's TPE).")
+
+    def inputs(self, root: Path) -> list[Path]:
+        """The files the stages read: the arguments that name an existing path (from ``root``)."""
+        args = _args(self.fit_model) + _args(self.fit_policy) + _args(self.evaluate)
+        return [root / a for a in args if not a.startswith("-") and (root / a).exists()]
 
     @model_validator(mode="after")
     def _known_sections(self) -> "SweepConfig":
@@ -161,12 +167,6 @@ def lssm_command(*args: str) -> list[str]:
     return [sys.executable, "-c", LAUNCH, str(os.getpid()), *PROGRAM, *args]
 
 
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _optuna():
     try:
         import optuna
@@ -177,15 +177,15 @@ def _optuna():
 
 class Sweep:
     """The sweep ``config`` (read from the folder ``root``) in the folder ``out``; ``on_trial``
-    hears of each finished trial (its number, state name and value)."""
+    hears of each finished trial (its number, state name, value and a failed stage's error)."""
 
-    def __init__(self, config: SweepConfig, root: Path, out: Path, on_trial: Callable[[int, str, float | None], None] | None = None):
+    def __init__(self, config: SweepConfig, root: Path, out: Path, on_trial: Callable[[int, str, float | None, str | None], None] | None = None):
         self.config, self.root, self.out, self.on_trial = config, root, out, on_trial
         optuna = _optuna()
         from optuna.storages import JournalStorage
         from optuna.storages.journal import JournalFileBackend
 
-        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        optuna.logging.set_verbosity(optuna.logging.ERROR)  # a failed trial is one line of ours
         out.mkdir(parents=True, exist_ok=True)
         storage = JournalStorage(JournalFileBackend(str(out / JOURNAL)))
         prune = config.prune
@@ -196,7 +196,7 @@ class Sweep:
         self.optuna = optuna
         recorded = out / "sweep.json"
         if not recorded.exists():
-            _write(recorded, json.dumps(config.model_dump(mode="json"), indent=2) + "\n")
+            write_atomic(recorded, json.dumps(config.model_dump(mode="json"), indent=2) + "\n")
 
     def recover(self) -> int:
         """Trials an interrupted driver left (running when it was killed, or stopped by
@@ -242,7 +242,7 @@ class Sweep:
         for path, p in self.config.space.items():
             if p.choices is not None:
                 values[path] = trial.suggest_categorical(path, p.choices)
-            elif float(p.low).is_integer() and float(p.high).is_integer() and (p.step is None or float(p.step).is_integer()):
+            elif isinstance(p.low, int) and isinstance(p.high, int) and (p.step is None or isinstance(p.step, int)):
                 values[path] = trial.suggest_int(path, int(p.low), int(p.high), step=int(p.step or 1), log=p.log)
             else:
                 values[path] = trial.suggest_float(path, p.low, p.high, step=p.step, log=p.log)
@@ -250,7 +250,7 @@ class Sweep:
 
     def _trial(self, trial: Any) -> float:
         trial_dir = self.out / f"trial-{trial.number:04d}"
-        state, value = "fail", None
+        state, value, error = "fail", None, None
         try:
             values = self._suggest(trial)
             if trial_dir.exists():
@@ -265,7 +265,8 @@ class Sweep:
             state = "pruned"
             raise
         except StageFailed as e:
-            trial.set_user_attr("error", str(e))
+            error = str(e)
+            trial.set_user_attr("error", error)
             raise
         except BaseException:  # a kill of the driver: the rerun repeats this trial
             trial.set_user_attr("interrupted", True)
@@ -273,7 +274,7 @@ class Sweep:
             raise
         finally:
             if self.on_trial is not None and state != "interrupted":
-                self.on_trial(trial.number, state, value)
+                self.on_trial(trial.number, state, value, error)
 
     def _stage(self, trial: Any, trial_dir: Path, name: str, args: list[str]) -> str:
         """Run one stage; its stdout. Reports the fit's metrics and kills it when pruned."""
@@ -338,10 +339,10 @@ class Sweep:
             else:
                 config = resolved["mbac"]
             path = self.out / ("best-model.yaml" if name == "fit-model" else "best-policy.yaml")
-            _write(path, yaml.safe_dump(config, sort_keys=False))
+            write_atomic(path, yaml.safe_dump(config, sort_keys=False))
             written[name] = str(path)
         summary = {"trial": best.number, "value": best.value, "params": best.params, "configs": written}
-        _write(self.out / "best.json", json.dumps(summary, indent=2) + "\n")
+        write_atomic(self.out / "best.json", json.dumps(summary, indent=2) + "\n")
         return summary
 
     def _resolved(self, name: str, args: list[str]) -> dict[str, Any]:
@@ -364,6 +365,12 @@ def summary(sweep: Sweep) -> dict[str, Any]:
     best = sweep.best()
     return {"out": str(sweep.out), "trials": len(sweep.finished()), "states": counts,
             "best": None if best is None else {"trial": best.number, "value": best.value, "params": best.params}}
+
+
+def check_sweep_folder(out: Path) -> None:
+    """``--overwrite`` removes only a sweep folder (one with ``sweep.json`` or the journal) or an empty one."""
+    if out.is_dir() and any(out.iterdir()) and not ((out / "sweep.json").exists() or (out / JOURNAL).exists()):
+        raise UsageError(f"{out}: not a sweep folder (no sweep.json); --overwrite removes only a sweep's folder")
 
 
 def check_resumable(config: SweepConfig, out: Path) -> None:

@@ -297,6 +297,7 @@ case("fit-model-out-is-hardlinked-input", "fit-model d.h5 --out twin.h5 --overwr
 case("fit-model-out-is-symlinked-input", "fit-model d.h5 --out alias.h5 --overwrite", 2, "alias.h5", **{"alias.h5": _symlink_to("d.h5")})
 case("report-out-is-hardlinked-input", "report d.h5 m.ckpt --out twin.html --overwrite", 2, "twin.html", **{"twin.html": _hardlink_to("m.ckpt")})
 case("report-out-is-symlinked-input", "report d.h5 --out alias.html --overwrite", 2, "alias.html", **{"alias.html": _symlink_to("d.h5")})
+case("report-no-path", "report --out r.html", 2, "at least one PATH")
 case("fit-model-out-missing-dir", "fit-model d.h5 --out nowhere/o.ckpt", 2, "nowhere")
 case("fit-model-resume-and-overwrite", "fit-model d.h5 --out m.ckpt --resume --overwrite", 2, "")
 case("fit-model-extra-without-resume", "fit-model d.h5 --out o.ckpt --extra-steps 5", 2, "resume")

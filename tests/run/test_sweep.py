@@ -41,7 +41,7 @@ def trials_of(sweep):
 
 def test_a_sweep_runs_its_trials_scores_the_objective_and_writes_the_best_config(tmp_path, fake):
     seen = []
-    sweep = Sweep(config(), tmp_path, tmp_path / "sw", lambda n, state, v: seen.append((n, state, v)))
+    sweep = Sweep(config(), tmp_path, tmp_path / "sw", lambda n, state, v, error: seen.append((n, state, v)))
     assert sweep.run(3) == 3
     done = trials_of(sweep)
     assert [t.state.name for t in done] == ["COMPLETE"] * 3 and [s[:2] for s in seen] == [(i, "complete") for i in range(3)]
@@ -207,3 +207,50 @@ def test_lssm_sweep_prints_a_line_per_trial_resumes_and_refuses_another_config(t
     assert refused.exit_code == 2 and "holds a sweep of another config" in refused.stderr
     fresh = runner.invoke(app, ["sweep", str(cfg), "--trials", "1", "--out", str(tmp_path / "sw"), "--overwrite", "--json"])
     assert fresh.exit_code == 0 and json.loads(fresh.stdout)["trials"] == 1
+
+
+def test_a_range_with_float_bounds_is_sampled_as_floats_and_one_of_ints_as_ints(tmp_path, fake):
+    cfg = SweepConfig.model_validate(yaml.safe_load(
+        "fit_model: d.h5\nevaluate: --data d.h5\nobjective: model.mse.5\n"
+        "space: {train.relabel_goals: {low: 0.0, high: 1.0}, model.z_dim: {low: 1, high: 9}}\n"))
+    sweep = Sweep(cfg, tmp_path, tmp_path / "sw")
+    drawn = [sweep._suggest(sweep.study.ask()) for _ in range(5)]
+    assert all(isinstance(v["model.z_dim"], int) for v in drawn)
+    assert all(isinstance(v["train.relabel_goals"], float) for v in drawn)
+    assert len({v["train.relabel_goals"] for v in drawn}) == 5  # not only 0 and 1
+
+
+def test_lssm_sweep_with_a_relative_out_and_the_file_elsewhere_runs_and_overwrite_keeps_inputs(tmp_path, fake, monkeypatch):
+    from typer.testing import CliRunner
+
+    from lssm_cli.cli.main import app
+
+    (tmp_path / "cfgs").mkdir()
+    (tmp_path / "cfgs" / "d.h5").write_bytes(b"data")
+    cfg = tmp_path / "cfgs" / "sw.yaml"
+    cfg.write_text(yaml.safe_dump(config().model_dump(mode="json")))
+    monkeypatch.chdir(tmp_path)
+    runner = CliRunner()
+    ran = runner.invoke(app, ["sweep", "cfgs/sw.yaml", "--trials", "1", "--out", "sw"])
+    assert ran.exit_code == 0 and "trial 0: complete" in ran.stderr, ran.output
+    for out in ("cfgs", "."):  # a folder holding the sweep file or its data is never removed
+        refused = runner.invoke(app, ["sweep", "cfgs/sw.yaml", "--trials", "1", "--out", out, "--overwrite"])
+        assert refused.exit_code == 2 and refused.stderr.count("\n") == 1, refused.output
+    assert cfg.exists() and (tmp_path / "cfgs" / "d.h5").read_bytes() == b"data"
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "keep.txt").write_text("x")
+    refused = runner.invoke(app, ["sweep", "cfgs/sw.yaml", "--trials", "1", "--out", "other", "--overwrite"])
+    assert refused.exit_code == 2 and "not a sweep folder" in refused.stderr and (tmp_path / "other" / "keep.txt").exists()
+
+
+def test_a_sweep_where_no_trial_completes_fails_in_one_line_naming_the_reason(tmp_path, fake):
+    from typer.testing import CliRunner
+
+    from lssm_cli.cli.main import app
+
+    cfg = tmp_path / "sw.yaml"
+    cfg.write_text(yaml.safe_dump(config(space={"model.z_dim": {"choices": [0]}}).model_dump(mode="json")))
+    res = CliRunner().invoke(app, ["sweep", str(cfg), "--trials", "1", "--out", str(tmp_path / "sw")])
+    assert res.exit_code == 1 and "trial 0: fail: evaluate exited 1: error: z_dim 0 fails" in res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith("error: no trial of the sweep completed")
+    assert "Traceback" not in res.stderr and "[W " not in res.stderr
