@@ -34,6 +34,7 @@ def train(
     env_steps: Optional[int] = field_option(LoopParams.model_fields["env_steps"], "--env-steps", max=COUNT_MAX, note="A resumed run keeps its own unless given (it may raise its budget)."),
     set_: Optional[list[str]] = set_option("loop.collect_steps=200, loop.iterations=100, loop.initial_policy=pid, loop.robot=config.yaml, mbac.horizon=10, model.z_dim=16, train.relabel_goals=0.5"),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=SEED_MAX, show_default="0", help="Seed of every random draw (a resumed run keeps its own)."),
+    ray: Optional[str] = typer.Option(None, "--ray", metavar="ADDRESS", help="Collect as Ray actors on one Ray instance: local (a new local one), auto (the running cluster) or HOST:PORT. Same data as without; not saved with the run (give it again when resuming). Needs pip install 'lssm\\[ray]'."),
     print_config_: bool = print_config_option(),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout: the last cycle's metrics line (env_steps, model_step, policy_step, eval_return_mean), budget, seconds and files."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar, per-cycle messages or summary."),
@@ -71,7 +72,7 @@ def train(
         def on_progress(phase: str, done: int, total: int) -> None:
             bar.update(task, description=phase, completed=done, total=total)
 
-        summary = run_loop(env, out, params, seed=seed or 0, on_event=on_event, env_steps=env_steps, on_progress=on_progress)
+        summary = run_loop(env, out, params, seed=seed or 0, on_event=on_event, env_steps=env_steps, on_progress=on_progress, ray=ray)
     if json_out:
         print_json(summary)
     elif not quiet:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import time
 from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Optional
@@ -122,6 +123,37 @@ def _work(index: int) -> Episode:
     return _WORKER.episode(index)
 
 
+def ray_connect(address: str) -> tuple[Any, bool]:
+    """The ``ray`` module, initialised at ``address`` (``local``, ``auto``, ``HOST:PORT``)
+    unless it already is, and whether this call started it. Needs the ``ray`` extra."""
+    try:
+        import ray
+    except ImportError:
+        raise MissingExtraError("--ray", "ray") from None
+    if ray.is_initialized():
+        return ray, False
+    try:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    except (ConnectionError, ValueError, RuntimeError) as e:
+        raise LssmError(f"--ray {address}: cannot reach Ray: {' '.join(str(e).split())}") from None
+    return ray, True
+
+
+@contextmanager
+def ray_session(address: str | None) -> Iterator[None]:
+    """Ray initialised at ``address`` for the block, so that every collection in it shares
+    one instance (shut down at the end if the block started it); none: nothing."""
+    if address is None:
+        yield
+        return
+    ray, started = ray_connect(address)
+    try:
+        yield
+    finally:
+        if started and ray.is_initialized():
+            ray.shutdown()
+
+
 class RayEpisodes:
     """Episodes computed by Ray actors, each holding one env and policy (``_Worker``), on the
     Ray instance at ``address`` (``local``: a new local one, ``auto``: the cluster
@@ -136,19 +168,10 @@ class RayEpisodes:
     RAY_RETRIES = 3
 
     def __init__(self, spec: CollectSpec, address: str = "local", actors: int | None = None):
-        try:
-            import ray
-        except ImportError:
-            raise MissingExtraError("--ray", "ray") from None
         if Path(spec.policy).exists():
             spec = replace(spec, policy=str(Path(spec.policy).resolve()))
-        self.ray, self.spec, self.started = ray, spec, not ray.is_initialized()
-        if self.started:
-            try:
-                ray.init(address=address, include_dashboard=False,
-                         log_to_driver=False, configure_logging=False)
-            except (ConnectionError, ValueError, RuntimeError) as e:
-                raise LssmError(f"--ray {address}: cannot reach Ray: {e}") from None
+        ray, self.started = ray_connect(address)
+        self.ray, self.spec = ray, spec
         self.size = actors or max(int(ray.available_resources().get("CPU", 1)), 1)
         self.remote = ray.remote(num_cpus=1, max_restarts=self.RAY_RETRIES, max_task_retries=self.RAY_RETRIES)(_Worker)
         self.actors: list[Any] = []

@@ -41,7 +41,7 @@ from lssm_cli.errors import LssmError, UsageError
 from lssm_cli.models.checkpoint import read_checkpoint
 from lssm_cli.models.train import fit
 from lssm_cli.outputs import MetricsLog, output_lock
-from lssm_cli.run.collect import CollectSpec, collect
+from lssm_cli.run.collect import CollectSpec, collect, ray_session
 from lssm_cli.run.policy_eval import evaluate_policy
 from lssm_cli.run.relabel import env_relabeller
 from lssm_cli.run.settings import LoopParams, read_loop_state
@@ -72,6 +72,7 @@ def run_loop(
     on_event: Callable[[dict[str, Any]], None] | None = None,
     env_steps: int | None = None,
     on_progress: Callable[[str, int, int], None] | None = None,
+    ray: str | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) Algorithm 1 in ``out_dir``; returns a summary: the last metrics line
     (``cycle``, ``env_steps``, ``model_step``, ``policy_step``, ``eval_return_mean``) with
@@ -79,7 +80,8 @@ def run_loop(
     keeps its saved settings; ``env_steps`` (when given) sets a new total budget.
     ``on_event(line)`` after each cycle; ``on_progress(phase, done, total)`` while
     collecting (episodes) and fitting (steps). Holds ``output_lock(out_dir)`` from reading
-    the saved state to the last write."""
+    the saved state to the last write. ``ray`` (an address, ``local``): every collection
+    runs as Ray actors on one Ray instance (``run.collect.RayEpisodes``; the same data)."""
     t0 = time.perf_counter()
     env_id = resolve_env_id(env)
     out = Path(out_dir)
@@ -94,13 +96,14 @@ def run_loop(
     with output_lock(out):
         env = make_env(env_id)  # one env for every collection and evaluation (each episode starts from its seed)
         try:
-            return _run(env, env_id, out, params, seed, on_event, env_steps, on_progress, t0)
+            with ray_session(ray):
+                return _run(env, env_id, out, params, seed, on_event, env_steps, on_progress, t0, ray)
         finally:
             env.close()
 
 
 def _run(env, env_id: str, out: Path, params: LoopParams, seed: int, on_event, env_steps: int | None, on_progress,
-         t0: float) -> dict[str, Any]:
+         t0: float, ray: str | None = None) -> dict[str, Any]:
     state_file = out / "loop.json"
     state: dict[str, Any] = {"env": env_id, "seed": seed, "params": None, "config": None, "cycle": 0, "collect_until": None}
     if state_file.exists():
@@ -152,7 +155,8 @@ def _run(env, env_id: str, out: Path, params: LoopParams, seed: int, on_event, e
             spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params={}, seed=seed)
             first = w.num_episodes
             report = progress(phase, missing)
-            collect(w, spec, missing, on_episode=(lambda i, ep: report(i + 1 - first)) if report else None, env=env, policy=pol)
+            where = {"ray": ray} if ray else {"env": env, "policy": pol}  # Ray's actors build their own
+            collect(w, spec, missing, on_episode=(lambda i, ep: report(i + 1 - first)) if report else None, **where)
 
     if "initial_episodes" not in state:  # within the budget; kept, so a resumed run does not add to it
         state["initial_episodes"] = _episodes_for(min(params.initial_steps, params.env_steps), episode_steps)

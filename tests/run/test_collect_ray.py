@@ -88,3 +88,26 @@ def test_without_ray_collecting_on_it_names_the_extra(tmp_path, monkeypatch):
     with pytest.raises(MissingExtraError, match=r"pip install 'lssm\[ray\]'"):
         with DatasetWriter(tmp_path / "d.h5", robot_config=SPEC.robot_config, env_id=ENV, policy="ou", seed=7) as w:
             collect(w, SPEC, 2, ray="local")
+
+
+@pytest.mark.slow
+def test_train_collects_on_ray_with_the_same_data_and_metrics(tmp_path, ray_instance):
+    """``lssm train --ray``: every collection of the loop (random, then the learned policy's)
+    on the Ray instance gives the run the loop gives in one process."""
+    from lssm_cli.run import loop
+
+    params = loop.LoopParams(env_steps=100, initial_steps=60, collect_steps=20, iterations=10, initial_model_steps=20,
+                             eval_every=20, eval_episodes=2)
+    loop.run_loop("point-mass", tmp_path / "local", params)
+    loop.run_loop("point-mass", tmp_path / "ray", params, ray="auto")
+    assert ray_instance.is_initialized()  # the instance it joined is left running
+    assert_same_episodes(tmp_path / "local" / "data.h5", tmp_path / "ray" / "data.h5")
+    assert len(list(load_episodes(tmp_path / "ray" / "data.h5"))) == 5  # 3 random + 2 by the policy
+
+    def cycles(out):
+        import json
+
+        return [{k: v for k, v in r.items() if k not in ("time", "seconds", "steps_per_s")}
+                for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines()) if "cycle" in r]
+
+    assert cycles(tmp_path / "ray") == cycles(tmp_path / "local") and cycles(tmp_path / "ray")
