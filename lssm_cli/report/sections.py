@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from lssm_cli.config.tree import flatten
 from lssm_cli.data.describe import describe_dataset
 from lssm_cli.data.store import DatasetReader
@@ -219,10 +221,29 @@ def model_section(path: Path, params: ReportParams, d: dict[str, Any], data: Seq
         s.notes.append("not evaluated: none of the datasets it was trained on is here; pass data to evaluate it on")
     else:
         _evaluated(s, params, lambda: evaluate(path, datasets, filter_steps=params.filter_steps, horizons=params.horizons, samples=params.samples,
-                                                max_windows=params.max_windows, seed=params.seed, examples=params.predictions > 0),
+                                                max_windows=params.max_windows, seed=params.seed, examples=params.predictions > 0,
+                                                probes=probe_keys(datasets[0], params.probes)),
                    _model_evaluation)
     s.tables.append(_settings_table(s.settings, "hyperparameters (--set names)"))
     return s
+
+
+MAX_AUTO_PROBES = 6
+
+
+def probe_keys(dataset: str | Path, asked: Sequence[str] | None) -> list[str]:
+    """The infos keys to probe: ``asked``, or (None) every per-step scalar the first episode
+    of ``dataset`` records (one value per observation, numbers or flags; ``time`` aside), at
+    most ``MAX_AUTO_PROBES``."""
+    if asked is not None:
+        return list(asked)
+    with DatasetReader(dataset) as r:
+        if not len(r):
+            return []
+        ep = r.episode(0)
+    steps = len(ep.actions) + 1
+    return [k for k, v in ep.infos.items() if k != "time" and np.asarray(v).shape == (steps,)
+            and np.asarray(v).dtype.kind in "biuf"][:MAX_AUTO_PROBES]
 
 
 def _evaluated(s: Section, params: ReportParams, run: Callable[[], Any], record: Callable[[Section, Any, ReportParams], None]) -> None:
@@ -267,7 +288,21 @@ def _model_evaluation(s: Section, r, params: ReportParams) -> None:
     s.summary["evaluation"] = {"split": m["split"], "windows": m["windows"], "mse": m["model"]["mse"], "static_mse": m["static"]["mse"],
                                "mean_mse": mean_mse(m), "calibration": {"within_1std": cal["within_1std"], "within_2std": cal["within_2std"]},
                                "data": m["data"]}
+    if m.get("probes"):
+        _probe_table(s, m["probes"])
     s.summary["_metrics"] = m
+
+
+def _probe_table(s: Section, probes: dict[str, Any]) -> None:
+    """The latent probes (``evaluate.probes``): each info's read-out score per feature set,
+    the raw observation the reference of what the latent adds."""
+    keys = probes["keys"]
+    sets = list(next(iter(keys.values()))["scores"]) if keys else []
+    rows = [[key, e["metric"], *(fmt(e["scores"][f], 3) for f in sets),
+             fmt(e["correlation"]["best"], 3) if "correlation" in e else "-"] for key, e in keys.items()]
+    s.tables.append(Table("latent probes (held-out episodes)", ["info", "score", *(f"from {f}" for f in sets), "best |corr| dim of s"],
+                          rows, note=f"{probes['split']}; R² for quantities, F1 for events; lssm evaluate --probe"))
+    s.summary["probes"] = {key: {"metric": e["metric"], "scores": e["scores"]} for key, e in keys.items()}
 
 
 def policy_section(path: Path, params: ReportParams, d: dict[str, Any], data: Sequence[str | Path] = ()) -> Section:

@@ -4,7 +4,7 @@ as a config tree (``--set``, ``--print-config``): ``report.<setting>``."""
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -26,6 +26,7 @@ class ReportParams(BaseModel):
     seed: int = Field(0, ge=0, le=SEED_MAX, description="Seed of the evaluations (rollout samples, episode seeds).")
     predictions: int = Field(2, ge=0, le=20, description="Model: prediction plots (thesis figures 2.9/3.8), one per evaluation window drawn.")
     trajectories: int = Field(3, ge=0, le=20, description="Episodes drawn per dataset stream, and policy trajectories against their goals.")
+    probes: Optional[list[str]] = Field(None, description="Model: latent probes (lssm evaluate --probe) of these keys of the episodes' infos; none: every per-step scalar info the data records (time aside), at most 6; []: none.")
     figures: Literal["svg", "png"] = Field("svg", description="How figures are embedded: inline SVG, or base64 PNG (smaller for dense plots).")
 
 

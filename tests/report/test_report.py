@@ -138,9 +138,15 @@ def test_a_model_report_holds_curves_kstep_errors_calibration_and_predictions(fi
     assert titles == ["training curves", "k-step prediction error", "calibration", "prediction, episode 0"]  # the first of the split
     assert len(p.figures) == 4
     assert p.tables[:3] == ["validation loss at the checkpoint", "open-loop prediction error (normalised observations)", "RMSE per stream: model / static"]
-    assert p.tables[3].startswith("hyperparameters (--set names)")
+    # the latent probes of every per-step scalar the episodes' infos record (synthetic: random)
+    assert p.tables[3] == "latent probes (held-out episodes)" and p.tables[4].startswith("hyperparameters (--set names)")
+    probes = rep.summary()["inputs"][0]["probes"]
+    assert set(probes) == {"position_error", "collision"} and probes["position_error"]["metric"] == "r2"
+    assert set(probes["position_error"]["scores"]) == {"z", "s", "z,s", "observations"}
     ev = rep.summary()["inputs"][0]["evaluation"]
     assert set(ev["mse"]) == {"1", "3"} and ev["split"]["name"] == "val" and ev["mean_mse"] == pytest.approx(np.mean(list(ev["mse"].values())))
+    none = build_report([files / "long.ckpt"], FAST.model_copy(update={"probes": []}), data=[files / "d.h5"])
+    assert "latent probes (held-out episodes)" not in page(render(none)).tables
 
 
 def test_a_model_not_evaluated_is_described_and_says_so(files, tmp_path):
