@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import importlib
 from pathlib import Path
+from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from lssm_cli.control.pid import PIDGoalParams, PIDParams, make_pid_explorer
 from lssm_cli.control.scripted import POLICIES, make_policy, policy_params
@@ -35,6 +36,17 @@ class LearnedPolicyParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     deterministic: bool = Field(False, description="Act with the policy's mean instead of sampling from it.")
+    planner: Optional[Literal["mppi"]] = Field(None, description="Plan every action in the policy's model (MBAC): mppi, warm-started from the policy (control.planner); none: the policy acts.")
+    planner_settings: dict[str, Any] = Field({}, description="The planner's settings (PlannerParams: samples, horizon, iterations, ...), e.g. {\"samples\": 64}.")
+
+    @field_validator("planner_settings")
+    @classmethod
+    def _known_settings(cls, v: dict[str, Any]) -> dict[str, Any]:
+        if v:
+            from lssm_cli.control.planner import PlannerParams  # torch: only where a planner is set
+
+            PlannerParams(**v)
+        return v
 
 
 def collection_params_model(name: str) -> type[BaseModel]:
@@ -81,7 +93,8 @@ def make_collection_policy(name: str, robot, params: dict | None = None):
     if name in POLICIES:
         return make_policy(name, robot.action_low, robot.action_high, params)
     path = Path(name)
-    policy = load_policy(path, deterministic=policy_params(name, collection_params_model(name), params).deterministic)
+    p = policy_params(name, collection_params_model(name), params)
+    policy = load_policy(path, deterministic=p.deterministic, planner=p.planner, planner_params=p.planner_settings)
     expected = getattr(policy, "robot_config", None)
     if expected is not None and not reads_from(expected, robot):
         raise UsageError(f"{path}: the policy was trained for another robot config")

@@ -149,10 +149,12 @@ def _run(env, env_id: str, out: Path, params: LoopParams, seed: int, on_event, e
         if missing <= 0:
             return
         mode = "append" if data.exists() else "create"
-        pol = make_collection_policy(policy, robot)
+        learned = policy == str(policy_ckpt)
+        settings = params.collect_policy.model_dump(exclude_defaults=True) if learned else {}
+        pol = make_collection_policy(policy, robot, settings)
         with DatasetWriter(data, robot_config=robot, env_id=env_id, policy=pol.name, policy_params=pol.params(), seed=seed, mode=mode,
                            check_existing=False) as w:  # seqs read and validated every episode
-            spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params={}, seed=seed)
+            spec = CollectSpec(env=env_id, robot_config=robot, policy=policy, policy_params=settings, seed=seed)
             first = w.num_episodes
             report = progress(phase, missing)
             where = {"ray": ray} if ray else {"env": env, "policy": pol}  # Ray's actors build their own

@@ -60,6 +60,25 @@ def test_collect_with_the_learned_policy(pipeline):
     assert read_header(d / "d.h5").total_episodes == 21
 
 
+def test_collect_plans_with_mppi_repeatably_and_records_the_planner(pipeline, tmp_path):
+    d, _ = pipeline
+    plan = ["--set", "policy.planner=mppi", "--set", 'policy.planner_settings={"samples": 8, "policy_samples": 2, "elites": 4, "iterations": 1}']
+
+    def run(name, *extra):
+        r = invoke("collect", "--env", "point-mass", "--policy", d / "p.ckpt", "-n", 2, "--out", tmp_path / name, "--seed", 3, "-q", *extra)
+        assert r.exit_code == 0, r.output
+        return [e.actions for e in load_episodes(tmp_path / name)]
+
+    planned, again, pooled, plain = run("a.h5", *plan), run("b.h5", *plan), run("c.h5", "--workers", 2, *plan), run("d.h5")
+    assert all((x == y).all() and (x == z).all() for x, y, z in zip(planned, again, pooled))  # seeded from (seed, i)
+    assert any((x != y).any() for x, y in zip(planned, plain))  # the planner chose other actions than the policy
+    params = read_header(tmp_path / "a.h5").collection_policy_params
+    assert params["planner"]["name"] == "mppi" and params["planner"]["samples"] == 8
+    bad = invoke("collect", "--env", "point-mass", "--policy", d / "p.ckpt", "-n", 1, "--out", tmp_path / "e.h5",
+                 "--set", 'policy.planner_settings={"sample": 8}')
+    assert bad.exit_code == 2 and "sample" in bad.stderr and bad.stderr.count("\n") == 1
+
+
 @pytest.mark.parametrize("args, message", [
     (["--critic", "both"], "--critic"),
     (["--set", "mbac.horizon=0"], "--set mbac.horizon=0: Input should be greater than or equal to 1"),

@@ -195,3 +195,19 @@ def test_one_env_and_the_collection_policy_shared_give_the_same_run(tmp_path, mo
             np.testing.assert_array_equal(a.observations[k], b.observations[k])
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.rewards, b.rewards)
+
+
+def test_the_loop_collects_through_the_planner_it_is_given(tmp_path):
+    """``loop.collect_policy.planner=mppi``: the learned policy's collections plan every
+    action in the model (recorded with the data); the random start is unchanged."""
+    from lssm_cli.data.store import read_header
+    from lssm_cli.run import loop
+
+    settings = {"planner": "mppi", "planner_settings": {"samples": 8, "policy_samples": 2, "elites": 4, "iterations": 1}}
+    params = loop.LoopParams(env_steps=80, initial_steps=60, collect_steps=20, iterations=5, initial_model_steps=10,
+                             eval_every=1000, eval_episodes=1, collect_policy=settings)
+    loop.run_loop("point-mass", tmp_path / "run", params)
+    runs = read_header(tmp_path / "run" / "data.h5").collections
+    assert [r["policy"] for r in runs] == ["random", "mbac"]
+    assert runs[1]["params"]["planner"]["name"] == "mppi" and runs[1]["params"]["planner"]["samples"] == 8
+    assert "planner" not in runs[0]["params"]
