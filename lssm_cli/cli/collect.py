@@ -38,8 +38,8 @@ def collect(
         "panda-sim", "--env", help=f"Environment: {', '.join(ENV_ALIASES)} or a registered lssm/ id."
     ),
     episodes: int = typer.Option(10, "--episodes", "-n", min=1, max=COUNT_MAX, help="Number of episodes to collect."),
-    policy: str = typer.Option("random", "--policy", help="Collection policy: random (uniform in the limits), ou (Ornstein-Uhlenbeck), pid or pid-goal (drone-sim) or a policy checkpoint (MBAC or SAC)."),
-    set_: Optional[list[str]] = set_option("policy.damping=0.05, policy.std=0.2 (ou); policy.land_prob=0.2, policy.ceiling_prob=0.1 (pid); policy.deterministic=true (checkpoints)"),
+    policy: str = typer.Option("random", "--policy", help="Collection policy: random (uniform in the limits), ou (Ornstein-Uhlenbeck), reach (panda-sim: P control to the goal's IK joints, from the env's privileged reset info), pid or pid-goal (drone-sim) or a policy checkpoint (MBAC or SAC)."),
+    set_: Optional[list[str]] = set_option("policy.damping=0.05, policy.std=0.2 (ou); policy.gain=1.0, policy.fraction=0.5 (reach); policy.land_prob=0.2, policy.ceiling_prob=0.1 (pid); policy.deterministic=true (checkpoints)"),
     policy_param: Optional[list[str]] = typer.Option(
         None, "--policy-param", "-p", help="Deprecated: -p KEY=VALUE is --set policy.KEY=VALUE."
     ),

@@ -452,7 +452,8 @@ class PandaReachEnv(gymnasium.Env):
         self._steps = 0
         self._prev_u_n = None
         obs = self._observation()
-        return obs, self._info(obs, collision=False)
+        # the goal's IK joint angles: privileged, for scripted collection (``--policy reach``)
+        return obs, {**self._info(obs, collision=False), "goal_joint_angles": self.goal_joint_angles.copy()}
 
     def step(self, action):
         """Hold the clipped joint velocities for one control period (24 substeps)."""

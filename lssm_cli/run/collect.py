@@ -49,6 +49,8 @@ def run_episode(env, policy, env_seed: int, rng: np.random.Generator) -> Episode
     """Roll ``policy`` in ``env`` from ``reset(seed=env_seed)`` until it ends."""
     obs, info = env.reset(seed=env_seed)
     policy.reset(rng, obs)
+    if hasattr(policy, "reset_info"):  # privileged reset info for scripted collection (``ReachPolicy``)
+        policy.reset_info(info)
     observations = {k: [np.asarray(v)] for k, v in obs.items()}
     infos = {k: [v] for k, v in _scalar_infos(info).items()}
     measurements: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
