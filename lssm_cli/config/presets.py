@@ -51,7 +51,7 @@ ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "mbac": dict(prev_actions=2, ramp=8, action_range="data", hindsight_goals=0.5, batch_size=128, horizon=10),
     },
     "panda": {
-        "mbac": dict(reward="decoded", horizon=10, gamma=0.99),
+        "mbac": dict(reward="decoded", horizon=10, gamma=0.99, action_weight=0.25),
     },
 }
 """Tuning for the data of one robot, per section, applied over the size preset.
@@ -71,7 +71,11 @@ horizon 5 succeeded in 2 of 9 fly-to-marker flights, 10 in 8 of 9.
 ``panda``: imagined steps scored by eq. 3.16 of the decoded next state (``reward``): on the
 quick start's random data the reward head's goal-distance part correlated 0.38 with the true
 one (its action terms are 98% of the variance), so the policy had no pull to the goal;
-Table A.4's horizon 10 and discount 0.99 (README, "Where the error comes from")."""
+Table A.4's horizon 10 and discount 0.99; the action terms of the reward weighted 0.25 in
+the policy's objective (``action_weight``): over a 50-step episode eq. 3.16's action
+penalties cost about what reaching gains (a controller that reaches 5.7 cm scores -15.9, a
+policy that stops 34 cm away -15.7), and with 0.25 the policy ends closer and earns more of
+the reported reward (README, "Where the error comes from")."""
 
 ENV_PRESET_OF: dict[str, str] = {
     "lssm/DroneSim-v0": "drone",

@@ -46,6 +46,23 @@ def test_the_decoded_reward_of_panda_features_is_the_envs_reward():
         env.close()
 
 
+def test_action_weight_scales_only_the_action_terms_of_the_training_reward():
+    """eq. 3.16 = -(|dp|^2 + mean |do|^2) - (0.25 |u|^2 + |u - u_prev|^2): ``action_weight``
+    multiplies the second part, computed here by hand."""
+    robot = builtin_robot_config("panda-sim")
+    gen = torch.Generator().manual_seed(0)
+    from lssm_cli.control.mbac import feature_slices
+
+    dim = lambda goal: max(c.stop for c in feature_slices(robot, goal).values())  # noqa: E731
+    x, g = torch.randn(4, dim(False), generator=gen), torch.randn(4, dim(True), generator=gen)
+    u, up = torch.rand(4, 7, generator=gen) * 2 - 1, torch.rand(4, 7, generator=gen) * 2 - 1
+    full = reward_function(MBACParams(reward="decoded"), PANDA_REACH_ID, robot)
+    light = reward_function(MBACParams(reward="decoded", action_weight=0.25), PANDA_REACH_ID, robot)
+    action_terms = 0.25 * (u**2).sum(-1) + ((u - up) ** 2).sum(-1)
+    torch.testing.assert_close(light(x, g, u, up), full(x, g, u, up) + 0.75 * action_terms)
+    torch.testing.assert_close(light(x, g, 0 * u, 0 * up), full(x, g, 0 * u, 0 * up))  # the goal's pull is whole
+
+
 def test_an_env_without_a_feature_reward_is_refused_in_one_line():
     robot = builtin_robot_config("drone-sim")
     with pytest.raises(UsageError, match="mbac.reward=decoded.*no feature_reward"):
