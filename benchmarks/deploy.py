@@ -88,7 +88,6 @@ def load_runtime(path: Path):
 
 def measure(preset: str, n: int) -> dict[str, float]:
     a = agent(preset)
-    robot = builtin_robot_config("panda-sim")
     rng = np.random.default_rng(0)
     x = rng.uniform(-0.5, 0.5, OBS).astype(np.float32)
     goal = rng.uniform(-0.5, 0.5, GOAL).astype(np.float32)
