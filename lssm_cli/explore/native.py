@@ -11,7 +11,6 @@ warning. ``LSSM_NATIVE=0`` turns the compiled loop off.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
 import platform
 import warnings
@@ -38,8 +37,8 @@ def _libs() -> list[str]:
 
 
 def _library_path() -> Path:
-    parts = [SOURCE.read_bytes(), native.compiler_version(native.compiler()).encode(), " ".join(FLAGS + _libs()).encode()]
-    return native.cache_dir() / f"lssm_ba_{hashlib.sha256(bytes(1).join(parts)).hexdigest()[:16]}.so"
+    key = native.library_key(SOURCE.read_bytes(), native.compiler_version(native.compiler()).encode(), " ".join(FLAGS + _libs()).encode())
+    return native.cache_dir() / f"lssm_ba_{key}.so"
 
 
 def _compile(out: Path) -> None:

@@ -68,6 +68,11 @@ def compiler_version(cxx: str) -> str:
         return ""
 
 
+def library_key(*parts: bytes) -> str:
+    """The cache key of a compiled library: a short hash of what it depends on."""
+    return hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
+
+
 def build_key() -> str:
     """What the binary depends on: the source, the compiler (its ``--version``), the flags
     without the paths of torch's headers and libraries (they differ per virtual
@@ -78,8 +83,7 @@ def build_key() -> str:
 
     cmd = _compile_command(SOURCE, Path("out.so"))
     flags = [a for a in cmd[1:] if not a.startswith(("-I", "-L", "-Wl,-rpath")) and a not in (str(SOURCE), "out.so")]
-    parts = [SOURCE.read_bytes(), compiler_version(cmd[0]).encode(), " ".join(flags).encode(), torch.__version__.encode()]
-    return hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
+    return library_key(SOURCE.read_bytes(), compiler_version(cmd[0]).encode(), " ".join(flags).encode(), torch.__version__.encode())
 
 
 def _library_path() -> Path:

@@ -25,7 +25,6 @@ fit step; the run holds a lock on the folder (``lssm_cli.outputs.output_lock``).
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -40,7 +39,7 @@ from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
 from lssm_cli.errors import LssmError, UsageError
 from lssm_cli.models.checkpoint import read_checkpoint
 from lssm_cli.models.train import fit
-from lssm_cli.outputs import MetricsLog, output_lock
+from lssm_cli.outputs import MetricsLog, output_lock, write_atomic
 from lssm_cli.run.collect import CollectSpec, collect, ray_session
 from lssm_cli.run.policy_eval import evaluate_policy
 from lssm_cli.run.relabel import env_relabeller
@@ -116,9 +115,7 @@ def _run(env, env_id: str, out: Path, params: LoopParams, seed: int, on_event, e
     state.update(params=params.model_dump(), config=params.tree(env_id))
 
     def save_state() -> None:  # atomic: a kill leaves the old state or the new one
-        tmp = state_file.with_name(".loop.json.tmp")
-        tmp.write_text(json.dumps(state, indent=2))
-        os.replace(tmp, state_file)
+        write_atomic(state_file, json.dumps(state, indent=2))
 
     save_state()
     robot = default_robot_config(env_id)
