@@ -350,7 +350,8 @@ def feature_slices(robot: RobotConfig, goal: bool) -> dict[str, slice]:
 def reward_function(params: MBACParams, env_id: str | None, robot: RobotConfig) -> RewardFn | None:
     """``reward=decoded``: the env's ``feature_reward`` (eq. 3.16 for panda-sim) on the decoded
     state and goal streams, its action terms weighted by ``action_weight`` (the part that
-    vanishes at zero actions); None for ``reward=head``. One line where the env has none."""
+    vanishes at zero actions) and, with ``state_cost=root``, its state cost c under a square
+    root, eps - sqrt(c + eps^2); None for ``reward=head``. One line where the env has none."""
     if params.reward == "head":
         return None
     try:
@@ -366,15 +367,16 @@ def reward_function(params: MBACParams, env_id: str | None, robot: RobotConfig) 
     except KeyError as e:
         raise UsageError(f"mbac.reward=decoded: the robot config has no stream {e.args[0]!r} that {env_id}'s reward needs; use mbac.reward=head") from None
 
-    w = params.action_weight
+    w, root, eps = params.action_weight, params.state_cost == "root", params.root_eps
 
     def reward(x: Tensor, g: Tensor, u: Tensor, u_prev: Tensor) -> Tensor:
         xs, gs = {n: x[..., c] for n, c in state.items()}, {n: g[..., c] for n, c in goal.items()}
         r = fn(xs, gs, u, u_prev)
-        if w == 1.0:
+        if w == 1.0 and not root:
             return r
-        still = fn(xs, gs, torch.zeros_like(u), torch.zeros_like(u_prev))  # the state's part alone
-        return still + w * (r - still)
+        still = fn(xs, gs, torch.zeros_like(u), torch.zeros_like(u_prev))  # the state's part alone, -c
+        shaped = eps - torch.sqrt((-still).clamp_min(0) + eps**2) if root else still
+        return shaped + w * (r - still)
 
     return reward
 

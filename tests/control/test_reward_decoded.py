@@ -63,6 +63,37 @@ def test_action_weight_scales_only_the_action_terms_of_the_training_reward():
     torch.testing.assert_close(light(x, g, 0 * u, 0 * up), full(x, g, 0 * u, 0 * up))  # the goal's pull is whole
 
 
+def test_root_state_cost_is_the_square_root_of_the_pose_cost_and_keeps_the_action_terms():
+    """``state_cost=root``: eps - sqrt(c + eps^2) for the state cost c = |dp|^2 + mean |do|^2,
+    so its gradient is near unit length away from the goal (constant pull), and zero at it."""
+    robot = builtin_robot_config("panda-sim")
+    from lssm_cli.control.mbac import feature_slices
+
+    state, goal = feature_slices(robot, False), feature_slices(robot, True)
+    dim = lambda goal: max(c.stop for c in feature_slices(robot, goal).values())  # noqa: E731
+    gen = torch.Generator().manual_seed(1)
+    x, g = torch.randn(4, dim(False), generator=gen), torch.randn(4, dim(True), generator=gen)
+    u, up = torch.rand(4, 7, generator=gen) * 2 - 1, torch.rand(4, 7, generator=gen) * 2 - 1
+    eps = 0.01
+    root = reward_function(MBACParams(reward="decoded", state_cost="root", root_eps=eps, action_weight=0.5), PANDA_REACH_ID, robot)
+    dp = x[:, state["ee_position"]] - g[:, goal["goal_position"]]
+    do = x[:, state["ee_orientation"]] - g[:, goal["goal_orientation"]]
+    c = (dp**2).sum(-1) + (do**2).mean(-1)
+    action_terms = 0.25 * (u**2).sum(-1) + ((u - up) ** 2).sum(-1)
+    torch.testing.assert_close(root(x, g, u, up), eps - torch.sqrt(c + eps**2) - 0.5 * action_terms)
+    # at the goal: zero cost; 10 cm off in x alone: the pull is ~1 per unit of distance, not 2 d = 0.2
+    at = x.clone()
+    at[:, state["ee_position"]] = g[:, goal["goal_position"]]
+    at[:, state["ee_orientation"]] = g[:, goal["goal_orientation"]]
+    assert torch.allclose(root(at, g, 0 * u, 0 * up), torch.zeros(4), atol=1e-6)
+    off = at.clone().requires_grad_(True)
+    with torch.no_grad():
+        off[:, state["ee_position"].start] += 0.1
+    root(off, g, 0 * u, 0 * up).sum().backward()
+    pull = -off.grad[:, state["ee_position"].start]
+    assert torch.allclose(pull, torch.full((4,), 0.1 / (0.01 + 1e-4) ** 0.5), rtol=1e-4)
+
+
 def test_an_env_without_a_feature_reward_is_refused_in_one_line():
     robot = builtin_robot_config("drone-sim")
     with pytest.raises(UsageError, match="mbac.reward=decoded.*no feature_reward"):
