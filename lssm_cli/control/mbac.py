@@ -355,9 +355,11 @@ def reward_function(params: MBACParams, env_id: str | None, robot: RobotConfig) 
     if params.reward == "head":
         return None
     try:
-        fn = getattr(env_class(env_id), "feature_reward", None) if env_id else None
+        cls = env_class(env_id) if env_id else None
     except UsageError:
-        fn = None
+        cls = None
+    bind = getattr(cls, "robot_feature_reward", None)  # a reward of this robot config's features (drone-sim)
+    fn = bind(robot) if bind is not None else getattr(cls, "feature_reward", None)
     if fn is None:
         raise UsageError(f"mbac.reward=decoded: the data's env {env_id!r} defines no feature_reward; use mbac.reward=head")
     state, goal = feature_slices(robot, False), feature_slices(robot, True)

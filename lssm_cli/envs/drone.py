@@ -478,6 +478,61 @@ class DroneSimEnv(gymnasium.Env):
         relabelling, ``lssm_cli.data.relabel``)."""
         return {"goal_pose": np.array(np.asarray(obs["mocap_pose"])[..., -1, :], dtype=np.float64)}
 
+    @staticmethod
+    def robot_feature_reward(robot: RobotConfig):
+        """Eq. 3.15 (``reward_fn``) on the normalised features of ``robot``'s streams, for
+        MBAC's ``reward=decoded``: r(x, g, u_n, u_prev) of the state streams ``x`` after the
+        step and the goal streams ``g`` ({name: (..., per-step features)}), numpy or torch.
+
+        The latest measurement of each step's stack counts, as in ``compute_reward``: the
+        position and heading from ``mocap_pose`` (raw, or either pose transform; the
+        drone-frame position R^T p turns back into the cage frame with the decoded
+        rotation), the velocity from ``mocap_velocity`` or, without it (Mocap), from the
+        stack's first and last positions; the goal's from ``goal_pose``. A config without
+        ``mocap_pose`` (LiDARVel) makes it raise ``KeyError``."""
+        specs = {s.name: s for s in robot.streams}
+        yaw = robot.action_dim == 4 * TICKS_PER_STEP
+        a_lo, a_span = np.array(robot.action_low), np.array(robot.action_high) - np.array(robot.action_low)
+
+        def latest(x, name: str, k: int = 1) -> list:
+            """Physical features of the k-th latest measurement of stream ``name``, one array each."""
+            s = specs[name]
+            end = x.shape[-1] - (k - 1) * s.feature_dim
+            return [lo + (x[..., end - s.feature_dim + i] + 1.0) * 0.5 * (hi - lo) for i, (lo, hi) in enumerate(s.ranges)]
+
+        def pose(x, name: str, k: int = 1):
+            """(cage-frame position [x, y, z], heading (cos, sin) unnormalised) of a pose stream."""
+            f, transform = latest(x, name, k), specs[name].transform
+            if transform is None:  # position, quaternion (x, y, z, w)
+                qx, qy, qz, qw = f[3:7]
+                return f[:3], (1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qw * qz + qx * qy))
+            c1, c2 = _gram_schmidt(f[3:6], f[6:9])
+            p = f[:3]
+            if transform == "pose_xyzw_to_body_pos_rot6d":
+                c3 = (c1[1] * c2[2] - c1[2] * c2[1], c1[2] * c2[0] - c1[0] * c2[2], c1[0] * c2[1] - c1[1] * c2[0])
+                p = [p[0] * c1[i] + p[1] * c2[i] + p[2] * c3[i] for i in range(3)]
+            return p, (c1[0], c1[1])
+
+        def reward(x, g, u_n, u_prev):
+            p, (cos, sin) = pose(x["mocap_pose"], "mocap_pose")
+            gp, (gcos, gsin) = pose(g["goal_pose"], "goal_pose")
+            if "mocap_velocity" in x:
+                v = latest(x["mocap_velocity"], "mocap_velocity")
+            else:
+                n = robot.per_step(specs["mocap_pose"])
+                dt = max(n - 1, 1) * specs["mocap_pose"].period
+                v = [(a - b) / dt for a, b in zip(p, pose(x["mocap_pose"], "mocap_pose", n)[0])]
+            u = (u_n + 1.0) * 0.5
+            u = u * (u.new_tensor(a_span.tolist()) if hasattr(u, "new_tensor") else a_span) + (
+                u.new_tensor(a_lo.tolist()) if hasattr(u, "new_tensor") else a_lo)
+            r = -sum((a - b) ** 2 for a, b in zip(p, gp)) - 0.1 * sum(c**2 for c in v) - 0.001 * (u**2).sum(-1)
+            if yaw:  # the wrapped heading difference atan2(sin(a - b), cos(a - b))
+                dy, dx = sin * gcos - cos * gsin, cos * gcos + sin * gsin
+                r = r - 0.1 * (dy.atan2(dx) if hasattr(dy, "atan2") else np.arctan2(dy, dx)) ** 2
+            return r
+
+        return reward
+
     # ---------------------------------------------------------------- simulation
 
     @staticmethod
@@ -691,6 +746,17 @@ class DroneSimEnv(gymnasium.Env):
             "rates": np.array(x[10:13]), "motors": np.array(x[13:17]),
             "voltage": self.voltage, "goal": self.goal.copy(),
         }
+
+
+def _gram_schmidt(a, b) -> tuple[list, list]:
+    """The first two columns of the rotation of a 6D vector (``rot6d_to_matrix``), given as
+    component lists of numpy or torch arrays."""
+    na = sum(c * c for c in a) ** 0.5
+    c1 = [c / na for c in a]
+    d = sum(x * y for x, y in zip(c1, b))
+    b = [y - d * x for x, y in zip(c1, b)]
+    nb = sum(c * c for c in b) ** 0.5
+    return c1, [c / nb for c in b]
 
 
 def _trim(buf: StreamBuffer, before: float) -> None:

@@ -97,7 +97,7 @@ def test_root_state_cost_is_the_square_root_of_the_pose_cost_and_keeps_the_actio
 def test_an_env_without_a_feature_reward_is_refused_in_one_line():
     robot = builtin_robot_config("drone-sim")
     with pytest.raises(UsageError, match="mbac.reward=decoded.*no feature_reward"):
-        reward_function(MBACParams(reward="decoded"), DRONE_SIM_ID, robot)
+        reward_function(MBACParams(reward="decoded"), None, robot)  # data of no known env (drone-sim has one)
     assert reward_function(MBACParams(), DRONE_SIM_ID, robot) is None  # the head needs none
 
 
