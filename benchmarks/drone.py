@@ -56,10 +56,22 @@ def main() -> None:
     ap.add_argument("--out", default="bench-drone")
     ap.add_argument("--quick", action="store_true", help="4 flights, 200 model and 100 policy steps")
     ap.add_argument("--yaw", action="store_true", help="yaw enabled (Table 3.4): PID flights with yaw, MocapVel and Mocap")
+    ap.add_argument("--policy-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an MBAC setting over the drone preset (mbac.KEY, value as JSON where it parses), e.g. "
+                    "reward=decoded; repeatable. Give each variant its own --out (finished checkpoints are reused)")
     args = ap.parse_args()
     if args.quick:
         args.flights, args.model_steps, args.policy_steps = 4, 200, 100
     configs = YAW_CONFIGS if args.yaw else CONFIGS
+    policy_set = {}
+    for item in args.policy_set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--policy-set: {item!r} is not KEY=VALUE")
+        try:
+            policy_set[key] = json.loads(value)
+        except ValueError:
+            policy_set[key] = value
     only = {n.strip() for n in args.only.split(",") if n.strip()}
     if only - set(configs):
         ap.error(f"--only: unknown configuration(s) {', '.join(sorted(only - set(configs)))}; known: {', '.join(configs)}")
@@ -110,7 +122,7 @@ def main() -> None:
             t0 = time.perf_counter()
             fit_config = FitConfig(params=MODEL_SETTINGS, train=TRAIN_SETTINGS)
             fit([data], model, fit_config, args.model_steps, robot=config, make_relabeller=env_relabeller)
-            fit_policy(model, [data], policy, args.policy_steps)  # the drone preset, chosen by the data's env id
+            fit_policy(model, [data], policy, args.policy_steps, overrides=policy_set)  # over the drone preset (the data's env id)
             wall_file.write_text(json.dumps({"train_s": time.perf_counter() - t0}))
         t0 = time.perf_counter()
         result = fly_to_marker(load_policy(policy), config)

@@ -66,7 +66,11 @@ policy chose throttles of -0.95 and 1 that the PID's flights never show (-0.27 t
 99% of them). Half the imagined rollouts aim for a pose the recording reached soon after
 their start (``hindsight_goals``), so the policy learns to hold a position. Batch 128 as
 Table A.4's drone column, but a horizon of 10 instead of its 5: on the same model and data
-horizon 5 succeeded in 2 of 9 fly-to-marker flights, 10 in 8 of 9.
+horizon 5 succeeded in 2 of 9 fly-to-marker flights, 10 in 8 of 9. Imagined steps keep the
+reward head: eq. 3.15 of the decoded state (``reward=decoded``, which LiDARVel cannot give)
+did as well and no better on MocapVel (4 of 9 flights at 8000 policy steps, final error
+24.6 cm against the head's 26.2 cm; with ``state_cost=root`` 4 of 9 at 5000 steps, 20.9 cm;
+README, Environments).
 
 ``panda``: imagined steps scored by eq. 3.16 of the decoded next state (``reward``): on the
 quick start's random data the reward head's goal-distance part correlated 0.38 with the true

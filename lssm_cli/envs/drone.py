@@ -522,9 +522,8 @@ class DroneSimEnv(gymnasium.Env):
                 n = robot.per_step(specs["mocap_pose"])
                 dt = max(n - 1, 1) * specs["mocap_pose"].period
                 v = [(a - b) / dt for a, b in zip(p, pose(x["mocap_pose"], "mocap_pose", n)[0])]
-            u = (u_n + 1.0) * 0.5
-            u = u * (u.new_tensor(a_span.tolist()) if hasattr(u, "new_tensor") else a_span) + (
-                u.new_tensor(a_lo.tolist()) if hasattr(u, "new_tensor") else a_lo)
+            like = u_n.new_tensor if hasattr(u_n, "new_tensor") else np.asarray  # torch or numpy
+            u = like(a_lo.tolist()) + (u_n + 1.0) * 0.5 * like(a_span.tolist())
             r = -sum((a - b) ** 2 for a, b in zip(p, gp)) - 0.1 * sum(c**2 for c in v) - 0.001 * (u**2).sum(-1)
             if yaw:  # the wrapped heading difference atan2(sin(a - b), cos(a - b))
                 dy, dx = sin * gcos - cos * gsin, cos * gcos + sin * gsin
