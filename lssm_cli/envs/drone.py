@@ -749,12 +749,12 @@ class DroneSimEnv(gymnasium.Env):
 
 def _gram_schmidt(a, b) -> tuple[list, list]:
     """The first two columns of the rotation of a 6D vector (``rot6d_to_matrix``), given as
-    component lists of numpy or torch arrays."""
-    na = sum(c * c for c in a) ** 0.5
+    component lists of numpy or torch arrays (1e-12 keeps a decoded zero vector finite)."""
+    na = (sum(c * c for c in a) + 1e-12) ** 0.5
     c1 = [c / na for c in a]
     d = sum(x * y for x, y in zip(c1, b))
     b = [y - d * x for x, y in zip(c1, b)]
-    nb = sum(c * c for c in b) ** 0.5
+    nb = (sum(c * c for c in b) + 1e-12) ** 0.5
     return c1, [c / nb for c in b]
 
 
