@@ -1,10 +1,17 @@
 """Thesis Table 2.2 on the time-varying pendulum (section 2.4.6), at a small scale, and the
 latent probes of figure 2.10.
 
-Run: nice -n 10 python benchmarks/chapter2.py [--episodes 150] [--episode-steps 250]
-     [--steps 3000] [--seeds 0,1] [--eval-episodes 100] [--models slds-dvbf,...] [--out DIR]
+Run: nice -n 10 python benchmarks/chapter2.py [--env pendulum-tv] [--episodes 150]
+     [--episode-steps 250] [--steps 3000] [--seeds 0,1] [--eval-episodes 100]
+     [--models slds-dvbf,...] [--params '{"beta": 1.0}'] [--tag NAME] [--out DIR]
 (the README's figures: these defaults, and ``--steps 1000``). Data and checkpoints already in
-``DIR`` are reused.
+``DIR`` are reused. ``--params`` overrides hyperparameters of every model it names fields of
+(an ablation; ``--tag`` names its checkpoints and results so several share one ``DIR``).
+
+``--env switching-box``: the 2-D point mass with friction and spring regions
+(``lssm_cli.envs.switching_box``), uniform random forces, 300 episodes of 100 steps by
+default; evaluation episodes of 60 steps, filter 50, predict 10; probes of the velocity,
+the region (one-vs-rest F1 of the spring and high-friction regions) and wall bounces.
 
 Data: ``--episodes`` episodes of ``--episode-steps`` steps of ``pendulum-tv`` (orientation
 only; mass, length, damping redrawn with probability 0.005 per step in 50-200%) under the
@@ -43,9 +50,10 @@ import torch
 from lssm_cli.control.runtime import make_collection_policy
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.data.store import DatasetWriter
-from lssm_cli.envs import PENDULUM_TV_ID, default_robot_config, make_env
+from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
 from lssm_cli.evaluate.model_eval import evaluate_model
 from lssm_cli.evaluate.probes import probe_model
+from lssm_cli.models import model_class
 from lssm_cli.models.train import FitConfig, fit, load_model
 from lssm_cli.run.collect import episode_seeds, run_episode
 
@@ -54,89 +62,111 @@ THESIS_PENDULUM = {"lstm": (0.063, 0.032), "rssm": (0.053, 0.019), "dvbf-fusion"
 """Table 2.2, pendulum column: RMSE at 10 steps, mean ± std over 10 training runs."""
 TRAIN = {"threads": 1, "batch_size": 32, "min_window": 32, "max_window": 48, "log_every": 250, "checkpoint_every": 100_000,
          "val_windows": 32}
-PROBES = ("velocity", "mass", "length", "damping")
-FILTER, HORIZONS, EVAL_STEPS, CHANGE_AT = 80, (1, 5, 10), 89, 50
+HORIZONS, CHANGE_AT = (1, 5, 10), 50
+ENVS = {
+    # env: (probe keys, exploration, filter steps, evaluation episode steps, kwargs of the evaluation episodes,
+    #       default training episodes and their steps)
+    "pendulum-tv": (("velocity", "mass", "length", "damping"), "ou", 80, 89,
+                    {"change_prob": 0.0, "change_at": CHANGE_AT}, 150, 250),
+    "switching-box": (("velocity_x", "velocity_y", "spring", "high_friction", "wall"), "random", 50, 60, {}, 300, 100),
+}
+DERIVED = {"spring": ("region", 2), "high_friction": ("region", 0)}
+"""Probe keys made from a recorded one: (key, value) -> the flag key == value."""
 
 
-def record(path: Path, episodes: int, seed: int, **env_kwargs) -> None:
-    """``episodes`` OU episodes of ``pendulum-tv`` built with ``env_kwargs``, seeded as ``lssm
-    collect --seed`` seeds them."""
-    robot = default_robot_config("pendulum-tv")
-    env = make_env("pendulum-tv", **env_kwargs)
-    policy = make_collection_policy("ou", robot, {})
-    with DatasetWriter(path, robot_config=robot, env_id=PENDULUM_TV_ID, policy="ou", seed=seed, durable=False) as w:
+def record(path: Path, env_name: str, episodes: int, seed: int, **env_kwargs) -> None:
+    """``episodes`` episodes of ``env_name`` built with ``env_kwargs`` under its exploration
+    (``ENVS``), seeded as ``lssm collect --seed`` seeds them."""
+    robot = default_robot_config(env_name)
+    env = make_env(env_name, **env_kwargs)
+    explore = ENVS[env_name][1]
+    policy = make_collection_policy(explore, robot, {})
+    with DatasetWriter(path, robot_config=robot, env_id=resolve_env_id(env_name), policy=explore, seed=seed,
+                       durable=False) as w:
         for i in range(episodes):
             w.add(run_episode(env, policy, *episode_seeds(seed, i)))
     env.close()
 
 
-def probes(ckpt: Path, data: Path) -> dict:
+def probes(ckpt: Path, data: Path, keys) -> dict:
     model, meta = load_model(ckpt)
     every = Sequences.from_datasets([data], robot=meta.robot, keep_raw=True)
-    return probe_model(model, every, meta, PROBES, skip=10)[0]["keys"]
+    for ep in every.raw:
+        ep.infos.update({name: (np.asarray(ep.infos[key]) == value).astype(np.float64)
+                         for name, (key, value) in DERIVED.items() if name in keys})
+    return probe_model(model, every, meta, keys, skip=10)[0]["keys"]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--episodes", type=int, default=150)
-    ap.add_argument("--episode-steps", type=int, default=250)
+    ap.add_argument("--env", default="pendulum-tv", choices=sorted(ENVS))
+    ap.add_argument("--episodes", type=int, default=None)
+    ap.add_argument("--episode-steps", type=int, default=None)
     ap.add_argument("--eval-episodes", type=int, default=100)
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--params", default="{}", help="JSON of model hyperparameters (those a model has)")
+    ap.add_argument("--tag", default="", help="prefix of checkpoints and results (an ablation)")
     ap.add_argument("--out", type=Path, default=Path("chapter2-bench"))
     args = ap.parse_args()
+    keys, _, filter_steps, eval_steps, eval_kwargs, episodes, episode_steps = ENVS[args.env]
+    overrides, tag = json.loads(args.params), f"{args.tag}-" if args.tag else ""
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     train, evaluation = args.out / "train.h5", args.out / "eval.h5"
     t0 = time.perf_counter()
     if not train.exists():
-        record(train, args.episodes, 0, episode_steps=args.episode_steps)
+        record(train, args.env, args.episodes or episodes, 0, episode_steps=args.episode_steps or episode_steps)
     if not evaluation.exists():
-        record(evaluation, args.eval_episodes, 1, episode_steps=EVAL_STEPS, change_prob=0.0, change_at=CHANGE_AT)
+        record(evaluation, args.env, args.eval_episodes, 1, episode_steps=eval_steps, **eval_kwargs)
     print(f"data: {time.perf_counter() - t0:.0f} s")
     eval_data = Sequences.from_datasets([evaluation])
     results: dict = {"settings": {k: str(v) for k, v in vars(args).items()}, "train": TRAIN, "runs": {}}
     for kind in args.models.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
-            ckpt = args.out / f"{kind}-{seed}.ckpt"
+            ckpt = args.out / f"{tag}{kind}-{seed}.ckpt"
             t1 = time.perf_counter()
+            fields = model_class(kind).Params.model_fields
+            params = {k: v for k, v in overrides.items() if k in fields}
             if not ckpt.exists():
-                fit([train], ckpt, FitConfig(model=kind, preset="small", train=TRAIN), steps=args.steps, seed=seed)
+                fit([train], ckpt, FitConfig(model=kind, preset="small", params=params, train=TRAIN), steps=args.steps,
+                    seed=seed)
             fit_s = time.perf_counter() - t1
             model, _ = load_model(ckpt)
-            m = evaluate_model(model, eval_data, filter_steps=FILTER, horizons=HORIZONS, samples=20, seed=0, max_windows=0)
+            m = evaluate_model(model, eval_data, filter_steps=filter_steps, horizons=HORIZONS, samples=20, seed=0,
+                               max_windows=0)
             run = {"rmse": m["model"]["rmse"], "static_rmse": m["static"]["rmse"], "fit_seconds": fit_s,
-                   "probes": probes(ckpt, train)}
+                   "params": params, "probes": probes(ckpt, train, keys)}
             results["runs"][f"{kind}-{seed}"] = run
             print(f"{kind} seed {seed}: RMSE@10 {run['rmse']['10']:.4f} (static {run['static_rmse']['10']:.4f}), "
                   f"fit {fit_s:.0f} s", flush=True)
-            (args.out / "results.json").write_text(json.dumps(results, indent=2))
-    report(results, args.models.split(","))
+            (args.out / f"{tag}results.json").write_text(json.dumps(results, indent=2))
+    report(results, args.models.split(","), keys, args.env)
 
 
-def report(results: dict, kinds) -> None:
+def report(results: dict, kinds, keys, env: str) -> None:
     runs = results["runs"]
     print("\n| model | RMSE@1 | RMSE@5 | RMSE@10 | thesis RMSE@10 |\n|---|---|---|---|---|")
     for kind in kinds:
         mine = [r for k, r in runs.items() if k.rsplit("-", 1)[0] == kind]
         cells = [f"{np.mean([r['rmse'][h] for r in mine]):.4f} ± {np.std([r['rmse'][h] for r in mine]):.4f}" for h in ("1", "5", "10")]
-        t = THESIS_PENDULUM.get(kind)
-        print(f"| {kind} | " + " | ".join(cells) + f" | {t[0]:.3f} ± {t[1]:.3f} |")
+        t = THESIS_PENDULUM.get(kind) if env == "pendulum-tv" else None
+        print(f"| {kind} | " + " | ".join(cells) + (f" | {t[0]:.3f} ± {t[1]:.3f} |" if t else " | - |"))
     static = next(iter(runs.values()))["static_rmse"]
     print(f"| static (last observation) | {static['1']:.4f} | {static['5']:.4f} | {static['10']:.4f} | - |")
-    print("\nprobes (held-out training episodes; R², mean over runs; corr: best |r| of one dimension of s)")
+    print("\nprobes (held-out training episodes; R² or F1, mean over runs; corr: best |r| of one dimension of s)")
     print("| model | quantity | from z / state | from s | from [z, s] | from observations | best s corr |\n|---|---|---|---|---|---|---|")
     for kind in kinds:
         mine = [r["probes"] for k, r in runs.items() if k.rsplit("-", 1)[0] == kind]
-        for q in PROBES:
+        for q in keys:
             sc = [p[q]["scores"] for p in mine]
             first = "z" if "z" in sc[0] else "state"
 
             def cell(name, sc=sc):
                 return f"{np.mean([s[name] for s in sc]):.2f}" if name in sc[0] else "-"
 
-            corr = [abs(p[q]["correlation"]["best"]) for p in mine if p[q]["correlation"]["part"] == "s"]
+            corr = [abs(p[q]["correlation"]["best"]) for p in mine if p[q].get("correlation", {}).get("part") == "s"]
             print(f"| {kind} | {q} | {cell(first)} | {cell('s')} | {cell('z,s')} | {cell('observations')} | "
                   f"{np.mean(corr):.2f} |" if corr else f"| {kind} | {q} | {cell(first)} | - | - | {cell('observations')} | - |")
 

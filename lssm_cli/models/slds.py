@@ -340,6 +340,60 @@ class SLDSDVBF(LatentModel):
                   c.w_sys, c.q_inf, *blocks)
         return list(out[:8]) if self.concrete else list(out)
 
+    @torch.no_grad()
+    def diagnostics(self, x: Tensor, u: Tensor) -> dict[str, float | list[float]]:
+        """Where the filter's information flows, on windows x (B, T, obs), u (B, T, act),
+        noise-free, over steps t >= 3 (the README's chapter-2 ablations):
+
+        - ``measurement_weight``: the weight of mu_meas in the fused mean (section 2.3.2,
+          sigma_trans^2 / (sigma_meas^2 + sigma_trans^2)), mean over steps and dimensions;
+        - ``kl_z``, ``kl_s``: the two KL terms of eq. 2.7 per step (nats, s unscaled by beta);
+        - ``s_channel``: E||mu_trans(prior s_t) - mu_q||^2 / E||mu_trans(s_t) - mu_q||^2, the
+          transition under the prior's switching variables against under the posterior's:
+          about 1 where s_t follows its prior, far above 1 where s_t carries what the
+          observation says into z (which open-loop prediction, s from the prior, lacks);
+        - ``alpha_entropy``: entropy of the mixing weights over log M (1: uniform mix);
+          ``alpha_usage``: their mean per base system."""
+        b, t_len, _ = x.shape
+        u_prev = torch.cat([torch.zeros_like(u[:, :1]), u[:, :-1]], 1)
+        reverse = self.params.s_meas == "backward"
+        z_meas, s_meas, _ = self._measure(x, u if reverse else u_prev, reverse=reverse)
+        c = self.window_constants()
+        g_u = self.action_term(u_prev, c)
+        z, _ = self.initial(x, u, False)
+        s = x.new_zeros(b, self.s_dim)
+        rows: dict[str, list[Tensor]] = {k: [] for k in ("weight", "kl_z", "kl_s", "d_prior", "d_post", "alpha")}
+        for t in range(1, t_len):
+            z_prev, up = z, u_prev[:, t]
+            z, s, (m_q, v_q, mean, alpha, prior_raw, s_stats) = self.fuse_step(
+                z, s, up, (z_meas[0][:, t], z_meas[1][:, t]), (s_meas[0][:, t], s_meas[1][:, t]), g_u[:, t], c,
+                first=t == 1)
+            if t < 2:
+                continue
+            v_trans = alpha @ c.q_inf
+            rows["weight"].append(v_trans / (v_trans + z_meas[1][:, t].reciprocal()))
+            rows["kl_z"].append(kl_normal(m_q, v_q, mean, alpha @ c.q_gen))
+            if self.concrete:
+                t_prior, _ = self.temperatures()
+                rows["kl_s"].append(self.concrete_kl(s_stats[0].unsqueeze(0), prior_raw.unsqueeze(0))[0])
+                a_prior = torch.softmax(prior_raw / t_prior, -1)
+            else:
+                m_p, v_p = prior_raw[..., : self.s_dim], self._var(prior_raw[..., self.s_dim :])
+                rows["kl_s"].append(kl_normal(s_stats[0], s_stats[1], m_p, v_p))
+                a_prior = self.alpha(m_p)
+            mean_prior, _, _ = self.transition(z_prev, up, a_prior)
+            rows["d_prior"].append(((mean_prior - m_q) ** 2).sum(-1))
+            rows["d_post"].append(((mean - m_q) ** 2).sum(-1))
+            rows["alpha"].append(alpha)
+        if not rows["alpha"]:
+            raise UsageError(f"diagnostics need windows of at least 3 steps, got {t_len}")
+        r = {k: torch.stack(v) for k, v in rows.items()}
+        a = r["alpha"]
+        entropy = -(a * a.clamp_min(1e-12).log()).sum(-1).mean() / math.log(self.m) if self.m > 1 else a.new_zeros(())
+        return {"measurement_weight": float(r["weight"].mean()), "kl_z": float(r["kl_z"].mean()),
+                "kl_s": float(r["kl_s"].mean()), "s_channel": float(r["d_prior"].mean() / r["d_post"].mean().clamp_min(1e-12)),
+                "alpha_entropy": float(entropy), "alpha_usage": a.mean((0, 1)).tolist()}
+
     # -- the LatentModel interface -------------------------------------------------------
     def loss(self, batch: Batch, step: int = 0) -> tuple[Tensor, dict[str, float]]:
         """Negative ELBO (eq. 2.7) plus reward NLL (eq. 3.6), per time step."""

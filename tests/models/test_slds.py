@@ -159,3 +159,24 @@ def test_a_reward_head_without_actions_cannot_be_moved_by_them():
             m.reward(state, u, torch.randn(4, 3), torch.randn(4, 2)).sum().backward()
             moved = u.grad is not None and float(u.grad.abs().sum()) > 0
             assert moved == reward_actions, (name, reward_actions)
+
+
+def test_diagnostics_measure_where_the_observations_enter():
+    b = _batch(t=10)
+    m = _model()
+    d = m.diagnostics(b.x, b.u)
+    assert set(d) == {"measurement_weight", "kl_z", "kl_s", "s_channel", "alpha_entropy", "alpha_usage"}
+    assert 0 < d["measurement_weight"] < 1 and 0 < d["alpha_entropy"] <= 1 and sum(d["alpha_usage"]) == pytest.approx(1)
+    with torch.no_grad():  # a transition far less certain than any measurement: the fused mean is the measurement's
+        m.log_q_inf.fill_(12.0)
+    assert m.diagnostics(b.x, b.u)["measurement_weight"] > 0.999
+    with torch.no_grad():  # q_meas(s) says nothing (precision ~0): s_t is its prior, no channel through s
+        m.s_meas_head.bias[m.s_dim :] = 1e5  # its variance softplus(raw)
+    quiet = m.diagnostics(b.x, b.u)
+    assert quiet["kl_s"] < 1e-4 and quiet["s_channel"] == pytest.approx(1.0, abs=1e-3)
+    with torch.no_grad():  # a confident q_meas(s) far from the prior moves the transition towards the posterior
+        m.log_q_inf.fill_(math.log(0.01))
+        m.s_meas_head.bias[m.s_dim :] = -30.0
+        m.s_meas_head.bias[: m.s_dim] = 3.0
+    loud = m.diagnostics(b.x, b.u)
+    assert loud["kl_s"] > 1 and loud["s_channel"] > 1.5
