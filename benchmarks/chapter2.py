@@ -138,6 +138,9 @@ def main() -> None:
                                max_windows=0)
             run = {"rmse": m["model"]["rmse"], "static_rmse": m["static"]["rmse"], "fit_seconds": fit_s,
                    "params": params, "probes": probes(ckpt, train, keys)}
+            if hasattr(model, "diagnostics"):  # the SLDS-DVBF's information flow over the filtered steps
+                x = torch.from_numpy(np.stack([e[:filter_steps] for e in eval_data.x]))
+                run["diagnostics"] = model.diagnostics(x, torch.from_numpy(np.stack([e[:filter_steps] for e in eval_data.u])))
             results["runs"][f"{kind}-{seed}"] = run
             print(f"{kind} seed {seed}: RMSE@10 {run['rmse']['10']:.4f} (static {run['static_rmse']['10']:.4f}), "
                   f"fit {fit_s:.0f} s", flush=True)
@@ -155,6 +158,13 @@ def report(results: dict, kinds, keys, env: str) -> None:
         print(f"| {kind} | " + " | ".join(cells) + (f" | {t[0]:.3f} ± {t[1]:.3f} |" if t else " | - |"))
     static = next(iter(runs.values()))["static_rmse"]
     print(f"| static (last observation) | {static['1']:.4f} | {static['5']:.4f} | {static['10']:.4f} | - |")
+    print("\ndiagnostics (SLDSDVBF.diagnostics over the filtered steps, mean over runs)")
+    print("| model | measurement weight | KL z / step | KL s / step | s channel | alpha entropy |\n|---|---|---|---|---|---|")
+    for kind in kinds:
+        mine = [r["diagnostics"] for k, r in runs.items() if k.rsplit("-", 1)[0] == kind and "diagnostics" in r]
+        if mine:
+            cols = ("measurement_weight", "kl_z", "kl_s", "s_channel", "alpha_entropy")
+            print(f"| {kind} | " + " | ".join(f"{np.mean([d[c] for d in mine]):.3f}" for c in cols) + " |")
     print("\nprobes (held-out training episodes; R² or F1, mean over runs; corr: best |r| of one dimension of s)")
     print("| model | quantity | from z / state | from s | from [z, s] | from observations | best s corr |\n|---|---|---|---|---|---|---|")
     for kind in kinds:
@@ -168,7 +178,7 @@ def report(results: dict, kinds, keys, env: str) -> None:
 
             corr = [abs(p[q]["correlation"]["best"]) for p in mine if p[q].get("correlation", {}).get("part") == "s"]
             print(f"| {kind} | {q} | {cell(first)} | {cell('s')} | {cell('z,s')} | {cell('observations')} | "
-                  f"{np.mean(corr):.2f} |" if corr else f"| {kind} | {q} | {cell(first)} | - | - | {cell('observations')} | - |")
+                  + (f"{np.mean(corr):.2f} |" if corr else "- |"))
 
 
 if __name__ == "__main__":
