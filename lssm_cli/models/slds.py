@@ -275,6 +275,17 @@ class SLDSDVBF(LatentModel):
         z_t = m_q if z_noise is None else torch.addcmul(m_q, v_q.sqrt(), z_noise)
         return z_t, s_t, (m_q, v_q, mean, alpha, prior_raw, s_stats)
 
+    def _window_start(self, x: Tensor, u: Tensor, sample: bool):
+        """What a pass over a window computes before the recursion: u_{t-1}, the
+        measurements (``_measure``), the window constants and action terms, the initial state
+        (z_1, KL of h) and the empty first switching variable."""
+        u_prev = torch.cat([torch.zeros_like(u[:, :1]), u[:, :-1]], 1)
+        reverse = self.params.s_meas == "backward"
+        z_meas, s_meas, lstm_state = self._measure(x, u if reverse else u_prev, reverse=reverse)
+        c = self.window_constants()
+        return (u_prev, z_meas, s_meas, lstm_state, c, self.action_term(u_prev, c), self.initial(x, u, sample),
+                x.new_zeros(x.shape[0], self.s_dim))
+
     def _run(self, x: Tensor, u: Tensor, sample: bool, kl: bool):
         """Batched inference over a window: states (B, T, state_dim), the summed KLs of z and
         s per sequence (when ``kl``), the KL of the initial state and the LSTM state. The
@@ -285,13 +296,7 @@ class SLDSDVBF(LatentModel):
         b, t_len, _ = x.shape
         if t_len < self.params.init_steps:
             raise UsageError(f"windows need at least init_steps={self.params.init_steps} steps, got {t_len}")
-        u_prev = torch.cat([torch.zeros_like(u[:, :1]), u[:, :-1]], 1)
-        reverse = self.params.s_meas == "backward"
-        z_meas, s_meas, lstm_state = self._measure(x, u if reverse else u_prev, reverse=reverse)
-        c = self.window_constants()
-        g_u = self.action_term(u_prev, c)
-        z, kl_h = self.initial(x, u, sample)
-        s = x.new_zeros(b, self.s_dim)
+        u_prev, z_meas, s_meas, lstm_state, c, g_u, (z, kl_h), s = self._window_start(x, u, sample)
         zs, ss, stats = [z.unsqueeze(0)], [s.unsqueeze(0)], []
         if t_len > 1:
             steps = [t.transpose(0, 1).contiguous() for t in (*z_meas, *s_meas, g_u, u_prev)]  # (T, B, .)
@@ -354,14 +359,8 @@ class SLDSDVBF(LatentModel):
           observation says into z (which open-loop prediction, s from the prior, lacks);
         - ``alpha_entropy``: entropy of the mixing weights over log M (1: uniform mix);
           ``alpha_usage``: their mean per base system."""
-        b, t_len, _ = x.shape
-        u_prev = torch.cat([torch.zeros_like(u[:, :1]), u[:, :-1]], 1)
-        reverse = self.params.s_meas == "backward"
-        z_meas, s_meas, _ = self._measure(x, u if reverse else u_prev, reverse=reverse)
-        c = self.window_constants()
-        g_u = self.action_term(u_prev, c)
-        z, _ = self.initial(x, u, False)
-        s = x.new_zeros(b, self.s_dim)
+        t_len = x.shape[1]
+        u_prev, z_meas, s_meas, _, c, g_u, (z, _), s = self._window_start(x, u, False)
         rows: dict[str, list[Tensor]] = {k: [] for k in ("weight", "kl_z", "kl_s", "d_prior", "d_post", "alpha")}
         for t in range(1, t_len):
             z_prev, up = z, u_prev[:, t]
