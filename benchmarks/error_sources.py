@@ -20,7 +20,9 @@ Run: python benchmarks/error_sources.py MODEL.ckpt HELDOUT.h5 [--policy POLICY.c
    actions do, and its eq. 3.16 return in both.
 5. Imagination against reality (with ``--policy``): from the same first observation, the
    policy's final distance to the goal after the episode's 50 steps inside the model
-   (decoded, ``imagined_goal_distance``) and in the env, on ``--episodes`` fixed seeds.
+   (decoded, ``imagined_goal_distance``) and in the env, on ``--episodes`` fixed seeds;
+   the closest it came in each, and the median distance every 10 steps (a policy that
+   gets close and drifts away again ends further than its closest).
 """
 
 from __future__ import annotations
@@ -170,7 +172,7 @@ def imagination_gap(policy_path: str, episodes: int, seed: int = 7) -> dict:
     agent, norm = policy.agent, policy.norm
     cut, goal_cut = _ee_slice(policy.robot_config), feature_slices(policy.robot_config, goal=True)["goal_position"]
     env = make_env("panda-sim", robot_config=policy.robot_config)
-    imagined, real = [], []
+    imagined, real, model_path, env_path = [], [], [], []
     for i in range(episodes):
         env_seed, rng = episode_seeds(seed, i)
         ep = run_episode(env, policy, env_seed, rng)
@@ -181,9 +183,16 @@ def imagination_gap(policy_path: str, episodes: int, seed: int = 7) -> dict:
         d = imagined_goal_distance(agent, belief.state, g, ep.num_steps, cut, goal_cut)  # normalised units: metres
         imagined.append(float(d[0, -1]) * 100)
         real.append(float(ep.infos["position_error"][-1] * 100))
+        model_path.append(d[0].numpy() * 100)
+        env_path.append(np.asarray(ep.infos["position_error"]) * 100)
     env.close()
+    steps = list(range(0, min(map(len, env_path)), 10))
+    model_path, env_path = (np.stack([p[: steps[-1] + 1] for p in paths]) for paths in (model_path, env_path))
     return {"episodes": episodes, "final_distance_in_model_cm": _stats(np.array(imagined)),
-            "final_distance_in_env_cm": _stats(np.array(real))}
+            "final_distance_in_env_cm": _stats(np.array(real)),
+            "closest_in_model_cm": _stats(model_path.min(1)), "closest_in_env_cm": _stats(env_path.min(1)),
+            "median_distance_by_step_cm": {"steps": steps, **{k: [round(float(v), 1) for v in np.median(p[:, steps], 0)]
+                                                             for k, p in (("model", model_path), ("env", env_path))}}}
 
 
 def main() -> None:

@@ -51,7 +51,7 @@ ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "mbac": dict(prev_actions=2, ramp=8, action_range="data", hindsight_goals=0.5, batch_size=128, horizon=10),
     },
     "panda": {
-        "mbac": dict(reward="decoded", horizon=10, gamma=0.99, action_weight=0.25),
+        "mbac": dict(reward="decoded", horizon=10, gamma=0.99, action_weight=0.25, hindsight_goals=0.5),
     },
 }
 """Tuning for the data of one robot, per section, applied over the size preset.
@@ -75,7 +75,12 @@ Table A.4's horizon 10 and discount 0.99; the action terms of the reward weighte
 the policy's objective (``action_weight``): over a 50-step episode eq. 3.16's action
 penalties cost about what reaching gains (a controller that reaches 5.7 cm scores -15.9, a
 policy that stops 34 cm away -15.7), and with 0.25 the policy ends closer and earns more of
-the reported reward (README, "Where the error comes from")."""
+the reported reward (README, "Where the error comes from"). Half the imagined rollouts aim
+for a pose the recording reached up to 40 steps after their start (``hindsight_goals``): the
+recorded data hold one goal per episode (about 1,200 at 60,000 env steps), the reached poses
+one per step; continuing the 60,000-step loop's policy for 1,000 steps on its own model and
+data took it from 17.2 to 14.5 cm (median over 50 evaluation episodes; 15.4 cm after 2,000
+steps without hindsight goals) at the same return (README, "At the thesis's budget")."""
 
 ENV_PRESET_OF: dict[str, str] = {
     "lssm/DroneSim-v0": "drone",

@@ -14,8 +14,9 @@ The dataset is read once and then extended in memory by each collection's new ep
 Everything lives in the run folder: ``data.h5`` (the growing dataset), ``model.ckpt``,
 ``policy.ckpt``, ``metrics.jsonl`` (one line per cycle with ``env_steps`` and, at
 evaluations, ``eval_return_mean``, beside the fits' own lines) and ``loop.json`` (the
-settings, ``params``, and their resolved tree, ``config``; the completed cycles and the
-last cycle's record; replaced atomically).
+settings, ``params``, with the MBAC settings resolved when the run started, so a resumed
+run keeps them whatever a later release's presets say, and their resolved tree, ``config``;
+the completed cycles and the last cycle's record; replaced atomically).
 Episodes and checkpoints commit atomically too, so a killed run restarts where it stopped:
 an interrupted collection is completed, and fitting resumes each checkpoint to its cycle's
 target step. Whatever was resumed, ``metrics.jsonl`` keeps one record per cycle and per
@@ -110,6 +111,8 @@ def _run(env, env_id: str, out: Path, params: LoopParams, seed: int, on_event, e
         if state.get("env") != env_id:
             raise UsageError(f"{out}: holds a run on {state.get('env')}, not {env_id}")
         seed = int(state["seed"])
+    else:  # pinned: a resumed run keeps these MBAC settings even where a later release changes a preset
+        params = params.model_copy(update={"policy": params.mbac(env_id).model_dump()})
     if env_steps is not None:
         params = params.model_copy(update={"env_steps": env_steps})
     state.update(params=params.model_dump(), config=params.tree(env_id))

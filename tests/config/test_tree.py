@@ -109,6 +109,7 @@ def test_the_drone_preset_is_chosen_by_env_id_in_one_place():
     panda = resolve_params("small", {}, env_id="lssm/PandaReach-v0")
     assert (drone.horizon, drone.prev_actions, drone.ramp, drone.action_range, drone.batch_size) == (10, 2, 8, "data", 128)
     assert (panda.horizon, panda.gamma, panda.reward, panda.prev_actions, panda.batch_size, panda.action_weight) == (10, 0.99, "decoded", 0, 64, 0.25)
+    assert panda.hindsight_goals == 0.5 and panda.state_cost == "squared"
     assert env_preset_values(None, "mbac") == {}
     assert resolve_params("small", {"horizon": 3}, env_id=DRONE_SIM_ID).horizon == 3  # overrides win over the env's preset
     assert resolve_params("thesis", {}).horizon == 10 and MBAC_PRESETS["small"]["horizon"] == 5

@@ -211,3 +211,20 @@ def test_the_loop_collects_through_the_planner_it_is_given(tmp_path):
     assert [r["policy"] for r in runs] == ["random", "mbac"]
     assert runs[1]["params"]["planner"]["name"] == "mppi" and runs[1]["params"]["planner"]["samples"] == 8
     assert "planner" not in runs[0]["params"]
+
+
+def test_a_resumed_run_keeps_the_mbac_settings_it_started_with(tmp_path, monkeypatch):
+    """loop.json pins the resolved MBAC settings: a preset changed by a later release (here
+    the small preset's horizon) does not change a run resumed after it."""
+    from lssm_cli.config import presets
+
+    out = tmp_path / "run"
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "100", "-q", *SETTINGS])
+    assert r.exit_code == 0, r.output
+    state = json.loads((out / "loop.json").read_text())
+    assert state["params"]["policy"]["horizon"] == presets.MBAC_PRESETS["small"]["horizon"] == state["config"]["mbac"]["horizon"]
+    monkeypatch.setitem(presets.MBAC_PRESETS, "small", {**presets.MBAC_PRESETS["small"], "horizon": 2})
+    r = runner.invoke(app, ["train", "--env", "point-mass", "--out", str(out), "--env-steps", "120", "-q"])
+    assert r.exit_code == 0, r.output
+    state = json.loads((out / "loop.json").read_text())
+    assert state["config"]["mbac"]["horizon"] == state["params"]["policy"]["horizon"] != 2
