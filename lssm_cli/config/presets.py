@@ -80,7 +80,8 @@ for a pose the recording reached up to 40 steps after their start (``hindsight_g
 recorded data hold one goal per episode (about 1,200 at 60,000 env steps), the reached poses
 one per step; continuing the 60,000-step loop's policy for 1,000 steps on its own model and
 data took it from 17.2 to 14.5 cm (median over 50 evaluation episodes; 15.4 cm after 2,000
-steps without hindsight goals) at the same return (README, "At the thesis's budget")."""
+steps without hindsight goals) at the same return (README, "Where the error comes from at
+the thesis's budget")."""
 
 ENV_PRESET_OF: dict[str, str] = {
     "lssm/DroneSim-v0": "drone",
