@@ -7,9 +7,9 @@ Measured in the same run:
   * baseline: a straightforward per-action, unbatched Algorithm 2 -- recompute the whole
     predictive, compute E^T(s), then for each action copy the counts, update, rebuild the
     T-step channel and run Blahut-Arimoto on it alone (same stopping rule, uniform start);
-  * lssm explore's EG (batched Blahut-Arimoto over all candidates in the compiled loop,
-    exact reuse of solved problems), the thesis's procedure and the default (LSSM_NATIVE=0:
-    the numpy loop instead);
+  * lssm explore's EG (each step's candidate channels built and solved by Blahut-Arimoto in
+    one compiled call, exact reuse of solved problems), the thesis's procedure and the default
+    (LSSM_NATIVE=0: the numpy code instead);
   * the same with --warm-start (opt-in; not the uniform start of the thesis).
 Both run ``--steps`` steps unless ``--baseline-steps`` shortens the baseline, and the rates
 are compared over the same (first) steps: later steps are slower, as Blahut-Arimoto needs

@@ -1,18 +1,27 @@
-// Batched Blahut-Arimoto: the loop of blahut_arimoto in lssm_cli/explore/empowerment.py
-// (eq. 4.5) as a plain C function, loaded with ctypes by lssm_cli/explore/native.py.
+// Batched Blahut-Arimoto (eq. 4.5) and the T-step channels it solves, as plain C functions
+// loaded with ctypes by lssm_cli/explore/native.py:
+//   lssm_blahut_arimoto   the loop of blahut_arimoto in lssm_cli/explore/empowerment.py;
+//   lssm_t_step_channels  t_step_channels of the same file (candidate models that differ
+//                         from a base predictive in a few rows);
+//   lssm_empowerment      both in one call: each candidate's channel is built straight into
+//                         the solver's padded rows and solved (what an EG step needs).
 //
-// Each problem of the batch runs on its own with the numpy version's stopping rule, so a
-// batch gives the numbers of solving one problem at a time. One iteration is one pass over
-// the channel's rows: row i gives D_i = KL(c_i || r) with the current marginal r, the
-// unnormalised update q'_i = q_i exp(D_i) and its share q'_i c_i of the next marginal; q
-// and r are normalised by Z = sum_i q'_i after the pass (numpy normalises q first, then
-// multiplies: the values agree to rounding, about 1e-15). Rows are copied into blocks of 8
-// doubles padded with zeros (a zero column or a row with q_i = 0 adds exact zeros), exp and
-// log are glibc's vector versions (libmvec, -fopenmp-simd), and the loop is compiled for
-// AVX-512 (blocks of 8), AVX2 and plain x86-64 (blocks of 4), picked by the CPU at run time;
-// the block width only changes the order of the sums. Build: see lssm_cli/explore/native.py.
+// Each problem runs on its own with the numpy version's stopping rule, so a batch gives the
+// numbers of solving one problem at a time. One iteration is one pass over the channel's
+// rows in blocks of W rows: the block's D_i = KL(c_i || r) (W dot products with ln r, summed
+// across lanes by one transpose), q'_i = q_i exp(D_i) and their shares q'_i c_i of the next
+// marginal, held in registers; q and r are normalised by Z = sum_i q'_i after the pass (numpy
+// normalises q first, then multiplies: the values agree to rounding, about 1e-15). Rows are
+// padded with zeros to whole vectors of W doubles (a zero column or a row with q_i = 0 adds
+// exact zeros) in 64-byte aligned buffers. exp and log are glibc's vector versions (libmvec,
+// -fopenmp-simd). The code is compiled for AVX-512 (W = 8), AVX2 and plain x86-64 (W = 4),
+// picked by the CPU at run time; where a row is at most 8 AVX-512 vectors (S <= 64) or 4 AVX2
+// ones (S <= 16) its length is a compile-time constant, so the accumulators stay in registers. Channels are built as
+// products with each candidate's (S, A S) transition matrix, summed over the middle state in
+// order (numpy's BLAS may block that sum: values agree to rounding). Build: native.py.
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && defined(__linux__)
@@ -29,16 +38,22 @@ namespace {
 
 constexpr double kTiny = 1e-300;
 
-template <int W>  // W doubles per block; unaligned loads
+template <int W>  // W doubles per vector
 struct Block {
     typedef double type __attribute__((vector_size(W * 8), aligned(8)));
+    typedef int64_t mask __attribute__((vector_size(W * 8)));
 };
 
+// a zeroed, 64-byte aligned array of n doubles inside v
+inline double* zeroed(std::vector<double>& v, int64_t n) {
+    v.assign(n + 8, 0.0);
+    auto p = reinterpret_cast<uintptr_t>(v.data());
+    return reinterpret_cast<double*>((p + 63) & ~uintptr_t(63));
+}
+
 struct Work {
-    std::vector<double> c;   // (n8, mv blocks) padded rows
-    std::vector<double> lr;  // (mv blocks) ln r
-    std::vector<double> rn;  // (2 mv blocks) the next r, unnormalised, from even and odd rows
-    std::vector<double> neg_h, d, qn, q;  // (n8 each)
+    std::vector<double> c, lr, neg_h, q, qn, ra, tmp, model, rows, stage0, stage1;
+    std::vector<const double*> rowp;
 };
 
 // ln of the marginal, r_j floored where a column has zeros (and in the padding)
@@ -49,107 +64,286 @@ __attribute__((always_inline)) inline void log_marginal(double* __restrict r, in
     for (int64_t j = 0; j < m; ++j) r[j] = log(r[j]);
 }
 
+// lane r of the result: the sum of the lanes of a[r]
+template <int W, typename V>
+__attribute__((always_inline)) inline V transpose_sum(const V* a) {
+    typedef typename Block<W>::mask M;
+    if constexpr (W == 8) {
+        V t[4], u[2];
+        for (int k = 0; k < 4; ++k)
+            t[k] = __builtin_shuffle(a[2 * k], a[2 * k + 1], M{0, 8, 2, 10, 4, 12, 6, 14}) +
+                   __builtin_shuffle(a[2 * k], a[2 * k + 1], M{1, 9, 3, 11, 5, 13, 7, 15});
+        for (int k = 0; k < 2; ++k)
+            u[k] = __builtin_shuffle(t[2 * k], t[2 * k + 1], M{0, 1, 8, 9, 4, 5, 12, 13}) +
+                   __builtin_shuffle(t[2 * k], t[2 * k + 1], M{2, 3, 10, 11, 6, 7, 14, 15});
+        return __builtin_shuffle(u[0], u[1], M{0, 1, 2, 3, 8, 9, 10, 11}) +
+               __builtin_shuffle(u[0], u[1], M{4, 5, 6, 7, 12, 13, 14, 15});
+    } else {
+        V t0 = __builtin_shuffle(a[0], a[1], M{0, 4, 2, 6}) + __builtin_shuffle(a[0], a[1], M{1, 5, 3, 7});
+        V t1 = __builtin_shuffle(a[2], a[3], M{0, 4, 2, 6}) + __builtin_shuffle(a[2], a[3], M{1, 5, 3, 7});
+        return __builtin_shuffle(t0, t1, M{0, 1, 4, 5}) + __builtin_shuffle(t0, t1, M{2, 3, 6, 7});
+    }
+}
+
 template <int W, typename V>
 __attribute__((always_inline)) inline double hsum(const V& a) {
-    if constexpr (W == 8)
-        return ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7]));
-    else
-        return (a[0] + a[2]) + (a[1] + a[3]);
+    double s = 0.0;
+    for (int k = 0; k < W; ++k) s += a[k];
+    return s;
 }
 
-// One channel c (n, m), row-major. q (n): the start distribution on entry, the source at
-// the stopping iteration on exit.
-template <int W>
-__attribute__((always_inline)) inline void solve_one(const double* __restrict c, int64_t n, int64_t m, double tol,
-                                                     int64_t max_iter, double* __restrict q_io, double* capacity,
-                                                     int64_t* iterations, Work& w) {
-    typedef typename Block<W>::type v8;
-    constexpr int64_t kW = W;
-    const int64_t mv = (m + kW - 1) / kW, n8 = (n + kW - 1) / kW * kW;
-    w.c.assign(n8 * mv * kW, 0.0);
-    w.lr.assign(mv * kW, 0.0);
-    w.rn.assign(2 * mv * kW, 0.0);
-    w.neg_h.assign(n8, 0.0);
-    w.d.assign(n8, 0.0);
-    w.qn.assign(n8, 0.0);
-    w.q.assign(n8, 0.0);
-    v8* __restrict cp = reinterpret_cast<v8*>(w.c.data());
-    double* __restrict lr = w.lr.data();
-    v8* __restrict lrv = reinterpret_cast<v8*>(lr);
-    v8* __restrict ra = reinterpret_cast<v8*>(w.rn.data());
-    v8* __restrict rb = ra + mv;
-    double* __restrict neg_h = w.neg_h.data();
-    double* __restrict d = w.d.data();
-    double* __restrict qn = w.qn.data();
-    double* __restrict q = w.q.data();
-    for (int64_t i = 0; i < n; ++i) {
-        const double* ci = c + i * m;
-        double* row = reinterpret_cast<double*>(cp + i * mv);
-        double h = 0.0;
-        for (int64_t j = 0; j < m; ++j) {
-            row[j] = ci[j];
-            if (ci[j] > 0.0) h += ci[j] * std::log(ci[j]);  // 0 ln 0 = 0
-        }
-        neg_h[i] = h;
-        q[i] = q_io[i];
+// Problems with n inputs and m outputs, rows of MV vectors (MV = 0: the runtime mv).
+template <int W, int MV>
+struct Solver {
+    typedef typename Block<W>::type V;
+    static constexpr int64_t kW = W;
+    int64_t n, m, mv, ld, nb;
+    double *c, *lr, *neg_h, *q, *qn, *tmp;
+    V* ra;
+
+    __attribute__((always_inline)) Solver(int64_t n_, int64_t m_, Work& w)
+        : n(n_), m(m_), mv(MV > 0 ? MV : (m_ + kW - 1) / kW), ld(mv * kW), nb((n_ + kW - 1) / kW) {
+        c = zeroed(w.c, nb * kW * ld);
+        lr = zeroed(w.lr, ld);
+        neg_h = zeroed(w.neg_h, nb * kW);
+        q = zeroed(w.q, nb * kW);
+        qn = zeroed(w.qn, nb * kW);
+        tmp = zeroed(w.tmp, ld);
+        ra = reinterpret_cast<V*>(zeroed(w.ra, 2 * ld));
     }
-    for (int64_t i = 0; i < n; ++i)  // r = q c
-        for (int64_t v = 0; v < mv; ++v) lrv[v] += q[i] * cp[i * mv + v];
-    log_marginal(lr, mv * kW);
-    double prev = 0.0;
-    for (int64_t it = 0;; ++it) {
-        double est = 0.0;  // I(q) = sum_i q_i D_i
-        for (int64_t v = 0; v < 2 * mv; ++v) ra[v] = v8{};
-        for (int64_t i0 = 0; i0 < n8; i0 += kW) {
-            for (int64_t i = i0; i < i0 + kW; ++i) {  // D_i = KL(c_i || r) >= 0
-                const v8* ci = cp + i * mv;
-                v8 acc = ci[0] * lrv[0];
-                for (int64_t v = 1; v < mv; ++v) acc += ci[v] * lrv[v];
-                d[i] = neg_h[i] - hsum<W>(acc);
-            }
-            for (int64_t i = i0; i < i0 + kW; ++i) est += q[i] * d[i];
-            // r >= q_i c_i gives D_i <= -ln q_i, so q_i exp(D_i) <= 1 never overflows
+    __attribute__((always_inline)) int64_t blocks() const { return MV > 0 ? MV : mv; }
+    __attribute__((always_inline)) double* row(int64_t i) { return c + i * ld; }
+
+    // -sum_j c_ij ln c_ij of rows 0..n-1 (0 ln 0 = 0); call once the rows are in place
+    __attribute__((always_inline)) void entropies() {
+        for (int64_t i = 0; i < n; ++i) {
+            const double* ci = row(i);
+            for (int64_t j = 0; j < ld; ++j) tmp[j] = ci[j] > kTiny ? ci[j] : kTiny;
 #pragma omp simd
-            for (int64_t i = i0; i < i0 + kW; ++i) d[i] = exp(d[i]);
-            for (int64_t i = i0; i < i0 + kW; i += 2) {
-                const double q0 = q[i] * d[i], q1 = q[i + 1] * d[i + 1];
-                const v8* c0 = cp + i * mv;
-                const v8* c1 = c0 + mv;
-                qn[i] = q0;
-                qn[i + 1] = q1;
-                for (int64_t v = 0; v < mv; ++v) {
-                    ra[v] += q0 * c0[v];
-                    rb[v] += q1 * c1[v];
+            for (int64_t j = 0; j < ld; ++j) tmp[j] = log(tmp[j]);
+            double h = 0.0;
+            for (int64_t j = 0; j < m; ++j) h += ci[j] > 0.0 ? ci[j] * tmp[j] : 0.0;
+            neg_h[i] = h;
+        }
+    }
+
+    // q_io (n): the start distribution on entry, the source at the stopping iteration on exit
+    __attribute__((always_inline)) void solve(double tol, int64_t max_iter, double* q_io, double* capacity,
+                                              int64_t* iterations) {
+        const int64_t k = blocks();
+        const V* __restrict cp = reinterpret_cast<const V*>(c);
+        V* __restrict lrv = reinterpret_cast<V*>(lr);
+        V* __restrict qv = reinterpret_cast<V*>(q);
+        V* __restrict qnv = reinterpret_cast<V*>(qn);
+        const V* __restrict hv = reinterpret_cast<const V*>(neg_h);
+        for (int64_t i = 0; i < n; ++i) q[i] = q_io[i];
+        for (int64_t i = 0; i < n; ++i)  // r = q c
+            for (int64_t v = 0; v < k; ++v) lrv[v] += q[i] * cp[i * k + v];
+        log_marginal(lr, ld);
+        double prev = 0.0;
+        for (int64_t it = 0;; ++it) {
+            V est = V{}, zs = V{};
+            V regs[MV > 0 ? 2 * MV : 1], lrr[MV > 0 ? MV : 1];
+            V* __restrict acc2 = MV > 0 ? regs : ra;
+            for (int64_t v = 0; v < 2 * k; ++v) acc2[v] = V{};
+            if constexpr (MV > 0)
+                for (int v = 0; v < MV; ++v) lrr[v] = lrv[v];
+            const V* lrs = MV > 0 ? lrr : lrv;
+            for (int64_t b = 0; b < nb; ++b) {
+                const V* blk = cp + b * kW * k;
+                V dot[W];
+                for (int r = 0; r < W; ++r) {
+                    const V* ci = blk + r * k;
+                    V a = ci[0] * lrs[0];
+                    for (int64_t v = 1; v < k; ++v) a += ci[v] * lrs[v];
+                    dot[r] = a;
+                }
+                const V d = hv[b] - transpose_sum<W>(dot);  // D_i = KL(c_i || r) >= 0
+                est += qv[b] * d;                         // I(q) = sum_i q_i D_i
+                // r >= q_i c_i gives D_i <= -ln q_i, so q_i exp(D_i) <= 1 never overflows
+                double e[W];
+#pragma omp simd
+                for (int r = 0; r < W; ++r) e[r] = exp(d[r]);
+                V qb = qv[b];
+                for (int r = 0; r < W; ++r) qb[r] *= e[r];
+                qnv[b] = qb;
+                zs += qb;
+                for (int r = 0; r < W; r += 2) {
+                    const V* c0 = blk + r * k;
+                    const V* c1 = c0 + k;
+                    const double q0 = qb[r], q1 = qb[r + 1];
+                    for (int64_t v = 0; v < k; ++v) {
+                        acc2[v] += q0 * c0[v];
+                        acc2[k + v] += q1 * c1[v];
+                    }
                 }
             }
+            const double estv = hsum<W>(est);
+            if (it > 0 && (std::fabs(estv - prev) < tol || it >= max_iter)) {
+                *capacity = estv;
+                *iterations = it;
+                for (int64_t i = 0; i < n; ++i) q_io[i] = q[i];
+                return;
+            }
+            prev = estv;
+            const double iz = 1.0 / hsum<W>(zs);
+            for (int64_t b = 0; b < nb; ++b) qv[b] = qnv[b] * iz;
+            for (int64_t v = 0; v < k; ++v) lrv[v] = (acc2[v] + acc2[k + v]) * iz;
+            log_marginal(lr, ld);
         }
-        if (it > 0 && (std::fabs(est - prev) < tol || it >= max_iter)) {
-            *capacity = est;
-            *iterations = it;
-            for (int64_t i = 0; i < n; ++i) q_io[i] = q[i];
-            return;
+    }
+};
+
+// What a call asks for: solve given channels, build channels, or both (see extern "C").
+struct Call {
+    int kind;  // 0 solve, 1 build, 2 build and solve
+    const double* channel;  // kind 0: (b, n, m)
+    int64_t b, n, m;
+    const double* pred;  // kinds 1, 2: (S, A, S) base predictive; n = A^T, m = S
+    int64_t num_actions, horizon;
+    const int64_t* states;  // (b)
+    const int64_t* rows;    // (b, J, 2), -1 padding
+    int64_t j;
+    const double* new_rows;  // (b, J, S)
+    double tol;
+    int64_t max_iter;
+    double* source;  // kinds 0, 2: (b, n) start distributions in, sources out
+    double* capacity;
+    int64_t* iterations;
+    double* out;  // kind 1: (b, n, m) channels
+};
+
+// The T-step channel of candidate k (Call's rows replaced in the base model) into the
+// solver's rows: P[s] then T-1 products with the candidate's (S, A S) transition matrix.
+template <int W, int MV>
+__attribute__((always_inline)) inline void build(Solver<W, MV>& sv, const Call& call, int64_t k, const double* model,
+                                                 double* new_rows, Work& w) {
+    typedef typename Block<W>::type V;
+    const int64_t s_n = call.m, a_n = call.num_actions, ld = sv.ld, nv = sv.blocks();
+    const double** rowp = w.rowp.data();
+    for (int64_t i = 0; i < s_n * a_n; ++i) rowp[i] = model + i * ld;
+    for (int64_t jj = 0; jj < call.j; ++jj) {
+        const int64_t* pair = call.rows + (k * call.j + jj) * 2;
+        if (pair[0] < 0) continue;
+        double* dst = new_rows + jj * ld;
+        std::memcpy(dst, call.new_rows + (k * call.j + jj) * s_n, s_n * sizeof(double));
+        rowp[pair[0] * a_n + pair[1]] = dst;
+    }
+    const int64_t s = call.states[k];
+    double* cur = call.horizon == 1 ? nullptr : zeroed(w.stage0, call.n / a_n * ld);
+    double* first = call.horizon == 1 ? sv.row(0) : cur;
+    for (int64_t a = 0; a < a_n; ++a) std::memcpy(first + a * ld, rowp[s * a_n + a], ld * sizeof(double));
+    int64_t rows_now = a_n;
+    for (int64_t t = 2; t <= call.horizon; ++t) {
+        double* dst = t == call.horizon ? sv.row(0) : zeroed(t % 2 ? w.stage0 : w.stage1, rows_now * a_n * ld);
+        for (int64_t x = 0; x < rows_now; ++x) {
+            const double* xr = cur + x * ld;
+            for (int64_t a = 0; a < a_n; ++a) {
+                V acc[MV > 0 ? MV : 1];
+                V* ac = MV > 0 ? acc : reinterpret_cast<V*>(dst + (x * a_n + a) * ld);
+                for (int64_t v = 0; v < nv; ++v) ac[v] = V{};
+                for (int64_t sp = 0; sp < s_n; ++sp) {
+                    const double wgt = xr[sp];
+                    const V* pr = reinterpret_cast<const V*>(rowp[sp * a_n + a]);
+                    for (int64_t v = 0; v < nv; ++v) ac[v] += wgt * pr[v];
+                }
+                if constexpr (MV > 0) std::memcpy(dst + (x * a_n + a) * ld, acc, ld * sizeof(double));
+            }
         }
-        prev = est;
-        double z = 0.0;
-        for (int64_t i = 0; i < n8; ++i) z += qn[i];
-        for (int64_t i = 0; i < n8; ++i) q[i] = qn[i] / z;
-        for (int64_t v = 0; v < mv; ++v) lrv[v] = (ra[v] + rb[v]) / z;
-        log_marginal(lr, mv * kW);
+        cur = dst;
+        rows_now *= a_n;
     }
 }
 
-#define LSSM_SOLVE_ARGS                                                                                 \
-    const double *c, int64_t n, int64_t m, double tol, int64_t max_iter, double *q, double *cap, int64_t *its, \
-        Work &w
-#ifdef LSSM_X86_LEVELS  // AVX-512 blocks of 8 where the CPU has them, else AVX2 or SSE2 blocks of 4
-__attribute__((target("arch=x86-64-v4"))) void solve_v4(LSSM_SOLVE_ARGS) { solve_one<8>(c, n, m, tol, max_iter, q, cap, its, w); }
-__attribute__((target("arch=x86-64-v3"))) void solve_v3(LSSM_SOLVE_ARGS) { solve_one<4>(c, n, m, tol, max_iter, q, cap, its, w); }
+template <int W, int MV>
+__attribute__((always_inline)) inline void run(const Call& call, Work& w) {
+    Solver<W, MV> sv(call.n, call.m, w);
+    double *model = nullptr, *new_rows = nullptr;
+    if (call.kind != 0) {  // the base model with rows padded to ld (zeros beyond S)
+        const int64_t s_n = call.m, ld = sv.ld;
+        model = zeroed(w.model, s_n * call.num_actions * ld);
+        for (int64_t i = 0; i < s_n * call.num_actions; ++i)
+            std::memcpy(model + i * ld, call.pred + i * s_n, s_n * sizeof(double));
+        new_rows = zeroed(w.rows, (call.j > 0 ? call.j : 1) * ld);
+        w.rowp.assign(s_n * call.num_actions, nullptr);
+    }
+    for (int64_t k = 0; k < call.b; ++k) {
+        if (k > 0) std::memset(sv.c, 0, sv.nb * sv.kW * sv.ld * sizeof(double));
+        if (call.kind == 0) {
+            const double* ck = call.channel + k * call.n * call.m;
+            for (int64_t i = 0; i < call.n; ++i) std::memcpy(sv.row(i), ck + i * call.m, call.m * sizeof(double));
+        } else {
+            build<W, MV>(sv, call, k, model, new_rows, w);
+        }
+        if (call.kind == 1) {
+            double* ok = call.out + k * call.n * call.m;
+            for (int64_t i = 0; i < call.n; ++i) std::memcpy(ok + i * call.m, sv.row(i), call.m * sizeof(double));
+            continue;
+        }
+        std::memset(sv.lr, 0, sv.ld * sizeof(double));
+        sv.entropies();
+        sv.solve(call.tol, call.max_iter, call.source + k * call.n, call.capacity + k, call.iterations + k);
+    }
+}
+
+// the row length as a compile-time constant up to MAX vectors (registers: 32 with AVX-512,
+// 16 with AVX2), else the runtime length
+template <int W, int MAX>
+__attribute__((always_inline)) inline void run_any(const Call& call) {
+    Work w;
+    const int64_t mv = (call.m + W - 1) / W;
+    if constexpr (MAX >= 8) {
+        switch (mv) {
+            case 5: return run<W, 5>(call, w);
+            case 6: return run<W, 6>(call, w);
+            case 7: return run<W, 7>(call, w);
+            case 8: return run<W, 8>(call, w);
+        }
+    }
+    if constexpr (MAX >= 4) {
+        switch (mv) {
+            case 1: return run<W, 1>(call, w);
+            case 2: return run<W, 2>(call, w);
+            case 3: return run<W, 3>(call, w);
+            case 4: return run<W, 4>(call, w);
+        }
+    }
+    run<W, 0>(call, w);
+}
+
+#ifdef LSSM_X86_LEVELS  // AVX-512 vectors of 8 where the CPU has them, else AVX2 or SSE2 vectors of 4
+__attribute__((target("arch=x86-64-v4"), flatten)) void run_v4(const Call& call) { run_any<8, 8>(call); }
+__attribute__((target("arch=x86-64-v3"), flatten)) void run_v3(const Call& call) { run_any<4, 4>(call); }
 #endif
-void solve_base(LSSM_SOLVE_ARGS) { solve_one<4>(c, n, m, tol, max_iter, q, cap, its, w); }
+__attribute__((flatten)) void run_base(const Call& call) { run_any<4, 0>(call); }
+
+int forced_level = 0;  // lssm_force_level
+
+void dispatch(const Call& call) {
+#ifdef LSSM_X86_LEVELS
+    __builtin_cpu_init();
+    const bool v4 = __builtin_cpu_supports("x86-64-v4"), v3 = __builtin_cpu_supports("x86-64-v3");
+    if (v4 && (forced_level == 0 || forced_level == 4)) return run_v4(call);
+    if (v3 && (forced_level == 0 || forced_level == 3)) return run_v3(call);
+#endif
+    run_base(call);
+}
 
 }  // namespace
 
 extern "C" {
+
+// Tests: 4, 3 or 1 runs the AVX-512, AVX2 or baseline code where the CPU has it (else the
+// next level down), 0 picks by the CPU (the default). Returns the level the CPU allows.
+int lssm_force_level(int level) {
+    forced_level = level;
+#ifdef LSSM_X86_LEVELS
+    __builtin_cpu_init();
+    return __builtin_cpu_supports("x86-64-v4") ? 4 : __builtin_cpu_supports("x86-64-v3") ? 3 : 1;
+#else
+    return 1;
+#endif
+}
 
 // channel (b, n, m), row-major; source (b, n): the start distributions on entry (each
 // normalised), the capacity-achieving input distributions on exit; capacity (b);
@@ -157,16 +351,35 @@ extern "C" {
 // share out on busy cores (a second thread made a step slower on 2 shared cores).
 void lssm_blahut_arimoto(const double* channel, int64_t b, int64_t n, int64_t m, double tol, int64_t max_iter,
                          double* source, double* capacity, int64_t* iterations) {
-    auto solve = solve_base;
-#ifdef LSSM_X86_LEVELS
-    __builtin_cpu_init();
-    if (__builtin_cpu_supports("x86-64-v4"))
-        solve = solve_v4;
-    else if (__builtin_cpu_supports("x86-64-v3"))
-        solve = solve_v3;
-#endif
-    Work work;
-    for (int64_t k = 0; k < b; ++k)
-        solve(channel + k * n * m, n, m, tol, max_iter, source + k * n, capacity + k, iterations + k, work);
+    Call call{};
+    call.kind = 0, call.channel = channel, call.b = b, call.n = n, call.m = m, call.tol = tol;
+    call.max_iter = max_iter, call.source = source, call.capacity = capacity, call.iterations = iterations;
+    dispatch(call);
+}
+
+// pred (S, A, S); states (b); rows (b, J, 2) (state, action) pairs replaced in candidate k,
+// -1 for padding; new_rows (b, J, S); out (b, A^T, S), sequences in lexicographic order.
+void lssm_t_step_channels(const double* pred, int64_t num_states, int64_t num_actions, int64_t horizon,
+                          const int64_t* states, int64_t b, const int64_t* rows, int64_t j, const double* new_rows,
+                          double* out) {
+    Call call{};
+    call.kind = 1, call.pred = pred, call.m = num_states, call.num_actions = num_actions, call.horizon = horizon;
+    call.n = 1;
+    for (int64_t t = 0; t < horizon; ++t) call.n *= num_actions;
+    call.states = states, call.b = b, call.rows = rows, call.j = j, call.new_rows = new_rows, call.out = out;
+    dispatch(call);
+}
+
+// lssm_t_step_channels' arguments, then lssm_blahut_arimoto's (source (b, A^T)).
+void lssm_empowerment(const double* pred, int64_t num_states, int64_t num_actions, int64_t horizon,
+                      const int64_t* states, int64_t b, const int64_t* rows, int64_t j, const double* new_rows,
+                      double tol, int64_t max_iter, double* source, double* capacity, int64_t* iterations) {
+    Call call{};
+    call.kind = 2, call.pred = pred, call.m = num_states, call.num_actions = num_actions, call.horizon = horizon;
+    call.n = 1;
+    for (int64_t t = 0; t < horizon; ++t) call.n *= num_actions;
+    call.states = states, call.b = b, call.rows = rows, call.j = j, call.new_rows = new_rows, call.tol = tol;
+    call.max_iter = max_iter, call.source = source, call.capacity = capacity, call.iterations = iterations;
+    dispatch(call);
 }
 }

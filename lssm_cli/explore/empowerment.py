@@ -5,7 +5,8 @@ Everything is batched: ``blahut_arimoto`` solves a stack of channels at once (ea
 stops at its own iteration, so a batch gives the same numbers as solving one at a time) and
 ``t_step_channels`` builds the channels of many candidate models that differ from a base
 predictive in a few rows (the "try an action, update a copy of the model" of Algorithm 2)
-without copying the model. Natural logarithms (nats) throughout.
+without copying the model; ``candidate_empowerment`` does both, in one compiled call where the
+native library is built. Natural logarithms (nats) throughout.
 """
 
 from __future__ import annotations
@@ -164,11 +165,58 @@ def t_step_channels(
     return out
 
 
+def _candidates(predictive, states, rows, new_rows):
+    """(K,) states, (K, J, 2) rows, (K, J, S) new rows as t_step_channels reads them."""
+    s_n = predictive.shape[0]
+    k = len(rows) if rows is not None else np.size(states)
+    states = np.ascontiguousarray(np.broadcast_to(np.asarray(states, dtype=np.int64), (k,)))
+    if rows is None or np.shape(rows)[1] == 0:
+        return states, np.full((k, 0, 2), -1, dtype=np.int64), np.zeros((k, 0, s_n))
+    return states, np.ascontiguousarray(rows, dtype=np.int64), np.ascontiguousarray(new_rows, dtype=np.float64)
+
+
+def candidate_empowerment(
+    predictive: np.ndarray,
+    states,
+    horizon: int,
+    rows: np.ndarray | None = None,
+    new_rows: np.ndarray | None = None,
+    tol: float = BA_TOL,
+    max_iter: int = BA_MAX_ITER,
+    init=None,
+    native: bool = True,
+) -> BAResult:
+    """E^T of K candidate models (eq. 4.5): ``blahut_arimoto(t_step_channels(...))``.
+
+    The arguments are those of the two functions. With ``native`` (and the library built) one
+    compiled call builds each candidate's channel and solves it, with no (K, A^T, S) array in
+    between; the values equal the numpy composition's to rounding (about 1e-15).
+
+    Returns:
+        BAResult with capacity (K,), source (K, A^T), iterations (K,).
+    """
+    p = np.ascontiguousarray(predictive, dtype=np.float64)
+    s_n, a_n, _ = p.shape
+    st, rw, nr = _candidates(p, states, rows, new_rows)
+    lib = _native.library() if native and max_iter >= 1 else None
+    if lib is None:
+        return blahut_arimoto(t_step_channels(p, st, horizon, rw, nr), tol, max_iter, init=init, native=native)
+    k, n = len(st), a_n**horizon
+    if init is None:
+        q = np.full((k, n), 1.0 / n)
+    else:
+        q = np.array(np.broadcast_to(init, (k, n)), dtype=np.float64, order="C")
+        q /= q.sum(-1, keepdims=True)
+    capacity, iterations = np.empty(k), np.zeros(k, dtype=np.int64)
+    if k:
+        lib.lssm_empowerment(p, s_n, a_n, horizon, st, k, rw, rw.shape[1], nr, tol, max_iter, q, capacity, iterations)
+    return BAResult(capacity, q, iterations)
+
+
 def empowerment(predictive: np.ndarray, states, horizon: int, tol: float = BA_TOL, max_iter: int = BA_MAX_ITER) -> np.ndarray:
     """Empowerment E^T(s) (eq. 4.5) of each state in ``states`` under ``predictive``, in nats."""
     scalar = np.ndim(states) == 0
-    chan = t_step_channels(predictive, np.atleast_1d(states), horizon)
-    cap = blahut_arimoto(chan, tol, max_iter).capacity
+    cap = candidate_empowerment(predictive, np.atleast_1d(states), horizon, tol=tol, max_iter=max_iter).capacity
     return cap[0] if scalar else cap
 
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lssm_cli.explore.empowerment import BA_MAX_ITER, BA_TOL, blahut_arimoto, t_step_channels
+from lssm_cli.explore.empowerment import BA_MAX_ITER, BA_TOL, candidate_empowerment
 from lssm_cli.explore.grid import GridEnv, GridWorld
 from lssm_cli.explore.model import DirichletModel, expected_information_gain
 
@@ -138,16 +138,11 @@ def equivalent_candidates(counts: np.ndarray, s: int, acts: np.ndarray, nxt: np.
     Returns:
         rep: indices of one candidate per group; inv: (K,) group of each candidate.
     """
-    if horizon == 1:
-        sig = counts[s, acts]
-    else:
-        sig = counts[:, acts, :].transpose(1, 0, 2).reshape(len(acts), -1)
-    sig = np.ascontiguousarray(np.concatenate([sig, nxt[:, None]], axis=1), dtype=np.int64)
-    groups: dict[bytes, int] = {}
+    slices = counts[s] if horizon == 1 else counts.transpose(1, 0, 2)  # (A, S) or (A, S, S) views
     rep: list[int] = []
     inv = np.empty(len(acts), dtype=np.int64)
-    for k in range(len(acts)):
-        g = groups.setdefault(sig[k].tobytes(), len(rep))
+    for k, (a, b) in enumerate(zip(acts.tolist(), nxt.tolist())):
+        g = next((g for g, r in enumerate(rep) if nxt[r] == b and np.array_equal(slices[acts[r]], slices[a])), len(rep))
         if g == len(rep):
             rep.append(k)
         inv[k] = g
@@ -187,8 +182,8 @@ class EmpowermentGain(Explorer):
     def current_empowerment(self, s: int) -> float:
         """E^T(s) of the current model (cached where exact)."""
         if np.isnan(self._cache[s]):
-            chan = t_step_channels(self.model.predictive, s, self.horizon)
-            res = blahut_arimoto(chan, self.tol, self.max_iter, init=self._init(s))
+            res = candidate_empowerment(self.model.predictive, s, self.horizon, tol=self.tol, max_iter=self.max_iter,
+                                        init=self._init(s))
             self._cache[s] = res.capacity[0]
             if self._source is not None:
                 self._source[s] = res.source[0]
@@ -202,7 +197,10 @@ class EmpowermentGain(Explorer):
     def scores(self, s: int) -> np.ndarray:
         a_n, s_n = self.world.num_actions, self.world.num_states
         out = self.env.try_actions(self.samples)  # (A, n)
-        keys, weights = np.unique(np.arange(a_n)[:, None] * s_n + out, return_counts=True)
+        if out.shape[1] == 1:  # what np.unique gives for one outcome per action
+            keys, weights = np.arange(a_n) * s_n + out[:, 0], np.ones(a_n, dtype=np.int64)
+        else:
+            keys, weights = np.unique(np.arange(a_n)[:, None] * s_n + out, return_counts=True)
         acts, nxt = keys // s_n, keys % s_n
         rep, inv = equivalent_candidates(self.model.counts, s, acts, nxt, self.horizon)
         new_rows = self.model.updated_rows(s, acts[rep], nxt[rep])[:, None, :]  # (K', 1, S)
@@ -211,14 +209,14 @@ class EmpowermentGain(Explorer):
         if with_old:  # the current model joins the batch as a candidate without changes
             rows = np.concatenate([np.full((1, 1, 2), -1), rows])
             new_rows = np.concatenate([np.zeros((1, 1, s_n)), new_rows])
-        chan = t_step_channels(self.model.predictive, s, self.horizon, rows, new_rows)
+        pred, t_n, tol, its = self.model.predictive, self.horizon, self.tol, self.max_iter
         if with_old:
-            res = blahut_arimoto(chan, self.tol, self.max_iter)
+            res = candidate_empowerment(pred, s, t_n, rows, new_rows, tol, its)
             self._cache[s] = res.capacity[0]
             e_new, src = res.capacity[1:], None
         else:
             self.current_empowerment(s)  # first: warm-started candidates start from its source
-            res = blahut_arimoto(chan, self.tol, self.max_iter, init=self._init(s))
+            res = candidate_empowerment(pred, s, t_n, rows, new_rows, tol, its, init=self._init(s))
             e_new, src = res.capacity, res.source if self.warm_start else None
         e_old = float(self._cache[s])
         gain = np.zeros(a_n)
@@ -273,7 +271,7 @@ class SequenceEmpowermentGain(Explorer):
         s_n, a_n, t_n = self.world.num_states, self.world.num_actions, self.horizon
         k_n = len(self.candidates)
         traj = self.env.try_sequences(self.candidates, self.samples)  # (K, n, T+1)
-        old = blahut_arimoto(t_step_channels(self.model.predictive, s, t_n), self.tol, self.max_iter)
+        old = candidate_empowerment(self.model.predictive, s, t_n, tol=self.tol, max_iter=self.max_iter)
         e_old, init = float(old.capacity[0]), old.source[0] if self.warm_start else None
         flat = np.concatenate([np.repeat(np.arange(k_n), self.samples)[:, None], traj.reshape(-1, t_n + 1)], axis=1)
         uniq, weights = np.unique(flat, axis=0, return_counts=True)  # distinct (sequence, rollout)
@@ -292,8 +290,8 @@ class SequenceEmpowermentGain(Explorer):
         chunk = max(1, _CHUNK_FLOATS // (a_n**t_n * s_n))
         for i in range(0, len(uniq), chunk):
             sl = slice(i, i + chunk)
-            chan = t_step_channels(self.model.predictive, s, t_n, rows[sl], new_rows[sl])
-            e_new[sl] = blahut_arimoto(chan, self.tol, self.max_iter, init=init).capacity
+            e_new[sl] = candidate_empowerment(self.model.predictive, s, t_n, rows[sl], new_rows[sl], self.tol,
+                                              self.max_iter, init=init).capacity
         gain = np.zeros(k_n)
         np.add.at(gain, seq_of, weights / self.samples * e_new)
         return gain - e_old

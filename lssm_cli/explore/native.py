@@ -1,11 +1,12 @@
-"""Build and load the compiled Blahut-Arimoto loop (``blahut_arimoto.cpp``) with ctypes.
+"""Build and load the compiled Blahut-Arimoto loop and channel builder (``blahut_arimoto.cpp``)
+with ctypes.
 
 A plain C function (no torch, no Python API), built on first use with the system C++
 compiler through the same cache as the SLDS-DVBF loops (``lssm_cli.models.native``:
 ``~/.cache/lssm/native/``, atomic rename, announced to ``on_build`` callbacks), keyed by
 the source, the compiler and the flags. Where no compiler is found or the build fails,
-``blahut_arimoto`` keeps its numpy loop (the reference; same results to rounding) with one
-warning. ``LSSM_NATIVE=0`` turns the compiled loop off.
+``blahut_arimoto``, ``t_step_channels`` and ``candidate_empowerment`` keep their numpy code (the
+reference; same results to rounding) with one warning. ``LSSM_NATIVE=0`` turns the compiled loop off.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 from lssm_cli.models import native
 
 SOURCE = Path(__file__).with_name("blahut_arimoto.cpp")
-BUILD_MESSAGE = "compiling the native Blahut-Arimoto loop (once, about 3 s)"
+BUILD_MESSAGE = "compiling the native Blahut-Arimoto loop (once, about 10 s)"
 _loaded: dict[str, object] = {}
 
 _F64 = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
@@ -45,21 +46,33 @@ def _compile(out: Path) -> None:
     native.run_compiler([native.compiler(), *FLAGS, str(SOURCE), "-o", str(out), *_libs()], SOURCE.name)
 
 
-def kernel():
-    """The C function ``lssm_blahut_arimoto``, or None where it is turned off
-    (``LSSM_NATIVE=0``) or could not be built (warned once per process)."""
-    if "kernel" in _loaded:
-        return _loaded["kernel"]
-    fn = None
+def library():
+    """The loaded library (``lssm_blahut_arimoto``, ``lssm_t_step_channels``,
+    ``lssm_empowerment``), or None where it is turned off (``LSSM_NATIVE=0``) or could not be
+    built (warned once per process)."""
+    if "lib" in _loaded:
+        return _loaded["lib"]
+    lib = None
     if os.environ.get("LSSM_NATIVE", "1") != "0":
         try:
-            fn = ctypes.CDLL(str(native.build_cached(_library_path(), _compile, BUILD_MESSAGE))).lssm_blahut_arimoto
-            fn.restype = None
-            fn.argtypes = [_F64, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_double, ctypes.c_int64,
-                           _F64, _F64, _I64]
+            lib = ctypes.CDLL(str(native.build_cached(_library_path(), _compile, BUILD_MESSAGE)))
+            i64, f64 = ctypes.c_int64, ctypes.c_double
+            model = [_F64, i64, i64, i64, _I64, i64, _I64, i64, _F64]  # pred, S, A, T, states, b, rows, J, new_rows
+            for name, args in (("lssm_blahut_arimoto", [_F64, i64, i64, i64, f64, i64, _F64, _F64, _I64]),
+                               ("lssm_t_step_channels", [*model, _F64]),
+                               ("lssm_empowerment", [*model, f64, i64, _F64, _F64, _I64])):
+                fn = getattr(lib, name)
+                fn.restype, fn.argtypes = None, args
+            lib.lssm_force_level.restype, lib.lssm_force_level.argtypes = ctypes.c_int, [ctypes.c_int]
         except (RuntimeError, OSError) as e:
             warnings.warn(f"lssm: native Blahut-Arimoto loop unavailable ({e}); exploration uses the numpy loop "
                           "(same results, slower). LSSM_NATIVE=0 silences this.", stacklevel=2)
-            fn = None
-    _loaded["kernel"] = fn
-    return fn
+            lib = None
+    _loaded["lib"] = lib
+    return lib
+
+
+def kernel():
+    """The C function ``lssm_blahut_arimoto``, or None (see ``library``)."""
+    lib = library()
+    return None if lib is None else lib.lssm_blahut_arimoto

@@ -1,5 +1,6 @@
-"""The compiled Blahut-Arimoto loop (``blahut_arimoto.cpp`` via ``explore/native.py``) against
-the numpy loop it replaces, which stays the reference and the fallback."""
+"""The compiled Blahut-Arimoto loop and channel builder (``blahut_arimoto.cpp`` via
+``explore/native.py``) against the numpy code they replace, which stays the reference and the
+fallback."""
 
 import os
 import shutil
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from lssm_cli.explore import native
-from lssm_cli.explore.empowerment import blahut_arimoto, t_step_channels
+from lssm_cli.explore.empowerment import blahut_arimoto, candidate_empowerment, t_step_channels
 from lssm_cli.explore.explorers import EG_TIE_TOL, first_best
 from lssm_cli.explore.grid import load_grid
 from lssm_cli.explore.model import DirichletModel
@@ -91,6 +92,70 @@ def test_explore_chooses_the_same_actions_with_either_loop(monkeypatch):
     # differently in the last bits, the tie rule gives both the first (right)
     assert abs(runs[0].scores[2, 1] - runs[0].scores[2, 3]) < EG_TIE_TOL
     assert runs[0].choices[2] == runs[1].choices[2] == 1
+
+
+def _candidates(s_n, a_n, horizon, k=6, j=1, seed=0):
+    """A learned model and k candidates that replace j rows each (some padding)."""
+    rng = np.random.default_rng(seed)
+    m = DirichletModel(s_n, a_n)
+    for _ in range(20 * s_n):
+        s, a = rng.integers(s_n), rng.integers(a_n)
+        m.update(s, a, int((s + [0, 1, -1, 7, -7][a % 5]) % s_n))
+    states = rng.integers(s_n, size=k)
+    rows = np.stack([rng.integers(s_n, size=(k, j)), rng.integers(a_n, size=(k, j))], axis=-1)
+    rows[0] = -1  # the base model itself
+    rows[1, 0] = [states[1], 0]  # a row of the start state
+    return m.predictive, states, rows, rng.dirichlet(np.ones(s_n), size=(k, j))
+
+
+# (S, A, T, J): the 7x7 room's sizes (rows of 7 AVX-512 vectors), T = 1, a row that is no whole
+# number of vectors at the runtime length (S = 70), several replaced rows per candidate
+SIZES = [(49, 5, 3, 1), (49, 5, 1, 1), (10, 3, 2, 2), (70, 4, 2, 1), (5, 2, 4, 3)]
+
+
+@needs_compiler
+@pytest.mark.parametrize("size", SIZES)
+def test_compiled_channels_and_empowerment_equal_numpy(size):
+    s_n, a_n, t_n, j = size
+    pred, states, rows, new = _candidates(s_n, a_n, t_n, j=j)
+    ref_chan = t_step_channels(pred, states, t_n, rows, new)
+    chan = np.empty_like(ref_chan)
+    native.library().lssm_t_step_channels(np.ascontiguousarray(pred), s_n, a_n, t_n, states, len(states), rows, j, new, chan)
+    np.testing.assert_allclose(chan, ref_chan, rtol=0, atol=1e-15)
+    init = np.random.default_rng(2).dirichlet(np.ones(a_n**t_n), size=len(states))
+    for kw in ({}, {"init": init}, {"tol": 0.0, "max_iter": 5}):
+        ref = blahut_arimoto(ref_chan, native=False, **kw)
+        got = candidate_empowerment(pred, states, t_n, rows, new, **kw)
+        np.testing.assert_array_equal(got.iterations, ref.iterations)
+        np.testing.assert_allclose(got.capacity, ref.capacity, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(got.source, ref.source, rtol=0, atol=1e-13)
+    alone = candidate_empowerment(pred, states[2], t_n, rows[2:3], new[2:3])  # batch-invariant
+    assert alone.capacity[0] == candidate_empowerment(pred, states, t_n, rows, new).capacity[2]
+
+
+@needs_compiler
+def test_every_compiled_level_equals_numpy():
+    """The AVX-512, AVX2 and baseline x86-64 code (each where this CPU runs it)."""
+    lib = native.library()
+    pred, states, rows, new = _candidates(49, 5, 3)
+    ref = blahut_arimoto(t_step_channels(pred, states, 3, rows, new), native=False)
+    top = lib.lssm_force_level(0)
+    try:
+        for level in sorted({1, min(3, top), top}):
+            lib.lssm_force_level(level)
+            got = candidate_empowerment(pred, states, 3, rows, new)
+            np.testing.assert_array_equal(got.iterations, ref.iterations)
+            np.testing.assert_allclose(got.capacity, ref.capacity, rtol=0, atol=1e-13)
+    finally:
+        lib.lssm_force_level(0)
+
+
+def test_candidate_empowerment_without_the_library_is_the_numpy_composition(monkeypatch):
+    monkeypatch.setattr(native, "_loaded", {"lib": None})
+    pred, states, rows, new = _candidates(10, 3, 2)
+    got = candidate_empowerment(pred, states, 2, rows, new)
+    ref = blahut_arimoto(t_step_channels(pred, states, 2, rows, new), native=False)
+    np.testing.assert_array_equal(got.capacity, ref.capacity)
 
 
 def test_first_best_ties_within_the_tolerance_go_to_the_first():

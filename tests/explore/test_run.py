@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from lssm_cli.errors import DatasetError, UsageError
+from lssm_cli.explore.explorers import EG_TIE_TOL, first_best
 from lssm_cli.explore.grid import parse_grid
 from lssm_cli.explore.run import ExplorationRun, ExploreConfig, read_config, run_to_file, start_or_resume, summarise
 
@@ -48,7 +49,9 @@ def test_run_file_holds_visits_actions_counts_scores_and_config(tmp_path, world)
         np.testing.assert_array_equal(visits, np.bincount(states, minlength=world.num_states))
         assert counts[states[0], actions[0], nxt[0]] >= 1
         assert f["scores"].shape == (120, 5) and f["candidates"].shape == (5, 1)
-        assert np.all(f["choices"][()] == np.argmax(f["scores"][()], axis=1))  # ties to the first
+        # ties to the first; EG's gains within EG_TIE_TOL tie (step 1: right and down, equal by
+        # the map's symmetry, differ by 1e-16 in rounding)
+        assert [first_best(row, EG_TIE_TOL) for row in f["scores"][()]] == list(f["choices"][()])
         assert f["cells"].shape == (world.num_states, 2) and f["lava"][()].sum() == 1
         assert f["reference_ig/visits"][()].sum() == 120  # lava map: the IG reference run
         resets = f["resets"][()]
