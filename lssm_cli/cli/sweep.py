@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -18,7 +19,8 @@ def sweep(
     config: Path = typer.Argument(..., help="Sweep file (YAML, TOML or JSON): the stages' arguments, the search space over --set fields, the objective (docs/scaling.md)."),
     trials: int = typer.Option(..., "--trials", "-n", min=1, max=COUNT_MAX, help="Trials to finish in total (a rerun on the same --out continues up to it)."),
     out: Path = typer.Option(..., "--out", "-o", help="Sweep folder: Optuna's journal, one folder per trial, best.json and the best configs."),
-    parallel: int = typer.Option(1, "--parallel", "-j", min=1, max=256, help="Trials run at once."),
+    parallel: Optional[int] = typer.Option(None, "--parallel", "-j", min=1, max=256, help="Trials run at once (default 1; with --ray: the CPUs Ray offers)."),
+    ray: Optional[str] = typer.Option(None, "--ray", metavar="ADDRESS", help="Run each trial's stages as Ray tasks of one CPU: local (a new local Ray instance), auto (the running cluster) or HOST:PORT; on a cluster the sweep folder and the stages' files must be on a file system every node shares. Needs pip install 'lssm\\[ray]'."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Start afresh in an existing sweep folder (its contents are removed)."),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No line per trial."),
@@ -27,7 +29,7 @@ def sweep(
     fit-model (and fit-policy) and evaluate --json in subprocesses and scores one figure of
     the evaluation; pruning on fit-model's metrics. Rerun to resume (a killed sweep loses no
     trial); best-model.yaml (and best-policy.yaml) hold the best trial's settings for --config.
-    Needs the sweep extra (pip install 'lssm\\[sweep]')."""
+    --ray runs the stages on Ray. Needs the sweep extra (pip install 'lssm\\[sweep]')."""
     from lssm_cli.run.sweep import JOURNAL, Sweep, SweepConfig, check_resumable, check_sweep_folder, summary
 
     settings = load_model(SweepConfig, config)
@@ -51,7 +53,7 @@ def sweep(
         run = Sweep(settings, config.resolve().parent, out, on_trial)
         if resumed and not quiet:
             stderr.print(f"{out}: resuming the sweep ({len(run.finished())} of {trials} trials finished)")
-        run.run(trials, parallel)
+        run.run(trials, parallel, ray=ray)
         result = summary(run)
     if json_out:
         print_json(result)

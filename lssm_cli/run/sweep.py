@@ -8,7 +8,8 @@ failed (``interrupted``) and their parameters queued again, and the rerun takes 
 trials still missing. While ``fit-model`` runs, the ``prune`` metric of its
 ``metrics.jsonl`` is reported to Optuna as the intermediate value, and a trial the pruner
 stops is killed. ``best-model.yaml`` (and ``best-policy.yaml`` with a policy stage) holds
-the best trial's resolved settings, ready for ``--config``.
+the best trial's resolved settings, ready for ``--config``. On Ray (``ray=ADDRESS``) each stage
+command runs as a Ray task of one CPU; the driver alone talks to Optuna and writes the journal.
 """
 
 from __future__ import annotations
@@ -161,10 +162,28 @@ PROGRAM = ("-m", "lssm_cli")
 """What a stage runs: ``("-m", MODULE)`` or ``("-", SCRIPT)`` (the tests' stand-in for lssm)."""
 
 
-def lssm_command(*args: str) -> list[str]:
+def lssm_command(*args: str, program: tuple[str, str] | None = None) -> list[str]:
     """The command line of ``lssm ARGS`` as a stage runs it: ``python -c LAUNCH PID PROGRAM
-    ARGS``, so that no stage outlives a killed driver."""
-    return [sys.executable, "-c", LAUNCH, str(os.getpid()), *PROGRAM, *args]
+    ARGS``, so that no stage outlives a killed driver (or Ray worker: the process it runs in)."""
+    return [sys.executable, "-c", LAUNCH, str(os.getpid()), *(program or PROGRAM), *args]
+
+
+def _last_line(path: Path) -> str:
+    lines = path.read_text().strip().splitlines() if path.exists() else []
+    return lines[-1] if lines else ""
+
+
+def run_stage(program: tuple[str, str], name: str, args: list[str], cwd: str, trial_dir: str) -> tuple[int, str, str]:
+    """One stage command on a Ray worker (the body of the sweep's Ray task): its exit code,
+    stdout and the last line of its stderr, which go to ``TRIAL/NAME.out`` and ``NAME.log``
+    as locally. A killed task takes its stage with it."""
+    log, out_path = Path(trial_dir) / f"{name}.log", Path(trial_dir) / f"{name}.out"
+    with open(log, "w") as err, open(out_path, "w+") as out:
+        code = subprocess.run(lssm_command(name, *args, program=program), cwd=cwd, stdout=out, stderr=err,
+                              stdin=subprocess.DEVNULL).returncode
+        out.seek(0)
+        stdout = out.read()
+    return code, stdout, _last_line(log)
 
 
 def _optuna():
@@ -181,6 +200,7 @@ class Sweep:
 
     def __init__(self, config: SweepConfig, root: Path, out: Path, on_trial: Callable[[int, str, float | None, str | None], None] | None = None):
         self.config, self.root, self.out, self.on_trial = config, root, out, on_trial
+        self._ray: Any = None  # (ray, the stage task) while run(ray=...) runs
         optuna = _optuna()
         from optuna.storages import JournalStorage
         from optuna.storages.journal import JournalFileBackend
@@ -225,9 +245,28 @@ class Sweep:
                 if t.state in (states.COMPLETE, states.PRUNED)
                 or (t.state == states.FAIL and not t.user_attrs.get("interrupted"))]
 
-    def run(self, trials: int, parallel: int = 1) -> int:
+    def run(self, trials: int, parallel: int | None = None, ray: str | None = None) -> int:
         """Run trials until ``trials`` have finished (resumed ones included), ``parallel`` at
-        once; returns how many ran now."""
+        once (default 1; on Ray the CPUs it offers); returns how many ran now. ``ray``: run
+        the stages as Ray tasks on the instance at that address (``local``, ``auto``,
+        ``HOST:PORT``; see ``ray_connect``), or on one already initialised; on a cluster the
+        sweep folder and the stages' files must be at the same paths on every node (a shared
+        file system). Needs the ``ray`` extra."""
+        if ray is None:
+            return self._run(trials, parallel or 1)
+        from lssm_cli.run.collect import ray_session
+
+        with ray_session(ray):
+            import ray as ray_module
+
+            # no retries: a stage that lost its worker fails its trial, it does not start over
+            self._ray = ray_module, ray_module.remote(num_cpus=1, max_retries=0)(run_stage)
+            try:
+                return self._run(trials, parallel or max(int(ray_module.available_resources().get("CPU", 1)), 1))
+            finally:
+                self._ray = None
+
+    def _run(self, trials: int, parallel: int) -> int:
         self.recover()
         todo = max(trials - len(self.finished()), 0)
         if todo:
@@ -277,7 +316,10 @@ class Sweep:
                 self.on_trial(trial.number, state, value, error)
 
     def _stage(self, trial: Any, trial_dir: Path, name: str, args: list[str]) -> str:
-        """Run one stage; its stdout. Reports the fit's metrics and kills it when pruned."""
+        """Run one stage (here, or as a Ray task); its stdout. Reports the fit's metrics and
+        kills it when pruned."""
+        if self._ray is not None:
+            return self._ray_stage(trial, trial_dir, name, args)
         log = trial_dir / f"{name}.log"
         with open(log, "w") as err, open(trial_dir / f"{name}.out", "w+") as out:
             proc = subprocess.Popen(lssm_command(name, *args), cwd=self.root, stdout=out, stderr=err,
@@ -286,14 +328,8 @@ class Sweep:
                 reported = 0
                 while proc.poll() is None:
                     time.sleep(0.2)
-                    if name == "fit-model" and self.config.prune is not None:
-                        reported = self._report(trial, trial_dir / "metrics.jsonl", reported)
-                        if trial.should_prune():
-                            raise self.optuna.TrialPruned()
-                if name == "fit-model" and self.config.prune is not None:
-                    self._report(trial, trial_dir / "metrics.jsonl", reported)
-                    if trial.should_prune():  # records the polls did not see
-                        raise self.optuna.TrialPruned()
+                    reported = self._check_pruning(trial, trial_dir, name, reported)
+                self._check_pruning(trial, trial_dir, name, reported)  # records the polls did not see
             finally:
                 if proc.poll() is None:
                     proc.kill()
@@ -301,9 +337,38 @@ class Sweep:
             out.seek(0)
             stdout = out.read()
         if proc.returncode != 0:
-            lines = log.read_text().strip().splitlines()
-            raise StageFailed(f"{name} exited {proc.returncode}: {lines[-1] if lines else ''}")
+            raise StageFailed(f"{name} exited {proc.returncode}: {_last_line(log)}")
         return stdout
+
+    def _ray_stage(self, trial: Any, trial_dir: Path, name: str, args: list[str]) -> str:
+        ray, task = self._ray
+        ref = task.remote(PROGRAM, name, args, str(self.root), str(trial_dir))
+        done = False
+        try:
+            reported = 0
+            while not ray.wait([ref], timeout=0.2)[0]:
+                reported = self._check_pruning(trial, trial_dir, name, reported)
+            done = True
+            try:
+                code, stdout, last = ray.get(ref)
+            except ray.exceptions.RayError as e:  # the worker died, or the task could not run
+                raise StageFailed(f"{name}: the Ray task failed: {' '.join(str(e).split())[:200]}") from None
+            self._check_pruning(trial, trial_dir, name, reported)
+        finally:
+            if not done:
+                ray.cancel(ref, force=True)  # kills the worker and with it the stage
+        if code != 0:
+            raise StageFailed(f"{name} exited {code}: {last}")
+        return stdout
+
+    def _check_pruning(self, trial: Any, trial_dir: Path, name: str, reported: int) -> int:
+        """While fit-model runs: report its new metrics; TrialPruned where Optuna says so."""
+        if name != "fit-model" or self.config.prune is None:
+            return reported
+        reported = self._report(trial, trial_dir / "metrics.jsonl", reported)
+        if trial.should_prune():
+            raise self.optuna.TrialPruned()
+        return reported
 
     def _report(self, trial: Any, metrics: Path, seen: int) -> int:
         """Report the records of ``metrics`` after the first ``seen`` lines; the lines read."""

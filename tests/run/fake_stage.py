@@ -1,6 +1,7 @@
 """A stand-in for ``lssm`` in sweep tests (lssm_cli.run.sweep.PROGRAM = ("-", this file)):
 ``fit-model ... --out CKPT --set model.z_dim=N ...`` logs 3 records of ``val_recon`` (one per
-``FAKE_STEP_S`` seconds, its pid in CKPT.pid while it runs) and writes its values to CKPT;
+``FAKE_STEP_S`` seconds, its pid in CKPT.pid while it runs, its parent's in CKPT.ppid) and
+writes its values to CKPT;
 ``evaluate CKPT --json`` prints ``{"model": {"mse": {"5": (z_dim - 5)^2 + lr}}}``;
 ``--print-config --json`` prints the settings fit-model would use."""
 
@@ -21,6 +22,7 @@ if "--print-config" in rest:
 elif name == "fit-model":
     out = Path(rest[rest.index("--out") + 1])
     out.with_suffix(".pid").write_text(str(os.getpid()))
+    out.with_suffix(".ppid").write_text(str(os.getppid()))
     loss = (values.get("model.z_dim", 5) - 5) ** 2 + values.get("train.lr", 0)
     for step in (1, 2, 3):
         time.sleep(float(os.environ.get("FAKE_STEP_S", "0.05")))

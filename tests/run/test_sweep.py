@@ -187,6 +187,68 @@ def test_without_optuna_a_sweep_names_the_extra(tmp_path, monkeypatch):
         Sweep(config(), tmp_path, tmp_path / "sw")
 
 
+def test_without_ray_a_sweep_on_ray_names_the_extra(tmp_path, monkeypatch):
+    from lssm_cli.errors import MissingExtraError
+
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(MissingExtraError, match=r"--ray needs the 'ray' extra: pip install 'lssm\[ray\]'"):
+        Sweep(config(), tmp_path, tmp_path / "sw").run(1, ray="local")
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    """A local instance whose workers run fake stages of 3 x 0.3 s (they take the environment
+    Ray started with), so that a pruned fit is cancelled before it ends."""
+    ray = pytest.importorskip("ray")
+    before = os.environ.get("FAKE_STEP_S")
+    os.environ["FAKE_STEP_S"] = "0.3"
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    finally:
+        if before is None:
+            del os.environ["FAKE_STEP_S"]
+        else:
+            os.environ["FAKE_STEP_S"] = before
+    yield ray
+    ray.shutdown()
+
+
+@pytest.mark.slow
+def test_a_sweep_on_ray_runs_its_stages_as_ray_tasks_and_prunes_there(tmp_path, fake, ray_instance):
+    """Starting Ray takes 10-20 s on 2 busy cores: slow, one local instance for the module."""
+    sweep = Sweep(config(), tmp_path, tmp_path / "sw")
+    assert sweep.run(3, ray="local") == 3  # the instance already running; 2 trials at once (its CPUs)
+    done = trials_of(sweep)
+    assert [t.state.name for t in done] == ["COMPLETE"] * 3
+    for t in done:
+        assert t.value == pytest.approx((t.params["model.z_dim"] - 5) ** 2 + t.params["train.lr"])
+        parent = int((tmp_path / "sw" / f"trial-{t.number:04d}" / "model.ppid").read_text())
+        assert parent != os.getpid()  # the stage ran under a Ray worker, not under this driver
+    assert json.loads((tmp_path / "sw" / "best.json").read_text())["trial"] == min(done, key=lambda t: t.value).number
+    assert ray_instance.is_initialized()  # an instance it did not start is left running
+    cfg = config(space={"model.z_dim": {"choices": [5, 4, 9]}}, prune={"metric": "val_recon", "startup_trials": 2})
+    pruned = Sweep(cfg, tmp_path, tmp_path / "pr")
+    for z in (5, 4, 9):
+        pruned.study.enqueue_trial({"model.z_dim": z})
+    pruned.run(3, parallel=1, ray="local")
+    assert [t.state.name for t in trials_of(pruned)] == ["COMPLETE", "COMPLETE", "PRUNED"]
+    assert not (tmp_path / "pr" / "trial-0002" / "model.ckpt").exists()  # its task was cancelled mid-fit
+
+
+@pytest.mark.slow
+def test_lssm_sweep_ray_runs_the_trials_there(tmp_path, fake, ray_instance):
+    from typer.testing import CliRunner
+
+    from lssm_cli.cli.main import app
+
+    cfg = tmp_path / "sw.yaml"
+    cfg.write_text(yaml.safe_dump(config().model_dump(mode="json")))
+    r = CliRunner().invoke(app, ["sweep", str(cfg), "--trials", "2", "--out", str(tmp_path / "sw"), "--ray", "local", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["states"] == {"complete": 2}
+    assert int((tmp_path / "sw" / "trial-0001" / "model.ppid").read_text()) != os.getpid()
+
+
 def test_lssm_sweep_prints_a_line_per_trial_resumes_and_refuses_another_config(tmp_path, fake):
     from typer.testing import CliRunner
 
