@@ -28,12 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
+SAC_TUNED = {  # rl-zoo's SAC+HER settings for FetchReach (hyperparams/sac.yml), tuned on panda-sim (README)
+    "her": True, "her_goals": 4, "her_strategy": "future", "gamma": 0.95, "learning_rate": 1e-3,
+    "net_arch": [64, 64], "ent_coef": "auto", "batch_size": 256, "train_freq": 1, "gradient_steps": 1,
+    "learning_starts": 1000, "buffer_size": 1_000_000,
+}
 VARIANTS = {  # MBAC settings over the presets (panda-sim's: reward=decoded, horizon 10, discount 0.99)
     "MBAC+SLDS-DVBF": dict(model="slds-dvbf", policy={}),
     "MBAC+SLDS-DVBF, reward head": dict(model="slds-dvbf", policy={"reward": "head"}),
     "MBAC+SLDS-DVBF, Monte Carlo critic": dict(model="slds-dvbf", policy={"critic": "mc"}),
     "MBAC+LSTM": dict(model="lstm", policy={}),
-    "SAC": None,
+    "SAC": dict(sac={}),  # Table A.5 as the thesis ran it
+    "SAC+HER, tuned": dict(sac=SAC_TUNED),
 }
 EVAL_SEED = 777
 METRICS = ("return_mean", "success_rate", "final_position_error_cm_median", "final_position_error_cm_mean",
@@ -70,11 +76,11 @@ def run_one(name: str, seed: int, out: str, env_steps: int, episodes: int) -> di
         if done["env_steps"] == env_steps and done["episodes"] == episodes:
             return done
     t0 = time.perf_counter()
-    if VARIANTS[name] is None:
+    if "sac" in VARIANTS[name]:
         from lssm_cli.control.sac import train_sac
 
         folder.mkdir(parents=True, exist_ok=True)
-        train_sac("panda-sim", env_steps, folder / "policy.ckpt", seed=seed)
+        train_sac("panda-sim", env_steps, folder / "policy.ckpt", seed=seed, params=VARIANTS[name]["sac"])
     else:
         run_loop("panda-sim", folder, LoopParams(env_steps=env_steps, eval_every=max(env_steps, 1), **VARIANTS[name]), seed=seed)
     wall = time.perf_counter() - t0
@@ -108,11 +114,11 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=1, help="(algorithm, seed) runs at once, one process (and core) each")
     ap.add_argument("--only", action="append", choices=list(VARIANTS), help="run only this algorithm (repeatable)")
     ap.add_argument("--quick", action="store_true", help="2,000 env steps, 20 evaluation episodes")
-    ap.add_argument("--skip-sac", action="store_true")
+    ap.add_argument("--skip-sac", action="store_true", help="leave out both SAC rows")
     args = ap.parse_args()
     if args.quick:
         args.env_steps, args.episodes = 2000, 20
-    names = args.only or [n for n in VARIANTS if not (args.skip_sac and n == "SAC")]
+    names = args.only or [n for n in VARIANTS if not (args.skip_sac and "sac" in VARIANTS[n])]
     tasks = [(n, s) for n in names for s in range(args.seeds)]
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn")) as pool:
         rows = list(pool.map(run_one, *zip(*[(n, s, args.out, args.env_steps, args.episodes) for n, s in tasks])))

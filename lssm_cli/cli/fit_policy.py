@@ -135,7 +135,7 @@ def _fit_sac(env, env_steps, out, mode, config, seed, overrides, json_out, quiet
     if print_config_:
         print_config({"sac": params.model_dump()}, json_out)
         return
-    from lssm_cli.control.sac import require_sb3, train_sac
+    from lssm_cli.control.sac import require_sb3, snapshot_path, train_sac
 
     require_sb3()  # before creating --out
     if mode == "update":
@@ -145,6 +145,8 @@ def _fit_sac(env, env_steps, out, mode, config, seed, overrides, json_out, quiet
         out.mkdir(exist_ok=True)
         out = out / "policy.ckpt"
     check_output(out, [config], mode, what="policy checkpoint", hint="pass --overwrite")
+    for steps in range(params.save_every, env_steps, params.save_every or env_steps):
+        check_output(snapshot_path(out, steps), [config], mode, what="policy snapshot", hint="pass --overwrite")
     with output_lock(out), progress(quiet) as bar:
         task = bar.add_task("sac", total=env_steps, rate="")
 

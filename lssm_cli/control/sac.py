@@ -173,7 +173,7 @@ def resolve_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
 # ---------------------------------------------------------------------------- training
 
 
-def _make_callback(on_progress, t0: float, log: TrainingLog):
+def _make_callback(on_progress, t0: float, log: TrainingLog, snapshot=None, save_every: int = 0):
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Progress(BaseCallback):
@@ -191,6 +191,11 @@ def _make_callback(on_progress, t0: float, log: TrainingLog):
                 self.returns.append(self._ret)
                 self._ret = 0.0
             return True
+
+        def _on_rollout_start(self) -> None:
+            # after the previous round's updates: the actor as it acts from here on
+            if save_every and self.num_timesteps and self.num_timesteps % save_every == 0:
+                snapshot(self.num_timesteps, self.returns)
 
         def _on_rollout_end(self) -> None:
             if len(self.returns) > self._reported[0]:
@@ -214,121 +219,18 @@ def _make_callback(on_progress, t0: float, log: TrainingLog):
     return Progress()
 
 
-def train_sac(
-    env: str,
-    env_steps: int,
-    out: Path,
-    seed: int = 0,
-    robot_config: RobotConfig | None = None,
-    params: dict | None = None,
-    on_progress: Callable[[int, dict[str, Any]], None] | None = None,
-) -> dict[str, Any]:
-    """Train stable-baselines3 SAC for ``env_steps`` env steps and save the actor to ``out``.
-
-    ``env`` is an lssm env name (``panda-sim``) or id; ``robot_config`` replaces its builtin
-    config. The env is wrapped in ``StackedFeatures`` (normalised flat features of all
-    streams, goal included, last ``frame_stack`` = 3 stacked; actions in [-1, 1] scaled to
-    the limits; the env's reward).
-
-    Hyperparameters (``params`` overrides any; Table A.5): ``batch_size`` 256, ``net_arch``
-    [512, 512] for the policy and the two critics, ``gamma`` 0.99, ``ent_coef`` 0.001
-    (fixed, not tuned), ``learning_rate`` 3e-4, ``tau`` 5e-3 (target network rate),
-    ``learning_starts`` 1000 (replay buffer initial size: the first 1000 steps use uniform
-    random actions, no updates), ``buffer_size`` 60,000. Table A.5's "collect 200 env steps
-    every 100 iterations" maps to SB3's ``train_freq=(200, "step"), gradient_steps=100``:
-    rounds of 200 env steps with the current policy, each followed by 100 gradient updates
-    (one update per two env steps). The budget is exact: when ``env_steps`` is not a
-    multiple of ``train_freq`` the last round is shorter and followed by proportionally
-    fewer updates.
-
-    Seeded by ``seed`` (SB3 seeds python, numpy, torch, the action space and the env's
-    first reset). After every collection round that finished episodes and at the end, a
-    record in ``metrics.jsonl`` beside ``out`` (``TrainingLog``: ``algo`` sac, ``step`` the
-    env steps, ``episodes``, ``return_mean`` of the last 100 episodes, ``return_last``) and
-    ``on_progress(step, info)`` with those and ``wall_s``. The actor is saved at the end:
-    interrupted, it leaves ``out`` as it was. ``out`` is the checkpoint file (an existing
-    directory gets ``policy.ckpt`` inside). Returns a summary:
-    ``path``, ``env_steps``, ``episodes``, ``return_mean``, ``wall_time_s``, ``steps_per_s``
-    (``learn_sac`` also returns the SB3 model).
-    """
-    return learn_sac(env, env_steps, out, seed, robot_config, params, on_progress)[1]
-
-
-def learn_sac(
-    env: str,
-    env_steps: int,
-    out: Path,
-    seed: int = 0,
-    robot_config: RobotConfig | None = None,
-    params: dict | None = None,
-    on_progress: Callable[[int, dict[str, Any]], None] | None = None,
-):
-    """``train_sac`` that also returns the trained SB3 ``SAC`` model (its env closed):
-    ``(model, summary)``."""
-    require_sb3()
+def _policy_meta(model, venv, env_id: str, robot: RobotConfig, hp: Mapping[str, Any], seed: int, trained: int,
+                 returns: list[float], wall: float) -> SACPolicyMeta:
+    """The ``sac-policy`` checkpoint meta of ``model``'s actor after ``trained`` env steps."""
     import stable_baselines3
-    from stable_baselines3 import SAC
-
-    env_id = resolve_env_id(env)
-    env_steps = int(env_steps)
-    if env_steps < 1:
-        raise UsageError(f"env_steps must be >= 1, got {env_steps}")
-    hp = resolve_params(params)
-    robot = robot_config if robot_config is not None else default_robot_config(env_id)
-    out = Path(out)
-    if out.is_dir():
-        out = out / "policy.ckpt"
-    out.parent.mkdir(parents=True, exist_ok=True)
-
-    venv, her = _training_env(env_id, robot, hp)
-    log = TrainingLog(out, 0, {"algo": "sac"})
-    try:
-        model = SAC(
-            "MultiInputPolicy" if hp["her"] else "MlpPolicy",
-            venv,
-            learning_rate=hp["learning_rate"],
-            buffer_size=hp["buffer_size"],
-            learning_starts=hp["learning_starts"],
-            batch_size=hp["batch_size"],
-            tau=hp["tau"],
-            gamma=hp["gamma"],
-            train_freq=(hp["train_freq"], "step"),
-            gradient_steps=hp["gradient_steps"],
-            ent_coef=hp["ent_coef"],
-            policy_kwargs={"net_arch": list(hp["net_arch"]),
-                           "activation_fn": ACTIVATIONS[hp["activation"]]},
-            seed=int(seed),
-            device="cpu",
-            verbose=0,
-            **her,
-        )
-        t0 = time.perf_counter()
-        cb = _make_callback(on_progress, t0, log)
-        rounds, rest = divmod(env_steps, hp["train_freq"])
-        if rounds:
-            model.learn(total_timesteps=rounds * hp["train_freq"], callback=cb)
-        if rest:
-            # exact budget: a last, shorter round with proportionally fewer updates
-            from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
-
-            model.train_freq = TrainFreq(rest, TrainFrequencyUnit.STEP)
-            model.gradient_steps = int(round(hp["gradient_steps"] * rest / hp["train_freq"]))
-            model.learn(total_timesteps=rest, callback=cb, reset_num_timesteps=not rounds)
-        wall = time.perf_counter() - t0
-        cb.report()
-        trained = int(model.num_timesteps)
-    finally:
-        venv.close()
-        log.close()
 
     actor = model.policy.actor
-    returns = cb.returns
-    meta = SACPolicyMeta(
+    return SACPolicyMeta(
         env_id=env_id,
         robot_config=json.loads(robot.to_json()),
-        hyperparameters=hp,
+        hyperparameters=dict(hp),
         seed=int(seed),
-        env_steps=trained,
+        env_steps=int(trained),
         episodes=len(returns),
         return_mean_last100=float(np.mean(returns[-100:])) if returns else None,
         wall_time_s=wall,
@@ -357,6 +259,132 @@ def learn_sac(
             "gymnasium": gymnasium.__version__,
         },
     )
+
+
+def snapshot_path(out: Path, env_steps: int) -> Path:
+    """Where ``save_every`` puts the actor after ``env_steps``: ``policy.ckpt`` ->
+    ``policy-20000.ckpt`` beside it."""
+    return out.with_name(f"{out.stem}-{env_steps}{out.suffix}")
+
+
+def train_sac(
+    env: str,
+    env_steps: int,
+    out: Path,
+    seed: int = 0,
+    robot_config: RobotConfig | None = None,
+    params: dict | None = None,
+    on_progress: Callable[[int, dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Train stable-baselines3 SAC for ``env_steps`` env steps and save the actor to ``out``.
+
+    ``env`` is an lssm env name (``panda-sim``) or id; ``robot_config`` replaces its builtin
+    config. The env is wrapped in ``StackedFeatures`` (normalised flat features of all
+    streams, goal included, last ``frame_stack`` = 3 stacked; actions in [-1, 1] scaled to
+    the limits; the env's reward).
+
+    Hyperparameters (``params`` overrides any; Table A.5): ``batch_size`` 256, ``net_arch``
+    [512, 512] for the policy and the two critics, ``gamma`` 0.99, ``ent_coef`` 0.001
+    (fixed, not tuned), ``learning_rate`` 3e-4, ``tau`` 5e-3 (target network rate),
+    ``learning_starts`` 1000 (replay buffer initial size: the first 1000 steps use uniform
+    random actions, no updates), ``buffer_size`` 60,000. Table A.5's "collect 200 env steps
+    every 100 iterations" maps to SB3's ``train_freq=(200, "step"), gradient_steps=100``:
+    rounds of 200 env steps with the current policy, each followed by 100 gradient updates
+    (one update per two env steps). The budget is exact: when ``env_steps`` is not a
+    multiple of ``train_freq`` the last round is shorter and followed by proportionally
+    fewer updates. Beyond Table A.5 (rl-zoo's reach settings, README "Control"): ``ent_coef``
+    ``auto`` learns the entropy coefficient towards ``target_entropy``; ``her`` relabels goals;
+    ``save_every`` also saves the actor every that many env steps (after that round's
+    updates) to ``snapshot_path(out, steps)``, e.g. ``policy-20000.ckpt``.
+
+    Seeded by ``seed`` (SB3 seeds python, numpy, torch, the action space and the env's
+    first reset). After every collection round that finished episodes and at the end, a
+    record in ``metrics.jsonl`` beside ``out`` (``TrainingLog``: ``algo`` sac, ``step`` the
+    env steps, ``episodes``, ``return_mean`` of the last 100 episodes, ``return_last``) and
+    ``on_progress(step, info)`` with those and ``wall_s``. The actor is saved at the end:
+    interrupted, it leaves ``out`` as it was. ``out`` is the checkpoint file (an existing
+    directory gets ``policy.ckpt`` inside). Returns a summary:
+    ``path``, ``env_steps``, ``episodes``, ``return_mean``, ``wall_time_s``, ``steps_per_s``
+    (``learn_sac`` also returns the SB3 model).
+    """
+    return learn_sac(env, env_steps, out, seed, robot_config, params, on_progress)[1]
+
+
+def learn_sac(
+    env: str,
+    env_steps: int,
+    out: Path,
+    seed: int = 0,
+    robot_config: RobotConfig | None = None,
+    params: dict | None = None,
+    on_progress: Callable[[int, dict[str, Any]], None] | None = None,
+):
+    """``train_sac`` that also returns the trained SB3 ``SAC`` model (its env closed):
+    ``(model, summary)``."""
+    require_sb3()
+    from stable_baselines3 import SAC
+
+    env_id = resolve_env_id(env)
+    env_steps = int(env_steps)
+    if env_steps < 1:
+        raise UsageError(f"env_steps must be >= 1, got {env_steps}")
+    hp = resolve_params(params)
+    robot = robot_config if robot_config is not None else default_robot_config(env_id)
+    out = Path(out)
+    if out.is_dir():
+        out = out / "policy.ckpt"
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    venv, her = _training_env(env_id, robot, hp)
+    log = TrainingLog(out, 0, {"algo": "sac"})
+    try:
+        model = SAC(
+            "MultiInputPolicy" if hp["her"] else "MlpPolicy",
+            venv,
+            learning_rate=hp["learning_rate"],
+            buffer_size=hp["buffer_size"],
+            learning_starts=hp["learning_starts"],
+            batch_size=hp["batch_size"],
+            tau=hp["tau"],
+            gamma=hp["gamma"],
+            train_freq=(hp["train_freq"], "step"),
+            gradient_steps=hp["gradient_steps"],
+            ent_coef=hp["ent_coef"],
+            target_entropy=hp["target_entropy"],
+            policy_kwargs={"net_arch": list(hp["net_arch"]),
+                           "activation_fn": ACTIVATIONS[hp["activation"]]},
+            seed=int(seed),
+            device="cpu",
+            verbose=0,
+            **her,
+        )
+        t0 = time.perf_counter()
+
+        def snapshot(steps: int, returns: list[float]) -> None:
+            meta = _policy_meta(model, venv, env_id, robot, hp, seed, steps, returns, time.perf_counter() - t0)
+            save_checkpoint(snapshot_path(out, steps), meta, model.policy.actor)
+
+        cb = _make_callback(on_progress, t0, log, snapshot, hp["save_every"])
+        rounds, rest = divmod(env_steps, hp["train_freq"])
+        if rounds:
+            model.learn(total_timesteps=rounds * hp["train_freq"], callback=cb)
+        if rest:
+            # exact budget: a last, shorter round with proportionally fewer updates
+            from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+
+            model.train_freq = TrainFreq(rest, TrainFrequencyUnit.STEP)
+            model.gradient_steps = int(round(hp["gradient_steps"] * rest / hp["train_freq"]))
+            model.learn(total_timesteps=rest, callback=cb, reset_num_timesteps=not rounds)
+        wall = time.perf_counter() - t0
+        cb.report()
+        trained = int(model.num_timesteps)
+    finally:
+        venv.close()
+        log.close()
+
+    returns = cb.returns
+    meta = _policy_meta(model, venv, env_id, robot, hp, seed, trained, returns, wall)
+    actor = model.policy.actor
     save_checkpoint(out, meta, actor)
     return model, {
         "path": str(out),

@@ -9,9 +9,10 @@ chooses (``lssm_cli.config.presets.ENV_PRESETS``: the drone's), overrides.
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from lssm_cli.config.loader import format_validation_error
 from lssm_cli.config.presets import MBAC_PRESETS, env_preset, env_preset_values
@@ -92,7 +93,8 @@ class SACParams(BaseModel):
     batch_size: int = Field(256, ge=1, description="Transitions per gradient step.")
     net_arch: list[Annotated[int, Field(ge=1)]] = Field([512, 512], description="Hidden layer widths of the policy and of both critics, e.g. [512, 512].")
     gamma: float = Field(0.99, ge=0, le=1, description="Discount factor.")
-    ent_coef: float = Field(0.001, ge=0, description="Entropy coefficient (fixed, not tuned).")
+    ent_coef: float | str = Field(0.001, description="Entropy coefficient: a number (fixed, Table A.5's 0.001), or auto (learned towards target_entropy, SB3's and rl-zoo's default; auto_0.1 starts it at 0.1).")
+    target_entropy: float | Literal["auto"] = Field("auto", description="With ent_coef=auto: the policy entropy the coefficient is tuned towards; auto is -(action dimension), SB3's default; larger (e.g. -3.5 or 0) keeps more exploration.")
     learning_rate: float = Field(3e-4, gt=0, description="Adam learning rate.")
     tau: float = Field(5e-3, gt=0, le=1, description="Target network rate.")
     learning_starts: int = Field(1000, ge=0, description="Env steps of uniform random actions before the first update (the replay buffer's initial size).")
@@ -101,6 +103,7 @@ class SACParams(BaseModel):
     gradient_steps: int = Field(100, ge=0, description="Gradient updates after each collection round.")
     frame_stack: int = Field(3, ge=1, description="Observations stacked into the policy's input, oldest first (velocities are not observed; 3.6.2).")
     activation: Literal["relu", "tanh", "elu"] = Field("relu", description="Activation of the policy and critics: relu, tanh or elu.")
+    save_every: int = Field(0, ge=0, description="Also save the actor every this many env steps (a multiple of train_freq), beside the checkpoint: policy-20000.ckpt; 0: only at the end.")
     her: bool = Field(False, description="Hindsight relabelling (not in the thesis): train on the env's goal view (envs.goal.GoalObservation) with SB3's HerReplayBuffer.")
     her_goals: int = Field(4, ge=1, description="With her: relabelled goals per real one.")
     her_strategy: Literal["future", "final", "episode"] = Field("future", description="With her: how relabelled goals are chosen (future, final or episode).")
@@ -109,6 +112,27 @@ class SACParams(BaseModel):
     @classmethod
     def _one_layer(cls, v: Any) -> Any:
         return [v] if isinstance(v, (int, float)) else v
+
+    @model_validator(mode="after")
+    def _snapshots_at_round_ends(self) -> "SACParams":
+        if self.save_every % self.train_freq:
+            raise ValueError(f"save_every ({self.save_every}) must be a multiple of train_freq ({self.train_freq}): "
+                             "the actor changes only after each round")
+        return self
+
+    @field_validator("ent_coef")
+    @classmethod
+    def _ent_coef(cls, v: float | str) -> float | str:
+        text = v if isinstance(v, str) else None
+        try:
+            if text == "auto":
+                return v
+            number = float(text[len("auto_"):] if text and text.startswith("auto_") else v)
+        except ValueError:
+            number = math.nan
+        if not number >= 0 or (text is not None and text.startswith("auto_") and number == 0):
+            raise ValueError(f"must be a number >= 0, auto or auto_<initial value > 0>, got {v!r}")
+        return v if text is not None and text.startswith("auto_") else number
 
     @field_validator("activation", mode="before")
     @classmethod

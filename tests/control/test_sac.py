@@ -283,3 +283,46 @@ def test_her_settings_are_checked():
         sac.resolve_params({"her_strategy": "random"})
     with pytest.raises(UsageError, match="her: Input should be a valid boolean"):
         sac.resolve_params({"her": "maybe"})
+
+
+def test_learned_entropy_coefficient_reaches_sb3(tmp_path, one_thread):
+    """ent_coef=auto_<init> and target_entropy (rl-zoo's reach settings tune the coefficient)
+    reach SB3's SAC: a learned log coefficient started at init, tuned towards the target."""
+    params = {"learning_starts": 100, "net_arch": [16], "batch_size": 16, "train_freq": 50, "gradient_steps": 5,
+              "ent_coef": "auto_0.5", "target_entropy": -2}
+    model, _ = sac.learn_sac("panda-sim", 150, tmp_path / "p.ckpt", seed=0, params=params)
+    assert model.target_entropy == -2.0 and model.log_ent_coef is not None
+    coef = float(model.log_ent_coef.detach().exp())
+    assert coef != 0.5 and coef == pytest.approx(0.5, rel=0.05)  # 5 updates at lr 3e-4 moved it
+    hp = read_checkpoint(tmp_path / "p.ckpt").meta.hyperparameters
+    assert (hp["ent_coef"], hp["target_entropy"]) == ("auto_0.5", -2.0)
+
+
+def test_entropy_settings_are_checked():
+    assert sac.resolve_params({"ent_coef": "0.01"})["ent_coef"] == 0.01
+    assert sac.resolve_params({"ent_coef": "auto"})["ent_coef"] == "auto"
+    assert sac.resolve_params(None)["target_entropy"] == "auto"
+    for bad in ("automatic", "auto_0", "auto_x", -0.1):
+        with pytest.raises(UsageError, match="ent_coef: .*auto_<initial value > 0>"):
+            sac.resolve_params({"ent_coef": bad})
+    with pytest.raises(UsageError, match="target_entropy"):
+        sac.resolve_params({"target_entropy": "high"})
+
+
+def test_save_every_snapshots_the_actor_as_it_was_then(tmp_path, one_thread):
+    """save_every=100 with rounds of 50: snapshots after 100 and 200 steps, the first the
+    same actor as a 100-step fit with the same seed ends with."""
+    params = {"learning_starts": 50, "net_arch": [16], "batch_size": 16, "train_freq": 50, "gradient_steps": 5}
+    sac.learn_sac("panda-sim", 250, tmp_path / "p.ckpt", seed=0, params={**params, "save_every": 100})
+    assert sorted(p.name for p in tmp_path.glob("*.ckpt")) == ["p-100.ckpt", "p-200.ckpt", "p.ckpt"]
+    snaps = {n: read_checkpoint(tmp_path / f"p-{n}.ckpt", kind="sac-policy") for n in (100, 200)}
+    assert [(snaps[n].meta.env_steps, snaps[n].meta.episodes) for n in (100, 200)] == [(100, 2), (200, 4)]
+    sac.learn_sac("panda-sim", 100, tmp_path / "short" / "p.ckpt", seed=0, params=params)
+    short = read_checkpoint(tmp_path / "short" / "p.ckpt").model_state
+    final = read_checkpoint(tmp_path / "p.ckpt").model_state
+    assert all(torch.equal(snaps[100].model_state[k], v) for k, v in short.items())
+    assert not torch.equal(snaps[100].model_state["mu.weight"], snaps[200].model_state["mu.weight"])
+    assert not torch.equal(snaps[200].model_state["mu.weight"], final["mu.weight"])
+    assert isinstance(load_policy(tmp_path / "p-100.ckpt"), sac.SACRuntime)
+    with pytest.raises(UsageError, match="multiple of train_freq"):
+        sac.resolve_params({"save_every": 120, "train_freq": 50})
