@@ -129,9 +129,23 @@ class NormalisedActions(gymnasium.ActionWrapper):
         return to_physical(action, self.action_low, self.action_high)
 
 
+class SafetyStopsAsTruncations(gymnasium.Wrapper):
+    """The env's terminations reported as truncations (``info["safety_stop"]`` True), so
+    SB3 bootstraps over them as over the time limit: with rewards that are all negative
+    (eq. 3.16) a terminal safety stop ends the costs, and SAC learns to provoke it."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated:
+            info = {**info, "safety_stop": True}
+        return obs, reward, False, truncated or terminated, info
+
+
 def _training_env(env_id: str, robot: RobotConfig, hp: Mapping[str, Any]):
     """The env SAC trains in and SAC's HER arguments ({} without ``her``)."""
     env = make_env(env_id, robot_config=robot)
+    if hp["safety_stop"] == "truncation":
+        env = SafetyStopsAsTruncations(env)
     if not hp["her"]:
         return StackedFeatures(env, hp["frame_stack"], robot), {}
     from stable_baselines3 import HerReplayBuffer
@@ -294,7 +308,8 @@ def train_sac(
     multiple of ``train_freq`` the last round is shorter and followed by proportionally
     fewer updates. Beyond Table A.5 (rl-zoo's reach settings, README "Control"): ``ent_coef``
     ``auto`` learns the entropy coefficient towards ``target_entropy``; ``her`` relabels goals;
-    ``save_every`` also saves the actor every that many env steps (after that round's
+    ``safety_stop`` ``truncation`` bootstraps over the env's safety terminations
+    (``SafetyStopsAsTruncations``); ``save_every`` also saves the actor every that many env steps (after that round's
     updates) to ``snapshot_path(out, steps)``, e.g. ``policy-20000.ckpt``.
 
     Seeded by ``seed`` (SB3 seeds python, numpy, torch, the action space and the env's

@@ -103,6 +103,7 @@ class SACParams(BaseModel):
     gradient_steps: int = Field(100, ge=0, description="Gradient updates after each collection round.")
     frame_stack: int = Field(3, ge=1, description="Observations stacked into the policy's input, oldest first (velocities are not observed; 3.6.2).")
     activation: Literal["relu", "tanh", "elu"] = Field("relu", description="Activation of the policy and critics: relu, tanh or elu.")
+    safety_stop: Literal["terminal", "truncation"] = Field("terminal", description="What SAC's targets make of the env's safety terminations: terminal (the env's: no value after them, and with every reward below zero an early stop pays) or truncation (bootstrapped like the time limit, so crashing into the safety margin gains nothing). Evaluation is unchanged.")
     save_every: int = Field(0, ge=0, description="Also save the actor every this many env steps (a multiple of train_freq), beside the checkpoint: policy-20000.ckpt; 0: only at the end.")
     her: bool = Field(False, description="Hindsight relabelling (not in the thesis): train on the env's goal view (envs.goal.GoalObservation) with SB3's HerReplayBuffer.")
     her_goals: int = Field(4, ge=1, description="With her: relabelled goals per real one.")

@@ -2,6 +2,7 @@
 
 import json
 
+import gymnasium
 import numpy as np
 import pytest
 import torch
@@ -326,3 +327,41 @@ def test_save_every_snapshots_the_actor_as_it_was_then(tmp_path, one_thread):
     assert isinstance(load_policy(tmp_path / "p-100.ckpt"), sac.SACRuntime)
     with pytest.raises(UsageError, match="multiple of train_freq"):
         sac.resolve_params({"save_every": 120, "train_freq": 50})
+
+
+class _StopsAtTwo(gymnasium.Env):
+    """Terminates (a safety stop) at its second step."""
+
+    observation_space = gymnasium.spaces.Box(-1, 1, (1,))
+    action_space = gymnasium.spaces.Box(-1, 1, (1,))
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.zeros(1, np.float32), -1.0, self.t == 2, False, {"collision": self.t == 2}
+
+
+def test_safety_stops_become_truncations_sb3_bootstraps_over():
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    venv = DummyVecEnv([lambda: sac.SafetyStopsAsTruncations(_StopsAtTwo())])
+    venv.reset()
+    _, _, dones, infos = venv.step(np.zeros((1, 1)))
+    assert not dones[0]
+    _, rewards, dones, infos = venv.step(np.zeros((1, 1)))
+    # an episode end SB3 takes for a time limit: its targets bootstrap the next value
+    assert dones[0] and infos[0]["TimeLimit.truncated"] and infos[0]["safety_stop"] and rewards[0] == -1
+    robot = default_robot_config("panda-sim")
+    for her in (False, True):
+        env, _ = sac._training_env("lssm/PandaReach-v0", robot, sac.resolve_params({"safety_stop": "truncation", "her": her}))
+        try:
+            chain = [env]
+            while hasattr(chain[-1], "env"):
+                chain.append(chain[-1].env)
+            assert any(isinstance(e, sac.SafetyStopsAsTruncations) for e in chain)
+        finally:
+            env.close()
+    assert sac.resolve_params(None)["safety_stop"] == "terminal"  # Table A.5: the env's terminations
