@@ -1,5 +1,6 @@
 """A reduced thesis Table 3.6 on panda-sim: MBAC + SLDS-DVBF, its ablations (the reward
-head instead of the decoded reward, the Monte Carlo critic, the LSTM model) and SAC, at one
+head instead of the decoded reward, the Monte Carlo critic, the LSTM model) and SAC (Table A.5
+as the thesis ran it, and ``SAC_TUNED``: SAC+HER with rl-zoo's reach settings), at one
 environment-step budget, over several training seeds.
 
 Run: python benchmarks/table36.py [--env-steps 60000] [--episodes 100] [--seeds 3] [--jobs 2] [--out bench-runs]
@@ -28,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-SAC_TUNED = {  # rl-zoo's SAC+HER settings for FetchReach (hyperparams/sac.yml), tuned on panda-sim (README)
-    "her": True, "her_goals": 4, "her_strategy": "future", "gamma": 0.95, "learning_rate": 1e-3,
+SAC_TUNED = {  # rl-zoo's SAC+HER settings for FetchReach (hyperparams/sac.yml) with gamma 0.98, bootstrapped over safety stops (README)
+    "her": True, "her_goals": 4, "her_strategy": "future", "gamma": 0.98, "learning_rate": 1e-3,
     "net_arch": [64, 64], "ent_coef": "auto", "batch_size": 256, "train_freq": 1, "gradient_steps": 1,
-    "learning_starts": 1000, "buffer_size": 1_000_000,
+    "learning_starts": 1000, "buffer_size": 1_000_000, "safety_stop": "truncation",
 }
 VARIANTS = {  # MBAC settings over the presets (panda-sim's: reward=decoded, horizon 10, discount 0.99)
     "MBAC+SLDS-DVBF": dict(model="slds-dvbf", policy={}),
