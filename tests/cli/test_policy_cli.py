@@ -257,7 +257,7 @@ def test_sac_refuses_to_overwrite_a_snapshot_before_training(tmp_path):
     (out / "policy-200.ckpt").write_bytes(b"keep")
     args = ["fit-policy", "--algo", "sac", "--env", "point-mass", "--env-steps", 500, "--set", "sac.save_every=200", "--out", out]
     r = invoke(*args)
-    assert r.exit_code == 2 and "policy snapshot" in r.output and "policy-200.ckpt" in r.output
+    assert r.exit_code == 2 and "policy-200.ckpt: already exists" in r.output
     assert (out / "policy-200.ckpt").read_bytes() == b"keep" and not (out / "policy.ckpt").exists()
     r = invoke(*args[:-2], "--set", "sac.train_freq=150", "--out", out)
     assert r.exit_code == 2 and "multiple of train_freq" in r.output
