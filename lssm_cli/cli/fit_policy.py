@@ -145,7 +145,7 @@ def _fit_sac(env, env_steps, out, mode, config, seed, overrides, json_out, quiet
         out.mkdir(exist_ok=True)
         out = out / "policy.ckpt"
     check_output(out, [config], mode, what="policy checkpoint", hint="pass --overwrite")
-    for steps in range(params.save_every, env_steps, params.save_every or env_steps):
+    for steps in range(params.save_every, env_steps, params.save_every) if params.save_every else ():
         check_output(snapshot_path(out, steps), [config], mode, what="policy snapshot", hint="pass --overwrite")
     with output_lock(out), progress(quiet) as bar:
         task = bar.add_task("sac", total=env_steps, rate="")

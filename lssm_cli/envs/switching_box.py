@@ -7,7 +7,7 @@ point moves with semi-implicit Euler steps of ``dt`` (0.05 s):
     a = force u - c(region) v - k(region) (p - p_0),    v <- v + dt a,    p <- p + dt v
 
 with the region chosen by the x coordinate before the step: x < -1/3 high friction
-(c = 4 /s, so a coasting velocity loses 18% per step), -1/3 <= x < 1/3 low friction
+(c = 4 /s, so a coasting velocity loses 20% per step: v <- (1 - dt c) v), -1/3 <= x < 1/3 low friction
 (c = 0.2 /s), x >= 1/3 a spring field towards p_0 = (2/3, 0) (k = 20 /s^2, a period of
 1.4 s, and c = 0.2 /s). A step that leaves the box is reflected back in, its velocity
 component reversed (restitution 1). Start: position and velocity uniform in [-1, 1]^2.

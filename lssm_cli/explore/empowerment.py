@@ -165,14 +165,27 @@ def t_step_channels(
     return out
 
 
-def _candidates(predictive, states, rows, new_rows):
-    """(K,) states, (K, J, 2) rows, (K, J, S) new rows as t_step_channels reads them."""
-    s_n = predictive.shape[0]
+def _candidates(predictive, states, rows, new_rows, horizon):
+    """(K,) states, (K, J, 2) rows, (K, J, S) new rows as t_step_channels reads them, checked
+    (the compiled step indexes with them unchecked): negative states count from the end as
+    numpy's indexing does; anything out of range raises."""
+    s_n, a_n = predictive.shape[:2]
+    if int(horizon) < 1:
+        raise ValueError(f"horizon must be at least 1, got {horizon}")
     k = len(rows) if rows is not None else np.size(states)
-    states = np.ascontiguousarray(np.broadcast_to(np.asarray(states, dtype=np.int64), (k,)))
+    states = np.asarray(states, dtype=np.int64)
+    states = np.ascontiguousarray(np.broadcast_to(np.where(states < 0, states + s_n, states), (k,)))
+    if np.any((states < 0) | (states >= s_n)):
+        raise IndexError(f"state index out of range for {s_n} states")
     if rows is None or np.shape(rows)[1] == 0:
         return states, np.full((k, 0, 2), -1, dtype=np.int64), np.zeros((k, 0, s_n))
-    return states, np.ascontiguousarray(rows, dtype=np.int64), np.ascontiguousarray(new_rows, dtype=np.float64)
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    if new_rows is None or rows.ndim != 3 or rows.shape[2] != 2 or np.shape(new_rows) != (k, rows.shape[1], s_n):
+        raise ValueError(f"rows must be (K, J, 2) with new_rows (K, J, {s_n}); got {rows.shape} and {np.shape(new_rows)}")
+    used = rows[..., 0] >= 0
+    if np.any((rows[..., 0][used] >= s_n) | (rows[..., 1][used] < 0) | (rows[..., 1][used] >= a_n)):
+        raise IndexError(f"a replaced row's (state, action) is out of range for {s_n} states and {a_n} actions")
+    return states, rows, np.ascontiguousarray(new_rows, dtype=np.float64)
 
 
 def candidate_empowerment(
@@ -197,7 +210,7 @@ def candidate_empowerment(
     """
     p = np.ascontiguousarray(predictive, dtype=np.float64)
     s_n, a_n, _ = p.shape
-    st, rw, nr = _candidates(p, states, rows, new_rows)
+    st, rw, nr = _candidates(p, states, rows, new_rows, horizon)
     lib = _native.library() if native and max_iter >= 1 else None
     if lib is None:
         return blahut_arimoto(t_step_channels(p, st, horizon, rw, nr), tol, max_iter, init=init, native=native)

@@ -360,6 +360,8 @@ class SLDSDVBF(LatentModel):
         - ``alpha_entropy``: entropy of the mixing weights over log M (1: uniform mix);
           ``alpha_usage``: their mean per base system."""
         t_len = x.shape[1]
+        if t_len < max(3, self.params.init_steps):
+            raise UsageError(f"diagnostics need windows of at least {max(3, self.params.init_steps)} steps, got {t_len}")
         u_prev, z_meas, s_meas, _, c, g_u, (z, _), s = self._window_start(x, u, False)
         rows: dict[str, list[Tensor]] = {k: [] for k in ("weight", "kl_z", "kl_s", "d_prior", "d_post", "alpha")}
         for t in range(1, t_len):

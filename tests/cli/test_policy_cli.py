@@ -261,3 +261,16 @@ def test_sac_refuses_to_overwrite_a_snapshot_before_training(tmp_path):
     assert (out / "policy-200.ckpt").read_bytes() == b"keep" and not (out / "policy.ckpt").exists()
     r = invoke(*args[:-2], "--set", "sac.train_freq=150", "--out", out)
     assert r.exit_code == 2 and "multiple of train_freq" in r.output
+
+
+def test_sac_without_snapshots_ignores_a_file_named_like_one(tmp_path):
+    """save_every=0 (the default) writes no snapshot, so none is checked: a stray
+    policy-0.ckpt neither blocks the fit nor gets touched."""
+    pytest.importorskip("stable_baselines3")
+    out = tmp_path / "sac"
+    out.mkdir()
+    (out / "policy-0.ckpt").write_bytes(b"keep")
+    r = invoke("fit-policy", "--algo", "sac", "--env", "point-mass", "--env-steps", 100,
+               "--set", "sac.learning_starts=50", "--out", out)
+    assert r.exit_code == 0, r.output
+    assert (out / "policy.ckpt").exists() and (out / "policy-0.ckpt").read_bytes() == b"keep"

@@ -179,3 +179,23 @@ def test_build_failure_falls_back_to_numpy_with_one_warning(monkeypatch, tmp_pat
     np.testing.assert_array_equal(res.capacity, ref.capacity)
     np.testing.assert_array_equal(again.source, ref.source)
     assert not list(tmp_path.glob("native/*.so"))
+
+
+@pytest.mark.parametrize("use_native", [True, False])
+def test_candidates_out_of_range_are_refused_before_the_compiled_step_indexes_them(use_native):
+    """The compiled step indexes states and rows unchecked: a bad index must raise, not read
+    out of bounds (a negative state counts from the end, as numpy's indexing does)."""
+    from lssm_cli.explore.empowerment import empowerment
+
+    pred, states, rows, new = _candidates(10, 3, 2)
+    assert empowerment(pred, -1, 1) == pytest.approx(empowerment(pred, 9, 1), abs=1e-15)
+    with pytest.raises(IndexError):
+        candidate_empowerment(pred, np.array([10**7]), 2, native=use_native)
+    with pytest.raises(ValueError, match="horizon"):
+        candidate_empowerment(pred, states, 0, native=use_native)
+    with pytest.raises(ValueError, match="new_rows"):
+        candidate_empowerment(pred, states, 2, rows, None, native=use_native)
+    bad = rows.copy()
+    bad[1, 0] = [3, 5]  # action 5 of 3
+    with pytest.raises(IndexError):
+        candidate_empowerment(pred, states, 2, bad, new, native=use_native)
