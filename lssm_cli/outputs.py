@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import fcntl
 import functools
+import glob
 import inspect
 import json
 import os
@@ -250,11 +251,26 @@ def _is_stale(line: str, stale: Callable[[dict[str, Any]], bool]) -> bool:
     return isinstance(record, dict) and stale(record)
 
 
+def remove_stale_temps(path: Path) -> None:
+    """Delete temporary files of writers of ``path`` that no longer run (killed mid-save)."""
+    for p in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        pid = p.name[len(path.name) + 2 : -4]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            p.unlink(missing_ok=True)
+        except PermissionError:
+            pass
+
+
 def write_atomic(path: str | Path, data: str | bytes) -> None:
     """Write ``data`` to ``path`` atomically: a temporary file beside it, fsync, then a rename
     over it, so a kill at any moment leaves the previous file or the new one (a symlink at
     ``path`` stays; its target is replaced)."""
     path = Path(os.path.realpath(path))
+    remove_stale_temps(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as f:

@@ -6,7 +6,7 @@ import os
 import pytest
 
 from lssm_cli.errors import OutputExistsError, OutputLockedError, UsageError
-from lssm_cli.outputs import MetricsLog, check_output, lock_file, output_lock
+from lssm_cli.outputs import MetricsLog, check_output, lock_file, output_lock, write_atomic
 
 
 def test_an_output_that_is_an_input_is_refused_through_links_whatever_the_mode(tmp_path):
@@ -119,3 +119,26 @@ def test_metrics_log_records_skip_lines_that_are_not_records(tmp_path):
         f.write('[1, 2]\nnot json\n{"step": 2')  # not a record, garbage, a line cut by a kill
     log.append({"step": 3})
     assert log.records() == [{"step": 1}, {"step": 3}]
+
+
+def test_a_dead_writers_temporary_is_removed_by_the_next_save_a_live_ones_kept(tmp_path):
+    """A run SIGKILLed mid-save leaves ``.NAME.PID.tmp``; the next atomic write of NAME (any
+    of write_atomic, checkpoints, exploration runs) removes it when PID no longer runs."""
+    import subprocess
+    import sys
+
+    from lssm_cli.explore.grid import load_grid
+    from lssm_cli.explore.run import ExplorationRun, ExploreConfig
+    from tests.conftest import EXAMPLES
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)
+    for name in ("state.json", "e.h5"):
+        (tmp_path / f".{name}.{pid}.tmp").write_bytes(b"half")
+        (tmp_path / f".{name}.{os.getppid()}.tmp").write_bytes(b"a live writer's")
+    write_atomic(tmp_path / "state.json", "{}")
+    run = ExplorationRun(load_grid(EXAMPLES / "grids" / "empty-room.txt"), ExploreConfig(criterion="novelty", steps=3, seed=0))
+    run.advance()
+    run.save(tmp_path / "e.h5")
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == sorted(["state.json", "e.h5", f".state.json.{os.getppid()}.tmp", f".e.h5.{os.getppid()}.tmp"])

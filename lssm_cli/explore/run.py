@@ -45,7 +45,7 @@ from lssm_cli.explore.empowerment import BA_MAX_ITER, BA_TOL
 from lssm_cli.explore.explorers import CRITERIA, make_explorer
 from lssm_cli.explore.grid import GridEnv, GridWorld, parse_grid
 from lssm_cli.explore.model import DEFAULT_ALPHA, DirichletModel
-from lssm_cli.outputs import output_lock
+from lssm_cli.outputs import output_lock, remove_stale_temps
 
 FORMAT_NAME = "lssm-explore"
 FORMAT_VERSION = 1
@@ -259,6 +259,7 @@ class ExplorationRun:
     def save(self, path: str | Path) -> None:
         """Write the run atomically (temporary file in the same directory, then rename)."""
         path = Path(path)
+        remove_stale_temps(path)  # of a run killed mid-save
         tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
         snap = self._snap
         d = self.decisions

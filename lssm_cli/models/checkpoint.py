@@ -13,7 +13,6 @@ checkpoint of another kind in one line.
 from __future__ import annotations
 
 import datetime as _dt
-import glob
 import json
 import os
 import pickle
@@ -29,6 +28,7 @@ from lssm_cli._version import __version__
 from lssm_cli.config.loader import format_validation_error
 from lssm_cli.config.robot import RobotConfig
 from lssm_cli.errors import LssmError, UsageError
+from lssm_cli.outputs import remove_stale_temps
 
 FORMAT_NAME = "lssm-model"
 FORMAT_VERSION = 2
@@ -275,7 +275,7 @@ def save_checkpoint(
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "rng": torch.get_rng_state(),
     }
-    _remove_stale_temps(path)
+    remove_stale_temps(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as f:
@@ -285,20 +285,6 @@ def save_checkpoint(
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
-
-
-def _remove_stale_temps(path: Path) -> None:
-    """Delete temporary files of writers of ``path`` that no longer run (killed mid-save)."""
-    for p in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
-        pid = p.name[len(path.name) + 2 : -4]
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            p.unlink(missing_ok=True)
-        except PermissionError:
-            pass
 
 
 def read_checkpoint(path: str | Path | Checkpoint, kind: str | tuple[str, ...] | None = None) -> Checkpoint:
