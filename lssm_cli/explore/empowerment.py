@@ -41,6 +41,16 @@ class BAResult:
     iterations: np.ndarray
 
 
+def _start(init, batch: tuple[int, ...], n: int) -> np.ndarray:
+    """Blahut-Arimoto's start distributions (*batch, n), C-contiguous and writable: uniform
+    (the thesis's) or ``init`` normalised (a warm start)."""
+    if init is None:
+        return np.full((*batch, n), 1.0 / n)
+    q = np.array(np.broadcast_to(init, (*batch, n)), dtype=np.float64, order="C")
+    q /= q.sum(-1, keepdims=True)
+    return q
+
+
 def blahut_arimoto(
     channel, tol: float = BA_TOL, max_iter: int = BA_MAX_ITER, init=None, native: bool = True
 ) -> BAResult:
@@ -73,11 +83,7 @@ def blahut_arimoto(
     iterations = np.zeros(b, dtype=np.int64)
     if b == 0:
         return BAResult(capacity.reshape(batch), source.reshape(*batch, n), iterations.reshape(batch))
-    if init is None:
-        q = np.full((b, n), 1.0 / n)
-    else:
-        q = np.array(np.broadcast_to(init, (*batch, n)), dtype=np.float64, order="C").reshape(b, n)
-        q /= q.sum(-1, keepdims=True)
+    q = _start(init, batch, n).reshape(b, n)
     kernel = _native.kernel() if native and max_iter >= 1 else None
     if kernel is not None:
         kernel(np.ascontiguousarray(c), b, n, m, tol, max_iter, q, capacity, iterations)
@@ -215,11 +221,7 @@ def candidate_empowerment(
     if lib is None:
         return blahut_arimoto(t_step_channels(p, st, horizon, rw, nr), tol, max_iter, init=init, native=native)
     k, n = len(st), a_n**horizon
-    if init is None:
-        q = np.full((k, n), 1.0 / n)
-    else:
-        q = np.array(np.broadcast_to(init, (k, n)), dtype=np.float64, order="C")
-        q /= q.sum(-1, keepdims=True)
+    q = _start(init, (k,), n)
     capacity, iterations = np.empty(k), np.zeros(k, dtype=np.int64)
     if k:
         lib.lssm_empowerment(p, s_n, a_n, horizon, st, k, rw, rw.shape[1], nr, tol, max_iter, q, capacity, iterations)
