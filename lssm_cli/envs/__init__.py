@@ -3,7 +3,8 @@
 ``lssm/PandaReach-v0`` is the Panda reaching task of thesis section 3.6 (``panda-sim``).
 ``lssm/DroneSim-v0`` is the quadrotor flying to a goal marker of thesis 3.4-3.5 (``drone-sim``).
 ``lssm/PendulumTV-v0`` is dm_control's pendulum with time-varying physics of thesis 2.4.6
-(``pendulum-tv``, the ``dmc`` extra).
+(``pendulum-tv``, the ``dmc`` extra); ``lssm/ReacherTV-v0`` and ``lssm/CheetahTV-v0`` its reacher
+(mass) and cheetah (mass, damping, stiffness) (``reacher-tv``, ``cheetah-tv``).
 ``lssm/SwitchingBox-v0`` is a 2-D point mass in a box with friction and spring regions, a
 small switching system (``switching-box``).
 pybullet and dm_control are imported only when an env is built, so importing ``lssm_cli`` stays fast.
@@ -28,8 +29,11 @@ PENDULUM_TV_ID = "lssm/PendulumTV-v0"
 
 SWITCHING_BOX_ID = "lssm/SwitchingBox-v0"
 
+REACHER_TV_ID, CHEETAH_TV_ID = "lssm/ReacherTV-v0", "lssm/CheetahTV-v0"
+
 ENV_ALIASES = {"panda-sim": PANDA_REACH_ID, "point-mass": POINT_MASS_ID, "drone-sim": DRONE_SIM_ID,
-               "pendulum-tv": PENDULUM_TV_ID, "switching-box": SWITCHING_BOX_ID}
+               "pendulum-tv": PENDULUM_TV_ID, "switching-box": SWITCHING_BOX_ID,
+               "reacher-tv": REACHER_TV_ID, "cheetah-tv": CHEETAH_TV_ID}
 """Short names accepted by ``make_env`` (the builtin robot config of the same name)."""
 
 _ENTRY_POINTS = {
@@ -38,9 +42,12 @@ _ENTRY_POINTS = {
     DRONE_SIM_ID: "lssm_cli.envs.drone:DroneSimEnv",
     PENDULUM_TV_ID: "lssm_cli.envs.pendulum_tv:TimeVaryingPendulumEnv",
     SWITCHING_BOX_ID: "lssm_cli.envs.switching_box:SwitchingBoxEnv",
+    REACHER_TV_ID: "lssm_cli.envs.reacher_tv:TimeVaryingReacherEnv",
+    CHEETAH_TV_ID: "lssm_cli.envs.cheetah_tv:TimeVaryingCheetahEnv",
 }
 _ROBOT_CONFIGS = {PANDA_REACH_ID: "panda-sim", POINT_MASS_ID: "point-mass", DRONE_SIM_ID: "drone-sim",
-                  PENDULUM_TV_ID: "pendulum-tv", SWITCHING_BOX_ID: "switching-box"}
+                  PENDULUM_TV_ID: "pendulum-tv", SWITCHING_BOX_ID: "switching-box",
+                  REACHER_TV_ID: "reacher-tv", CHEETAH_TV_ID: "cheetah-tv"}
 
 for _id, _entry in _ENTRY_POINTS.items():
     if _id not in gymnasium.registry:
