@@ -58,8 +58,13 @@ from lssm_cli.models.train import FitConfig, fit, load_model
 from lssm_cli.run.collect import episode_seeds, run_episode
 
 MODELS = ("slds-dvbf", "dvbf-fusion", "rssm", "lstm")
-THESIS_PENDULUM = {"lstm": (0.063, 0.032), "rssm": (0.053, 0.019), "dvbf-fusion": (0.044, 0.006), "slds-dvbf": (0.037, 0.005)}
-"""Table 2.2, pendulum column: RMSE at 10 steps, mean ± std over 10 training runs."""
+THESIS = {
+    "pendulum-tv": {"lstm": (0.063, 0.032), "rssm": (0.053, 0.019), "dvbf-fusion": (0.044, 0.006), "slds-dvbf": (0.037, 0.005)},
+    "reacher-tv": {"lstm": (0.0319, 0.0052), "rssm": (0.0217, 0.0080), "dvbf-fusion": (0.0157, 0.0028),
+                   "slds-dvbf": (0.0150, 0.0019)},
+    "cheetah-tv": {"lstm": (0.111, 0.041), "rssm": (0.076, 0.004), "dvbf-fusion": (0.130, 0.008), "slds-dvbf": (0.098, 0.005)},
+}
+"""Table 2.2: RMSE at 10 steps, mean ± std over 10 training runs, per env."""
 TRAIN = {"threads": 1, "batch_size": 32, "min_window": 32, "max_window": 48, "log_every": 250, "checkpoint_every": 100_000,
          "val_windows": 32}
 HORIZONS, CHANGE_AT = (1, 5, 10), 50
@@ -68,6 +73,10 @@ ENVS = {
     #       default training episodes and their steps)
     "pendulum-tv": (("velocity", "mass", "length", "damping"), "ou", 80, 89,
                     {"change_prob": 0.0, "change_at": CHANGE_AT}, 150, 250),
+    "reacher-tv": (("velocity_shoulder", "velocity_wrist", "mass_scale"), "ou", 80, 89,
+                   {"change_prob": 0.0, "change_at": CHANGE_AT}, 150, 250),
+    "cheetah-tv": (("velocity_rootz", "velocity_rooty", "velocity_bthigh", "velocity_fthigh", "mass_scale",
+                    "damping_scale", "stiffness_scale"), "ou", 80, 89, {"change_prob": 0.0, "change_at": CHANGE_AT}, 150, 250),
     "switching-box": (("velocity_x", "velocity_y", "spring", "high_friction", "wall"), "random", 50, 60, {}, 300, 100),
 }
 DERIVED = {"spring": ("region", 2), "high_friction": ("region", 0)}
@@ -106,6 +115,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--preset", default="small", help="model and training preset (small; thesis; pendulum-tv, "
+                    "reacher-tv, cheetah-tv: Table A.3); the harness's TRAIN settings apply over it")
     ap.add_argument("--params", default="{}", help="JSON of model hyperparameters (those a model has)")
     ap.add_argument("--tag", default="", help="prefix of checkpoints and results (an ablation)")
     ap.add_argument("--out", type=Path, default=Path("chapter2-bench"))
@@ -130,7 +141,7 @@ def main() -> None:
             fields = model_class(kind).Params.model_fields
             params = {k: v for k, v in overrides.items() if k in fields}
             if not ckpt.exists():
-                fit([train], ckpt, FitConfig(model=kind, preset="small", params=params, train=TRAIN), steps=args.steps,
+                fit([train], ckpt, FitConfig(model=kind, preset=args.preset, params=params, train=TRAIN), steps=args.steps,
                     seed=seed)
             fit_s = time.perf_counter() - t1
             model, _ = load_model(ckpt)
@@ -154,7 +165,7 @@ def report(results: dict, kinds, keys, env: str) -> None:
     for kind in kinds:
         mine = [r for k, r in runs.items() if k.rsplit("-", 1)[0] == kind]
         cells = [f"{np.mean([r['rmse'][h] for r in mine]):.4f} ± {np.std([r['rmse'][h] for r in mine]):.4f}" for h in ("1", "5", "10")]
-        t = THESIS_PENDULUM.get(kind) if env == "pendulum-tv" else None
+        t = THESIS.get(env, {}).get(kind)
         print(f"| {kind} | " + " | ".join(cells) + (f" | {t[0]:.3f} ± {t[1]:.3f} |" if t else " | - |"))
     static = next(iter(runs.values()))["static_rmse"]
     print(f"| static (last observation) | {static['1']:.4f} | {static['5']:.4f} | {static['10']:.4f} | - |")

@@ -46,6 +46,22 @@ MBAC_PRESETS: dict[str, dict[str, Any]] = {
 }
 """Actor-critic settings per size (the field defaults are Table A.4's Panda column)."""
 
+TIME_VARYING_SIZES: dict[str, tuple[int, int]] = {"pendulum-tv": (16, 32), "reacher-tv": (16, 32), "cheetah-tv": (32, 64)}
+"""Table A.3: the SLDS-DVBF's dimensions of z and s on the time-varying suite tasks."""
+
+for _env, (_z, _s) in TIME_VARYING_SIZES.items():
+    # Table A.3 (z, s, beta 0.1, batch 256) with the networks of A.1.2 (256-wide residual MLPs,
+    # an LSTM of 256) and its sigmoid mixing for time-varying dynamics (A.1.3); the number of
+    # base systems A.3 does not give (the thesis preset's 64). Baselines: their thesis sizes,
+    # the same z. Adam from 5e-4 (A.1.2), decayed 0.97 every 2000 steps.
+    MODEL_PRESETS["slds-dvbf"][_env] = {**MODEL_PRESETS["slds-dvbf"]["thesis"], "z_dim": _z, "s_dim": _s,
+                                        "mixing": "sigmoid", "beta": 0.1}
+    MODEL_PRESETS["dvbf-fusion"][_env] = {**MODEL_PRESETS["dvbf-fusion"]["thesis"], "z_dim": _z}
+    MODEL_PRESETS["rssm"][_env] = {**MODEL_PRESETS["rssm"]["thesis"], "z_dim": _z}
+    MODEL_PRESETS["lstm"][_env] = dict(MODEL_PRESETS["lstm"]["thesis"])
+    TRAIN_PRESETS[_env] = {**TRAIN_PRESETS["thesis"], "batch_size": 256, "lr": 5e-4, "lr_decay_rate": 0.97,
+                           "lr_decay_steps": 2000}
+
 ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "drone": {
         "mbac": dict(prev_actions=2, ramp=8, action_range="data", hindsight_goals=0.5, batch_size=128, horizon=10),

@@ -41,6 +41,10 @@ def suite_module(task: str, env_name: str):
         raise MissingExtraError(f"the {env_name} env", "dmc") from None
 
 
+SKYBOX = "./common/skybox.xml"
+"""The suite's skybox asset, which the envs' models leave empty."""
+
+
 class _NoDeprecationWarning(logging.Filter):
     """Drops MuJoCo's compiler deprecation warnings about the suite's own XML (the cheetah's
     ``settotalmass``), which dm_control logs through absl at every build."""
@@ -118,9 +122,15 @@ class TimeVaryingSuiteEnv(gymnasium.Env):
         self.t = 0
 
     # -- what a task defines ------------------------------------------------------------
+    def suite_model(self) -> tuple[str, dict]:
+        """The suite task's XML and assets, without the skybox: the envs never render, and
+        MuJoCo's compiler spends most of a build (0.6 s) generating its 800x800 texture."""
+        xml, assets = self.suite.get_model_and_assets()
+        return (xml.decode() if isinstance(xml, bytes) else xml), {**assets, SKYBOX: b"<mujoco><asset/></mujoco>"}
+
     def _build(self):
         """The suite task's physics with its default parameters."""
-        xml, assets = self.suite.get_model_and_assets()
+        xml, assets = self.suite_model()
         quiet, log = _NoDeprecationWarning(), logging.getLogger("absl")
         log.addFilter(quiet)
         try:

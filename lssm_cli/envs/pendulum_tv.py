@@ -48,8 +48,7 @@ class TimeVaryingPendulumEnv(TimeVaryingSuiteEnv):
 
     # -- physics -------------------------------------------------------------------------
     def _build(self):
-        xml, self._assets = self.suite.get_model_and_assets()
-        self._xml = xml.decode() if isinstance(xml, bytes) else xml
+        self._xml, self._assets = self.suite_model()
         for old, _ in _XML_FIELDS.values():
             if self._xml.count(old) != 1:
                 raise LssmError(f"pendulum-tv: this dm_control's pendulum XML has no unique {old!r}; the env needs updating")

@@ -180,3 +180,12 @@ def test_collect_records_the_hidden_quantities(tmp_path):
         assert d.header.env_id == "lssm/ReacherTV-v0"
     assert set(ep.infos) >= {"velocity_shoulder", "velocity_wrist", "target_x", "target_y", "mass_scale"}
     assert ep.observations["orientation"].shape == (501, 4)
+
+
+def test_the_models_leave_out_the_skybox():
+    """MuJoCo spent most of a build (0.6 s, at every pendulum change) on the skybox texture."""
+    from lssm_cli.envs.pendulum_tv import TimeVaryingPendulumEnv
+
+    for env in (TimeVaryingPendulumEnv(), TimeVaryingReacherEnv()):
+        names = [env.physics.model.id2name(i, "texture") for i in range(env.physics.model.ntex)]
+        assert names == ["grid"]
