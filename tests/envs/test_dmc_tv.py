@@ -165,21 +165,26 @@ def test_a_robot_config_with_other_streams_is_refused():
         TimeVaryingReacherEnv(robot_config=builtin_robot_config("pendulum-tv"))
 
 
-def test_collect_records_the_hidden_quantities(tmp_path):
+@pytest.mark.parametrize("name, env_id, stream, dim, keys", [
+    ("pendulum-tv", "lssm/PendulumTV-v0", "orientation", 2, {"velocity", "mass", "length", "damping"}),
+    ("reacher-tv", "lssm/ReacherTV-v0", "orientation", 4,
+     {"velocity_shoulder", "velocity_wrist", "target_x", "target_y", "mass_scale"}),
+    ("cheetah-tv", "lssm/CheetahTV-v0", "position", 8,
+     {"velocity_rootx", "velocity_ffoot", "position_x", "mass_scale", "damping_scale", "stiffness_scale"})])
+def test_collect_records_the_hidden_quantities(tmp_path, name, env_id, stream, dim, keys):
     from typer.testing import CliRunner
 
     from lssm_cli.cli.main import app
     from lssm_cli.data import DatasetReader
 
-    out = tmp_path / "r.h5"
-    r = CliRunner().invoke(app, ["collect", "--env", "reacher-tv", "--policy", "ou", "--episodes", "1", "--seed", "0",
+    out = tmp_path / "d.h5"
+    r = CliRunner().invoke(app, ["collect", "--env", name, "--policy", "ou", "--episodes", "1", "--seed", "0",
                                  "--out", str(out), "-q"])
     assert r.exit_code == 0, r.output
     with DatasetReader(out) as d:
         ep = d.episode(0)
-        assert d.header.env_id == "lssm/ReacherTV-v0"
-    assert set(ep.infos) >= {"velocity_shoulder", "velocity_wrist", "target_x", "target_y", "mass_scale"}
-    assert ep.observations["orientation"].shape == (501, 4)
+        assert d.header.env_id == env_id
+    assert set(ep.infos) >= keys and ep.observations[stream].shape == (501, dim)
 
 
 def test_the_models_leave_out_the_skybox():

@@ -66,22 +66,6 @@ def test_changes_show_in_infos_within_range_and_velocity_is_hidden():
     assert len({fixed.step(fixed.action_space.sample())[4]["mass"] for _ in range(50)}) == 1
 
 
-def test_collect_records_the_hidden_quantities(tmp_path):
-    from typer.testing import CliRunner
-
-    from lssm_cli.cli.main import app
-    from lssm_cli.data import DatasetReader
-
-    out = tmp_path / "p.h5"
-    r = CliRunner().invoke(app, ["collect", "--env", "pendulum-tv", "--policy", "ou", "--episodes", "1", "--seed", "0",
-                                 "--out", str(out), "-q"])
-    assert r.exit_code == 0, r.output
-    with DatasetReader(out) as d:
-        ep = d.episode(0)
-        assert d.header.env_id == "lssm/PendulumTV-v0"
-    assert set(ep.infos) >= {"velocity", "mass", "length", "damping"} and ep.observations["orientation"].shape == (501, 2)
-
-
 def test_missing_dm_control_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "dm_control.suite", None)
     with pytest.raises(MissingExtraError, match=r"lssm\[dmc\]"):
