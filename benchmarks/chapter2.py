@@ -1,7 +1,7 @@
-"""Thesis Table 2.2 on the time-varying pendulum (section 2.4.6), at a small scale, and the
-latent probes of figure 2.10.
+"""Thesis Table 2.2 on the time-varying pendulum, reacher and cheetah (section 2.4.6), at a
+small scale, and the latent probes of figure 2.10.
 
-Run: nice -n 10 python benchmarks/chapter2.py [--env pendulum-tv] [--episodes 150]
+Run: nice -n 10 python benchmarks/chapter2.py [--env pendulum-tv] [--preset small] [--episodes 150]
      [--episode-steps 250] [--steps 3000] [--seeds 0,1] [--eval-episodes 100]
      [--models slds-dvbf,...] [--params '{"beta": 1.0}'] [--tag NAME] [--out DIR]
 (the README's figures: these defaults, and ``--steps 1000``). Data and checkpoints already in
@@ -12,6 +12,12 @@ Run: nice -n 10 python benchmarks/chapter2.py [--env pendulum-tv] [--episodes 15
 (``lssm_cli.envs.switching_box``), uniform random forces, 300 episodes of 100 steps by
 default; evaluation episodes of 60 steps, filter 50, predict 10; probes of the velocity,
 the region (one-vs-rest F1 of the spring and high-friction regions) and wall bounces.
+
+``--env reacher-tv`` / ``cheetah-tv``: dm_control's reacher (link masses 25-400%) and
+cheetah (mass, damping, stiffness 50-200%) with time-varying physics, positions only, the
+pendulum's protocol and data sizes; probes of joint velocities and the scales. ``--preset``
+picks the models' preset (Table A.3's ``reacher-tv`` etc.; the harness's TRAIN settings,
+batch 32 and short windows, still apply over it).
 
 Data: ``--episodes`` episodes of ``--episode-steps`` steps of ``pendulum-tv`` (orientation
 only; mass, length, damping redrawn with probability 0.005 per step in 50-200%) under the
