@@ -9,9 +9,9 @@ redrawn together with probability ``change_prob`` (thesis: 0.005), each uniforml
 them once, after ``change_at`` steps (50), with ``change_prob=0``.
 
 The base (``dmc_tv.TimeVaryingSuiteEnv``) draws and redraws the parameters and fills
-``infos``. A change rebuilds the model from the suite's XML with the new values and carries the state
-(``qpos``, ``qvel``, time) over: MuJoCo's compiler then derives everything that depends on
-them (the body's mass and inertia from the sphere's, its position from the length, and the
+``infos``. A change rebuilds the model from the suite's XML with the new values and carries
+the state (``qpos``, ``qvel``, time) over: MuJoCo's compiler then derives everything that
+depends on them (the body's mass and inertia from the sphere's, its position from the length, and the
 model's constants), which writing ``body_mass`` alone would leave stale.
 
 ``infos`` of every step hold what the observations hide: ``velocity`` (rad/s) and the
