@@ -249,6 +249,7 @@ class PandaReachEnv(gymnasium.Env):
         lo_hi = [(1, min(a, last) + 1) if b is None else (a + 1, min(b, last) + 1) for a, b in self._pairs]
         self._pair_lo, self._pair_hi = (np.array(x) for x in zip(*lo_hi))
         self._slack = np.zeros(len(self._pairs))  # distance beyond the margin each pair surely keeps
+        self._state: tuple[np.ndarray, np.ndarray] | None = None  # joint state, when known
         self._marker = -1
         if self.render_mode == "rgb_array":
             shape = p.createVisualShape(
@@ -266,6 +267,7 @@ class PandaReachEnv(gymnasium.Env):
         """Teleport the arm to joint angles ``q`` at rest (fingers open)."""
         cid = self._cid
         self._slack[:] = 0.0  # distances unknown: check every pair after the next substep
+        self._state = None
         for j in ARM_JOINTS:
             p.resetJointState(self._robot, j, float(q[j]), 0.0, physicsClientId=cid)
         for j in FINGER_JOINTS:
@@ -287,11 +289,14 @@ class PandaReachEnv(gymnasium.Env):
         )
 
     def _joint_state(self) -> tuple[np.ndarray, np.ndarray]:
-        states = p.getJointStates(self._robot, list(ARM_JOINTS), physicsClientId=self._cid)
-        return (
-            np.array([s[0] for s in states], dtype=np.float64),
-            np.array([s[1] for s in states], dtype=np.float64),
-        )
+        """Arm joint angles and velocities: read, or as the last substep left them."""
+        if self._state is None:
+            states = p.getJointStates(self._robot, list(ARM_JOINTS), physicsClientId=self._cid)
+            self._state = (
+                np.array([s[0] for s in states], dtype=np.float64),
+                np.array([s[1] for s in states], dtype=np.float64),
+            )
+        return self._state
 
     def _ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """End-effector position (m) and quaternion (x, y, z, w) in the base frame."""
@@ -323,7 +328,8 @@ class PandaReachEnv(gymnasium.Env):
 
     @staticmethod
     def _speed_bound(u: np.ndarray, qdot: np.ndarray) -> np.ndarray:
-        """Assumed bound on the joint speeds during a step (rad/s), verified per substep."""
+        """Assumed bound on the joint speeds during a step (rad/s), verified per substep:
+        positive, and at least ``|qdot|``."""
         return 1.1 * np.maximum(np.abs(u), np.abs(qdot)) + 0.05
 
     def _pair_rates(self, bound: np.ndarray) -> np.ndarray:
@@ -333,17 +339,78 @@ class PandaReachEnv(gymnasium.Env):
         cum = np.concatenate([[0.0], np.cumsum(bound * _REACH)])
         return cum[self._pair_hi] - cum[self._pair_lo]
 
-    def _refresh_slack(self, i: int) -> bool:
-        """Whether pair ``i`` is within the margin; when not, its slack becomes its distance
-        beyond the margin (at most ``_LOOKAHEAD``). One query up to ``_LOOKAHEAD``; a pair
-        found within ``_EXACT`` of the margin gets ``_too_close``'s own query to decide."""
+    def _measure_slack(self, i: int) -> float | None:
+        """Pair ``i``'s distance beyond the margin (at most ``_LOOKAHEAD``), or None when it
+        is within the margin. One query up to ``_LOOKAHEAD``; a pair found within ``_EXACT``
+        of the margin gets ``_too_close``'s own query to decide."""
         a, b = self._pairs[i]
         pts = self._distance_points(a, b, self.safety_margin + _LOOKAHEAD)
         slack = min(pt[8] for pt in pts) - self.safety_margin if pts else _LOOKAHEAD
         if slack <= _EXACT and self._distance_points(a, b, self.safety_margin):
-            return True
-        self._slack[i] = slack
+            return None
+        return slack
+
+    def _hold_checking_all(self) -> bool:
+        """The substeps of one step, every pair checked after each (the reference); whether
+        the safety margin was violated (the physics stopped there)."""
+        for _ in range(self.substeps):
+            p.stepSimulation(physicsClientId=self._cid)
+            self._state = None
+            if self._too_close():
+                return True
         return False
+
+    def _hold(self, u: np.ndarray, qdot: np.ndarray) -> bool:
+        """``_hold_checking_all`` with pruned queries; the same result.
+
+        Each pair's slack is known at some substep ``ref``; from there it shrinks by at most
+        ``fall`` per substep while the joint speeds stay within ``bound``, so the pair is
+        queried at substep ``due``, the first at which its slack may be used up. The speeds
+        are read after each substep (they moved the joints in it); one above ``bound`` raises
+        the bound, re-bases every pair's slack on the substep before at the new rate, and
+        re-schedules them.
+        """
+        cid, robot, joints = self._cid, self._robot, list(ARM_JOINTS)
+        bound = self._speed_bound(u, qdot)
+        b0, b1, b2, b3, b4, b5, b6 = bounds = bound.tolist()
+        fall = self._pair_rates(bound) / PHYSICS_HZ
+        slack, ref = self._slack.copy(), np.zeros(len(self._pairs), dtype=np.int64)
+        due = self._due(slack, fall, ref, self.substeps)
+        next_due = int(due.min())
+        states = None
+        for k in range(1, self.substeps + 1):
+            p.stepSimulation(physicsClientId=cid)
+            states = s0, s1, s2, s3, s4, s5, s6 = p.getJointStates(robot, joints, physicsClientId=cid)
+            if (abs(s0[1]) > b0 or abs(s1[1]) > b1 or abs(s2[1]) > b2 or abs(s3[1]) > b3
+                    or abs(s4[1]) > b4 or abs(s5[1]) > b5 or abs(s6[1]) > b6):
+                # e.g. a joint hit its limit: slacks known at k - 1, losing at least this speed
+                speed = np.abs(np.array([st[1] for st in states], dtype=np.float64))
+                bound = np.maximum(bound, self._speed_bound(u, speed))
+                b0, b1, b2, b3, b4, b5, b6 = bounds = bound.tolist()
+                slack -= (k - 1 - ref) * fall
+                ref[:] = k - 1
+                fall = self._pair_rates(bound) / PHYSICS_HZ
+                due = self._due(slack, fall, ref, self.substeps)
+                next_due = int(due.min())
+            if k >= next_due:
+                for i in np.flatnonzero(due <= k).tolist():
+                    measured = self._measure_slack(i)
+                    if measured is None:
+                        self._state = None
+                        return True
+                    slack[i], ref[i] = measured, k
+                    due[i] = k + min(max(1, math.ceil(measured / fall[i])), self.substeps)
+                next_due = int(due.min())
+        self._slack = slack - (self.substeps - ref) * fall
+        self._state = (np.array([st[0] for st in states], dtype=np.float64),
+                       np.array([st[1] for st in states], dtype=np.float64))
+        return False
+
+    @staticmethod
+    def _due(slack: np.ndarray, fall: np.ndarray, ref: np.ndarray, horizon: int) -> np.ndarray:
+        """First substep after ``ref`` at which ``slack - (k - ref) * fall`` may be <= 0
+        (at most ``horizon`` substeps on: later ones are re-scheduled by the next step)."""
+        return ref + np.clip(np.ceil(slack / fall), 1, horizon).astype(np.int64)
 
     # ---------------------------------------------------------------- task sampling
 
@@ -373,6 +440,7 @@ class PandaReachEnv(gymnasium.Env):
                     physicsClientId=self._cid,
                 )
             self._slack[:] = 0.0
+            self._state = None
 
     def _ik(self, pos, orn, rest, null_rounds: int) -> np.ndarray | None:
         lo = list(JOINT_LOW) + [0.0, 0.0]
@@ -442,6 +510,7 @@ class PandaReachEnv(gymnasium.Env):
         """New goal and start pose; all randomness from ``self.np_random``."""
         super().reset(seed=seed)
         p.restoreState(self._state_id, physicsClientId=self._cid)
+        self._state = None
         self._sample_goal()
         self._sample_start()
         if self._marker >= 0:
@@ -464,31 +533,15 @@ class PandaReachEnv(gymnasium.Env):
             )
         u = np.clip(u, self.action_low, self.action_high)
         _, qdot = self._joint_state()
-        bound = self._speed_bound(u, qdot)
-        fall = self._pair_rates(bound) / PHYSICS_HZ  # slack a pair can lose per substep
-        bounds = bound.tolist()
         self._command(u)
-        collision = False
-        cid, robot, joints = self._cid, self._robot, list(ARM_JOINTS)
-        check_all = not self.prune_safety_check
-        for _ in range(self.substeps):
-            p.stepSimulation(physicsClientId=cid)
-            if not check_all:
-                states = p.getJointStates(robot, joints, physicsClientId=cid)
-                check_all = any(abs(st[1]) > b for st, b in zip(states, bounds))
-            if check_all:  # speed bound broken (e.g. a joint hit its limit): check all
-                self._slack[:] = 0.0
-                collision = self._too_close()
-            else:
-                self._slack -= fall
-                collision = any(self._refresh_slack(i) for i in np.flatnonzero(self._slack <= 0.0).tolist())
-            if collision:
-                q, _ = self._joint_state()
-                for j in ARM_JOINTS:
-                    p.resetJointState(self._robot, j, float(q[j]), 0.0, physicsClientId=cid)
-                self._command(np.zeros(len(ARM_JOINTS)))
-                self._slack[:] = 0.0
-                break
+        collision = self._hold(u, qdot) if self.prune_safety_check else self._hold_checking_all()
+        if collision:
+            q, _ = self._joint_state()
+            for j in ARM_JOINTS:
+                p.resetJointState(self._robot, j, float(q[j]), 0.0, physicsClientId=self._cid)
+            self._command(np.zeros(len(ARM_JOINTS)))
+            self._slack[:] = 0.0
+            self._state = None
         self._steps += 1
         obs = self._observation()
         u_n = self.normaliser.normalise_action(u)  # the previous step's is kept: the same values
@@ -575,7 +628,7 @@ class PandaReachEnv(gymnasium.Env):
         q, _ = self._joint_state()
         ee_pos, ee_orn = self._ee_pose()
         return {
-            "joint_angles": q,
+            "joint_angles": q.copy(),
             "ee_position": ee_pos,
             "ee_orientation": ee_orn,
             "goal_position": self.goal_position.copy(),

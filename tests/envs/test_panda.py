@@ -267,13 +267,35 @@ def test_terminates_before_self_collision(env):
     assert min(d) > 0.0 and min(d) < 2 * env.safety_margin
 
 
-def test_pruned_safety_check_matches_full_check():
-    class Full(P.PandaReachEnv):
-        prune_safety_check = False
+class _FullCheck(P.PandaReachEnv):
+    """The reference: every pair checked after every substep, the joints read when needed."""
 
-    fast, full = P.PandaReachEnv(), Full()
+    prune_safety_check = False
+
+    def _joint_state(self):
+        self._state = None
+        return super()._joint_state()
+
+
+class _TightBound(P.PandaReachEnv):
+    """Speed bound without headroom: broken in most steps, so the pruned check re-bases."""
+
+    rebases = 0
+
+    @staticmethod
+    def _speed_bound(u, qdot):
+        return np.maximum(np.abs(u), np.abs(qdot)) + 1e-3
+
+    def _pair_rates(self, bound):
+        type(self).rebases += 1
+        return super()._pair_rates(bound)
+
+
+@pytest.mark.parametrize("pruned", [P.PandaReachEnv, _TightBound])
+def test_pruned_safety_check_matches_full_check(pruned):
+    fast, full = pruned(), _FullCheck()
     rng = np.random.default_rng(0)
-    terminations = 0
+    terminations = steps = 0
     try:
         for ep in range(6):
             fast.reset(seed=ep)
@@ -282,6 +304,7 @@ def test_pruned_safety_check_matches_full_check():
             for _ in range(50):
                 u = np.clip(direction + rng.normal(0, 0.1, 7), -0.6, 0.6)
                 a, b = fast.step(u), full.step(u)
+                steps += 1
                 assert _equal_obs(a[0], b[0]) and a[1:4] == b[1:4]
                 if a[2] or a[3]:
                     terminations += a[2]
@@ -290,3 +313,26 @@ def test_pruned_safety_check_matches_full_check():
         fast.close()
         full.close()
     assert terminations >= 3
+    if pruned is _TightBound:
+        assert _TightBound.rebases - steps > steps // 2  # the speed bound was broken in most steps
+
+
+def test_joint_state_kept_from_the_last_substep_is_dropped_on_teleports():
+    a, b = P.PandaReachEnv(), _FullCheck()
+    rng = np.random.default_rng(1)
+    try:
+        for env in (a, b):
+            env.reset(seed=3)
+        for t in range(20):
+            u = rng.uniform(-1, 1, 7)
+            if t % 5 == 2:
+                q = P.NEUTRAL + rng.uniform(-0.2, 0.2, 7)
+                assert _equal_obs(a.set_joint_angles(q), b.set_joint_angles(q))
+            if t % 5 == 4:  # IK moves the arm and puts it back
+                for env in (a, b):
+                    env.solve_ik(np.array([0.5, 0.1, 0.4]), P.DOWN_QUAT)
+            ra, rb = a.step(u), b.step(u)
+            assert _equal_obs(ra[0], rb[0]) and ra[1:4] == rb[1:4]
+    finally:
+        a.close()
+        b.close()
