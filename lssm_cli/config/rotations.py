@@ -14,7 +14,14 @@ def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
     The quaternion is normalised first, so unnormalised sensor readings are accepted.
     """
     q = np.asarray(q_xyzw, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = q / np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))  # np.linalg.norm's sum
+    if q.ndim == 1:  # one quaternion: the same arithmetic on scalars, without moveaxis/stack
+        x, y, z, w = q
+        return np.array([
+            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+        ]).reshape(3, 3)
     x, y, z, w = np.moveaxis(q, -1, 0)
     m = np.stack(
         [
@@ -94,6 +101,8 @@ def quat_from_euler(angles: np.ndarray) -> np.ndarray:
 def rotation_angle_deg(q1: np.ndarray, q2: np.ndarray) -> float:
     """Geodesic angle (degrees) between the rotations of two (x, y, z, w) quaternions."""
     m = quat_to_matrix(q1).T @ quat_to_matrix(q2)
-    c = np.clip((np.trace(m) - 1.0) / 2.0, -1.0, 1.0)
-    s = np.linalg.norm([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]) / 2.0
+    c = (m.trace() - 1.0) / 2.0
+    c = -1.0 if c < -1.0 else 1.0 if c > 1.0 else c  # np.clip's values (NaN kept)
+    v = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
+    s = math.sqrt(v.dot(v)) / 2.0  # np.linalg.norm of a vector
     return math.degrees(math.atan2(s, c))

@@ -82,10 +82,6 @@ IK_ITERATIONS = 50
 FINGER_OPENING = 0.04
 FINGER_FORCE = 20.0
 
-_REACH = np.array([1.15, 1.15, 0.9, 0.85, 0.45, 0.45, 0.3])
-"""Bound (m) on the distance from joint j's axis of any point on the links it moves (the
-links' bounding boxes reach at most 1.0, 1.04, 0.79, 0.72, 0.34, 0.34, 0.19 m)."""
-
 REQUIRED_STREAMS = {
     "joint_angles": 7,
     "ee_position": 3,
@@ -109,6 +105,10 @@ _LOOKAHEAD = 1.0
 """Distance (m) beyond the safety margin up to which a checked pair's distance is read."""
 _EXACT = 1e-3
 """Pairs read this close to the margin (m) are decided by the margin query itself."""
+_LEVER_PAD = 0.01
+"""Added to each lever arm (m): the fingers, held open, may slide a little."""
+_FAR = 1 << 30
+"""Substeps ahead beyond which a pair's next query is not scheduled within a step."""
 
 
 def _check_config(config: RobotConfig) -> None:
@@ -243,11 +243,6 @@ class PandaReachEnv(gymnasium.Env):
             for b in _COLLISION_LINKS[i + 1:]
             if (a, b) not in _RIGID_PAIRS
         ]
-        # joints that change a pair's distance: a+1 .. min(b, 6); for the floor 1 .. a
-        # (joint 1 turns about the vertical and keeps heights)
-        last = ARM_JOINTS[-1]
-        lo_hi = [(1, min(a, last) + 1) if b is None else (a + 1, min(b, last) + 1) for a, b in self._pairs]
-        self._pair_lo, self._pair_hi = (np.array(x) for x in zip(*lo_hi))
         self._slack = np.zeros(len(self._pairs))  # distance beyond the margin each pair surely keeps
         self._state: tuple[np.ndarray, np.ndarray] | None = None  # joint state, when known
         self._marker = -1
@@ -261,6 +256,7 @@ class PandaReachEnv(gymnasium.Env):
                 physicsClientId=cid,
             )
         self._set_arm(NEUTRAL)
+        self._levers = self._pair_levers()
         self._state_id = p.saveState(physicsClientId=cid)
 
     def _set_arm(self, q: np.ndarray) -> None:
@@ -332,12 +328,34 @@ class PandaReachEnv(gymnasium.Env):
         positive, and at least ``|qdot|``."""
         return 1.1 * np.maximum(np.abs(u), np.abs(qdot)) + 0.05
 
+    def _pair_levers(self) -> np.ndarray:
+        """(pairs, joints) bound (m) on the distance from joint j's axis of the points of the
+        link a pair's distance moves with it: the pair's other link (its own first link for
+        the floor). Only the joints between two links (or a link and the floor) change their
+        distance: a+1 .. b for links a < b (the hand and fingers move with joint 7), 2 .. a
+        for the floor (joint 1 turns about the vertical and keeps heights). The bound is the
+        distance along the chain of joint origins to that link's own joint plus the farthest
+        corner of its bounding box from it (both fixed in its frame; the box read here
+        contains the link in any pose) and ``_LEVER_PAD``."""
+        cid, last = self._cid, ARM_JOINTS[-1]
+        origin = np.array([p.getLinkState(self._robot, j, computeForwardKinematics=True,
+                                          physicsClientId=cid)[4] for j in ARM_JOINTS])
+        chain = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(origin, axis=0), axis=1))])
+        levers = np.zeros((len(self._pairs), len(ARM_JOINTS)))
+        for i, (a, b) in enumerate(self._pairs):
+            moving, first = (a, 1) if b is None else (b, a + 1)
+            own = min(moving, last)
+            lo, hi = p.getAABB(self._robot, moving, physicsClientId=cid)
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            radius = np.linalg.norm(corners - origin[own], axis=1).max()
+            for j in range(first, own + 1):
+                levers[i, j] = chain[own] - chain[j] + radius + _LEVER_PAD
+        return levers
+
     def _pair_rates(self, bound: np.ndarray) -> np.ndarray:
-        """(pairs,) bound (m/s) on how fast each checked pair can approach, from joint speeds
-        ``bound``: only the joints between two links (or a link and the floor) change their
-        distance, at most at ``sum_j |qdot_j| * _REACH[j]``."""
-        cum = np.concatenate([[0.0], np.cumsum(bound * _REACH)])
-        return cum[self._pair_hi] - cum[self._pair_lo]
+        """(pairs,) bound (m/s) on how fast each checked pair can approach while the joint
+        speeds stay within ``bound``: ``sum_j bound_j * lever_j`` (``_pair_levers``)."""
+        return self._levers @ bound
 
     def _measure_slack(self, i: int) -> float | None:
         """Pair ``i``'s distance beyond the margin (at most ``_LOOKAHEAD``), or None when it
@@ -375,7 +393,7 @@ class PandaReachEnv(gymnasium.Env):
         b0, b1, b2, b3, b4, b5, b6 = bounds = bound.tolist()
         fall = self._pair_rates(bound) / PHYSICS_HZ
         slack, ref = self._slack.copy(), np.zeros(len(self._pairs), dtype=np.int64)
-        due = self._due(slack, fall, ref, self.substeps)
+        due = self._due(slack, fall, ref)
         next_due = int(due.min())
         states = None
         for k in range(1, self.substeps + 1):
@@ -390,7 +408,7 @@ class PandaReachEnv(gymnasium.Env):
                 slack -= (k - 1 - ref) * fall
                 ref[:] = k - 1
                 fall = self._pair_rates(bound) / PHYSICS_HZ
-                due = self._due(slack, fall, ref, self.substeps)
+                due = self._due(slack, fall, ref)
                 next_due = int(due.min())
             if k >= next_due:
                 for i in np.flatnonzero(due <= k).tolist():
@@ -399,7 +417,7 @@ class PandaReachEnv(gymnasium.Env):
                         self._state = None
                         return True
                     slack[i], ref[i] = measured, k
-                    due[i] = k + min(max(1, math.ceil(measured / fall[i])), self.substeps)
+                    due[i] = k + min(max(1, math.ceil(measured / fall[i])), _FAR)
                 next_due = int(due.min())
         self._slack = slack - (self.substeps - ref) * fall
         self._state = (np.array([st[0] for st in states], dtype=np.float64),
@@ -407,10 +425,10 @@ class PandaReachEnv(gymnasium.Env):
         return False
 
     @staticmethod
-    def _due(slack: np.ndarray, fall: np.ndarray, ref: np.ndarray, horizon: int) -> np.ndarray:
+    def _due(slack: np.ndarray, fall: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """First substep after ``ref`` at which ``slack - (k - ref) * fall`` may be <= 0
-        (at most ``horizon`` substeps on: later ones are re-scheduled by the next step)."""
-        return ref + np.clip(np.ceil(slack / fall), 1, horizon).astype(np.int64)
+        (at most ``_FAR`` on; the next step re-schedules from the slack left)."""
+        return ref + np.clip(np.ceil(slack / fall), 1, _FAR).astype(np.int64)
 
     # ---------------------------------------------------------------- task sampling
 
