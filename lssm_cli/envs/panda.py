@@ -326,7 +326,7 @@ class PandaReachEnv(gymnasium.Env):
     def _speed_bound(u: np.ndarray, qdot: np.ndarray) -> np.ndarray:
         """Assumed bound on the joint speeds during a step (rad/s), verified per substep:
         positive, and at least ``|qdot|``."""
-        return 1.1 * np.maximum(np.abs(u), np.abs(qdot)) + 0.05
+        return np.maximum(np.abs(u), np.abs(qdot)) + 0.01
 
     def _pair_levers(self) -> np.ndarray:
         """(pairs, joints) bound (m) on the distance from joint j's axis of the points of the
@@ -399,8 +399,9 @@ class PandaReachEnv(gymnasium.Env):
         for k in range(1, self.substeps + 1):
             p.stepSimulation(physicsClientId=cid)
             states = s0, s1, s2, s3, s4, s5, s6 = p.getJointStates(robot, joints, physicsClientId=cid)
-            if (abs(s0[1]) > b0 or abs(s1[1]) > b1 or abs(s2[1]) > b2 or abs(s3[1]) > b3
-                    or abs(s4[1]) > b4 or abs(s5[1]) > b5 or abs(s6[1]) > b6):
+            if not (-b0 <= s0[1] <= b0 and -b1 <= s1[1] <= b1 and -b2 <= s2[1] <= b2
+                    and -b3 <= s3[1] <= b3 and -b4 <= s4[1] <= b4 and -b5 <= s5[1] <= b5
+                    and -b6 <= s6[1] <= b6):
                 # e.g. a joint hit its limit: slacks known at k - 1, losing at least this speed
                 speed = np.abs(np.array([st[1] for st in states], dtype=np.float64))
                 bound = np.maximum(bound, self._speed_bound(u, speed))
@@ -411,7 +412,7 @@ class PandaReachEnv(gymnasium.Env):
                 due = self._due(slack, fall, ref)
                 next_due = int(due.min())
             if k >= next_due:
-                for i in np.flatnonzero(due <= k).tolist():
+                for i in (due <= k).nonzero()[0].tolist():
                     measured = self._measure_slack(i)
                     if measured is None:
                         self._state = None

@@ -336,3 +336,28 @@ def test_joint_state_kept_from_the_last_substep_is_dropped_on_teleports():
     finally:
         a.close()
         b.close()
+
+
+def test_pair_levers_bound_how_fast_distances_change(env):
+    """|d(q') - d(q)| <= sum_j lever_j |q'_j - q_j| for every checked pair (the pruned
+    check's premise), over random poses and small joint moves."""
+    rng = np.random.default_rng(4)
+    levers = env._levers
+
+    def distances():
+        return np.array([min((pt[8] for pt in env._distance_points(a, b, 2.0)), default=np.nan)
+                         for a, b in env._pairs])
+
+    tight = 0.0
+    for _ in range(30):
+        q = np.clip(P.NEUTRAL + rng.uniform(-1.0, 1.0, 7), P.JOINT_LOW, P.JOINT_HIGH)
+        env.set_joint_angles(q)
+        d0 = distances()
+        dq = rng.normal(0.0, 0.02, 7) * (rng.random(7) < 0.5)
+        env.set_joint_angles(np.clip(q + dq, P.JOINT_LOW, P.JOINT_HIGH))
+        change = np.abs(distances() - d0)
+        bound = levers @ np.abs(np.clip(q + dq, P.JOINT_LOW, P.JOINT_HIGH) - q)
+        ok = ~np.isnan(change)
+        assert np.all(change[ok] <= bound[ok] + 1e-5)  # GJK's own noise: a few micrometres
+        tight = max(tight, float(np.max(change[ok] / np.maximum(bound[ok], 1e-12))))
+    assert tight > 0.5  # and not loose by more than 2x somewhere
