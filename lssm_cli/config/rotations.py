@@ -16,22 +16,18 @@ def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
     q = np.asarray(q_xyzw, dtype=np.float64)
     q = q / np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))  # np.linalg.norm's sum
     if q.ndim == 1:  # one quaternion: the same arithmetic on scalars, without moveaxis/stack
-        x, y, z, w = q
-        return np.array([
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-        ]).reshape(3, 3)
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    m = np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    )
+        return np.array(_matrix_entries(*q)).reshape(3, 3)
+    m = np.stack(_matrix_entries(*np.moveaxis(q, -1, 0)), axis=-1)
     return m.reshape(q.shape[:-1] + (3, 3))
+
+
+def _matrix_entries(x, y, z, w) -> list:
+    """The rotation matrix of a unit quaternion, row by row."""
+    return [
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ]
 
 
 def matrix_to_rot6d(m: np.ndarray) -> np.ndarray:

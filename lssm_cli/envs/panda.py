@@ -332,11 +332,12 @@ class PandaReachEnv(gymnasium.Env):
         """(pairs, joints) bound (m) on the distance from joint j's axis of the points of the
         link a pair's distance moves with it: the pair's other link (its own first link for
         the floor). Only the joints between two links (or a link and the floor) change their
-        distance: a+1 .. b for links a < b (the hand and fingers move with joint 7), 2 .. a
-        for the floor (joint 1 turns about the vertical and keeps heights). The bound is the
-        distance along the chain of joint origins to that link's own joint plus the farthest
-        corner of its bounding box from it (both fixed in its frame; the box read here
-        contains the link in any pose) and ``_LEVER_PAD``."""
+        distance: indices a+1 .. b for links a < b (hand and fingers move with index 6), 1 .. a
+        for the floor (index 0 turns about the vertical and keeps heights). The bound: the
+        length of the chain of joint origins from joint j to the link's own joint, plus the
+        distance from that joint's origin to the farthest corner of the link's bounding box
+        in the neutral pose (a bound on its points' distance from it in every pose), plus
+        ``_LEVER_PAD``."""
         cid, last = self._cid, ARM_JOINTS[-1]
         origin = np.array([p.getLinkState(self._robot, j, computeForwardKinematics=True,
                                           physicsClientId=cid)[4] for j in ARM_JOINTS])
