@@ -82,10 +82,6 @@ IK_ITERATIONS = 50
 FINGER_OPENING = 0.04
 FINGER_FORCE = 20.0
 
-_REACH = np.array([1.15, 1.15, 0.9, 0.85, 0.45, 0.45, 0.3])
-"""Bound (m) on the distance from joint j's axis of any point on the links it moves (the
-links' bounding boxes reach at most 1.0, 1.04, 0.79, 0.72, 0.34, 0.34, 0.19 m)."""
-
 REQUIRED_STREAMS = {
     "joint_angles": 7,
     "ee_position": 3,
@@ -109,6 +105,10 @@ _LOOKAHEAD = 1.0
 """Distance (m) beyond the safety margin up to which a checked pair's distance is read."""
 _EXACT = 1e-3
 """Pairs read this close to the margin (m) are decided by the margin query itself."""
+_LEVER_PAD = 0.01
+"""Added to each lever arm (m): the fingers, held open, may slide a little."""
+_FAR = 1 << 30
+"""Substeps ahead beyond which a pair's next query is not scheduled within a step."""
 
 
 def _check_config(config: RobotConfig) -> None:
@@ -243,12 +243,8 @@ class PandaReachEnv(gymnasium.Env):
             for b in _COLLISION_LINKS[i + 1:]
             if (a, b) not in _RIGID_PAIRS
         ]
-        # joints that change a pair's distance: a+1 .. min(b, 6); for the floor 1 .. a
-        # (joint 1 turns about the vertical and keeps heights)
-        last = ARM_JOINTS[-1]
-        lo_hi = [(1, min(a, last) + 1) if b is None else (a + 1, min(b, last) + 1) for a, b in self._pairs]
-        self._pair_lo, self._pair_hi = (np.array(x) for x in zip(*lo_hi))
         self._slack = np.zeros(len(self._pairs))  # distance beyond the margin each pair surely keeps
+        self._state: tuple[np.ndarray, np.ndarray] | None = None  # joint state, when known
         self._marker = -1
         if self.render_mode == "rgb_array":
             shape = p.createVisualShape(
@@ -260,12 +256,14 @@ class PandaReachEnv(gymnasium.Env):
                 physicsClientId=cid,
             )
         self._set_arm(NEUTRAL)
+        self._levers = self._pair_levers()
         self._state_id = p.saveState(physicsClientId=cid)
 
     def _set_arm(self, q: np.ndarray) -> None:
         """Teleport the arm to joint angles ``q`` at rest (fingers open)."""
         cid = self._cid
         self._slack[:] = 0.0  # distances unknown: check every pair after the next substep
+        self._state = None
         for j in ARM_JOINTS:
             p.resetJointState(self._robot, j, float(q[j]), 0.0, physicsClientId=cid)
         for j in FINGER_JOINTS:
@@ -287,11 +285,14 @@ class PandaReachEnv(gymnasium.Env):
         )
 
     def _joint_state(self) -> tuple[np.ndarray, np.ndarray]:
-        states = p.getJointStates(self._robot, list(ARM_JOINTS), physicsClientId=self._cid)
-        return (
-            np.array([s[0] for s in states], dtype=np.float64),
-            np.array([s[1] for s in states], dtype=np.float64),
-        )
+        """Arm joint angles and velocities: read, or as the last substep left them."""
+        if self._state is None:
+            states = p.getJointStates(self._robot, list(ARM_JOINTS), physicsClientId=self._cid)
+            self._state = (
+                np.array([s[0] for s in states], dtype=np.float64),
+                np.array([s[1] for s in states], dtype=np.float64),
+            )
+        return self._state
 
     def _ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """End-effector position (m) and quaternion (x, y, z, w) in the base frame."""
@@ -323,27 +324,113 @@ class PandaReachEnv(gymnasium.Env):
 
     @staticmethod
     def _speed_bound(u: np.ndarray, qdot: np.ndarray) -> np.ndarray:
-        """Assumed bound on the joint speeds during a step (rad/s), verified per substep."""
-        return 1.1 * np.maximum(np.abs(u), np.abs(qdot)) + 0.05
+        """Assumed bound on the joint speeds during a step (rad/s), verified per substep:
+        positive, and at least ``|qdot|``."""
+        return np.maximum(np.abs(u), np.abs(qdot)) + 0.01
+
+    def _pair_levers(self) -> np.ndarray:
+        """(pairs, joints) bound (m) on the distance from joint j's axis of the points of the
+        link a pair's distance moves with it: the pair's other link (its own first link for
+        the floor). Only the joints between two links (or a link and the floor) change their
+        distance: indices a+1 .. b for links a < b (hand and fingers move with index 6), 1 .. a
+        for the floor (index 0 turns about the vertical and keeps heights). The bound: the
+        length of the chain of joint origins from joint j to the link's own joint, plus the
+        distance from that joint's origin to the farthest corner of the link's bounding box
+        in the neutral pose (a bound on its points' distance from it in every pose), plus
+        ``_LEVER_PAD``."""
+        cid, last = self._cid, ARM_JOINTS[-1]
+        origin = np.array([p.getLinkState(self._robot, j, computeForwardKinematics=True,
+                                          physicsClientId=cid)[4] for j in ARM_JOINTS])
+        chain = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(origin, axis=0), axis=1))])
+        levers = np.zeros((len(self._pairs), len(ARM_JOINTS)))
+        for i, (a, b) in enumerate(self._pairs):
+            moving, first = (a, 1) if b is None else (b, a + 1)
+            own = min(moving, last)
+            lo, hi = p.getAABB(self._robot, moving, physicsClientId=cid)
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            radius = np.linalg.norm(corners - origin[own], axis=1).max()
+            for j in range(first, own + 1):
+                levers[i, j] = chain[own] - chain[j] + radius + _LEVER_PAD
+        return levers
 
     def _pair_rates(self, bound: np.ndarray) -> np.ndarray:
-        """(pairs,) bound (m/s) on how fast each checked pair can approach, from joint speeds
-        ``bound``: only the joints between two links (or a link and the floor) change their
-        distance, at most at ``sum_j |qdot_j| * _REACH[j]``."""
-        cum = np.concatenate([[0.0], np.cumsum(bound * _REACH)])
-        return cum[self._pair_hi] - cum[self._pair_lo]
+        """(pairs,) bound (m/s) on how fast each checked pair can approach while the joint
+        speeds stay within ``bound``: ``sum_j bound_j * lever_j`` (``_pair_levers``)."""
+        return self._levers @ bound
 
-    def _refresh_slack(self, i: int) -> bool:
-        """Whether pair ``i`` is within the margin; when not, its slack becomes its distance
-        beyond the margin (at most ``_LOOKAHEAD``). One query up to ``_LOOKAHEAD``; a pair
-        found within ``_EXACT`` of the margin gets ``_too_close``'s own query to decide."""
+    def _measure_slack(self, i: int) -> float | None:
+        """Pair ``i``'s distance beyond the margin (at most ``_LOOKAHEAD``), or None when it
+        is within the margin. One query up to ``_LOOKAHEAD``; a pair found within ``_EXACT``
+        of the margin gets ``_too_close``'s own query to decide."""
         a, b = self._pairs[i]
         pts = self._distance_points(a, b, self.safety_margin + _LOOKAHEAD)
         slack = min(pt[8] for pt in pts) - self.safety_margin if pts else _LOOKAHEAD
         if slack <= _EXACT and self._distance_points(a, b, self.safety_margin):
-            return True
-        self._slack[i] = slack
+            return None
+        return slack
+
+    def _hold_checking_all(self) -> bool:
+        """The substeps of one step, every pair checked after each (the reference); whether
+        the safety margin was violated (the physics stopped there)."""
+        for _ in range(self.substeps):
+            p.stepSimulation(physicsClientId=self._cid)
+            self._state = None
+            if self._too_close():
+                return True
         return False
+
+    def _hold(self, u: np.ndarray, qdot: np.ndarray) -> bool:
+        """``_hold_checking_all`` with pruned queries; the same result.
+
+        Each pair's slack is known at some substep ``ref``; from there it shrinks by at most
+        ``fall`` per substep while the joint speeds stay within ``bound``, so the pair is
+        queried at substep ``due``, the first at which its slack may be used up. The speeds
+        are read after each substep (they moved the joints in it); one above ``bound`` raises
+        the bound, re-bases every pair's slack on the substep before at the new rate, and
+        re-schedules them.
+        """
+        cid, robot, joints = self._cid, self._robot, list(ARM_JOINTS)
+        bound = self._speed_bound(u, qdot)
+        b0, b1, b2, b3, b4, b5, b6 = bounds = bound.tolist()
+        fall = self._pair_rates(bound) / PHYSICS_HZ
+        slack, ref = self._slack.copy(), np.zeros(len(self._pairs), dtype=np.int64)
+        due = self._due(slack, fall, ref)
+        next_due = int(due.min())
+        states = None
+        for k in range(1, self.substeps + 1):
+            p.stepSimulation(physicsClientId=cid)
+            states = s0, s1, s2, s3, s4, s5, s6 = p.getJointStates(robot, joints, physicsClientId=cid)
+            if not (-b0 <= s0[1] <= b0 and -b1 <= s1[1] <= b1 and -b2 <= s2[1] <= b2
+                    and -b3 <= s3[1] <= b3 and -b4 <= s4[1] <= b4 and -b5 <= s5[1] <= b5
+                    and -b6 <= s6[1] <= b6):
+                # e.g. a joint hit its limit: slacks known at k - 1, losing at least this speed
+                speed = np.abs(np.array([st[1] for st in states], dtype=np.float64))
+                bound = np.maximum(bound, self._speed_bound(u, speed))
+                b0, b1, b2, b3, b4, b5, b6 = bounds = bound.tolist()
+                slack -= (k - 1 - ref) * fall
+                ref[:] = k - 1
+                fall = self._pair_rates(bound) / PHYSICS_HZ
+                due = self._due(slack, fall, ref)
+                next_due = int(due.min())
+            if k >= next_due:
+                for i in (due <= k).nonzero()[0].tolist():
+                    measured = self._measure_slack(i)
+                    if measured is None:
+                        self._state = None
+                        return True
+                    slack[i], ref[i] = measured, k
+                    due[i] = k + min(max(1, math.ceil(measured / fall[i])), _FAR)
+                next_due = int(due.min())
+        self._slack = slack - (self.substeps - ref) * fall
+        self._state = (np.array([st[0] for st in states], dtype=np.float64),
+                       np.array([st[1] for st in states], dtype=np.float64))
+        return False
+
+    @staticmethod
+    def _due(slack: np.ndarray, fall: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """First substep after ``ref`` at which ``slack - (k - ref) * fall`` may be <= 0
+        (at most ``_FAR`` on; the next step re-schedules from the slack left)."""
+        return ref + np.clip(np.ceil(slack / fall), 1, _FAR).astype(np.int64)
 
     # ---------------------------------------------------------------- task sampling
 
@@ -373,6 +460,7 @@ class PandaReachEnv(gymnasium.Env):
                     physicsClientId=self._cid,
                 )
             self._slack[:] = 0.0
+            self._state = None
 
     def _ik(self, pos, orn, rest, null_rounds: int) -> np.ndarray | None:
         lo = list(JOINT_LOW) + [0.0, 0.0]
@@ -442,6 +530,7 @@ class PandaReachEnv(gymnasium.Env):
         """New goal and start pose; all randomness from ``self.np_random``."""
         super().reset(seed=seed)
         p.restoreState(self._state_id, physicsClientId=self._cid)
+        self._state = None
         self._sample_goal()
         self._sample_start()
         if self._marker >= 0:
@@ -464,31 +553,15 @@ class PandaReachEnv(gymnasium.Env):
             )
         u = np.clip(u, self.action_low, self.action_high)
         _, qdot = self._joint_state()
-        bound = self._speed_bound(u, qdot)
-        fall = self._pair_rates(bound) / PHYSICS_HZ  # slack a pair can lose per substep
-        bounds = bound.tolist()
         self._command(u)
-        collision = False
-        cid, robot, joints = self._cid, self._robot, list(ARM_JOINTS)
-        check_all = not self.prune_safety_check
-        for _ in range(self.substeps):
-            p.stepSimulation(physicsClientId=cid)
-            if not check_all:
-                states = p.getJointStates(robot, joints, physicsClientId=cid)
-                check_all = any(abs(st[1]) > b for st, b in zip(states, bounds))
-            if check_all:  # speed bound broken (e.g. a joint hit its limit): check all
-                self._slack[:] = 0.0
-                collision = self._too_close()
-            else:
-                self._slack -= fall
-                collision = any(self._refresh_slack(i) for i in np.flatnonzero(self._slack <= 0.0).tolist())
-            if collision:
-                q, _ = self._joint_state()
-                for j in ARM_JOINTS:
-                    p.resetJointState(self._robot, j, float(q[j]), 0.0, physicsClientId=cid)
-                self._command(np.zeros(len(ARM_JOINTS)))
-                self._slack[:] = 0.0
-                break
+        collision = self._hold(u, qdot) if self.prune_safety_check else self._hold_checking_all()
+        if collision:
+            q, _ = self._joint_state()
+            for j in ARM_JOINTS:
+                p.resetJointState(self._robot, j, float(q[j]), 0.0, physicsClientId=self._cid)
+            self._command(np.zeros(len(ARM_JOINTS)))
+            self._slack[:] = 0.0
+            self._state = None
         self._steps += 1
         obs = self._observation()
         u_n = self.normaliser.normalise_action(u)  # the previous step's is kept: the same values
@@ -575,7 +648,7 @@ class PandaReachEnv(gymnasium.Env):
         q, _ = self._joint_state()
         ee_pos, ee_orn = self._ee_pose()
         return {
-            "joint_angles": q,
+            "joint_angles": q.copy(),
             "ee_position": ee_pos,
             "ee_orientation": ee_orn,
             "goal_position": self.goal_position.copy(),
