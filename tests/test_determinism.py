@@ -70,3 +70,43 @@ def test_two_train_runs_with_one_seed_give_identical_model_and_policy(tmp_path):
         assert r.exit_code == 0, r.output
     for f in ("model.ckpt", "policy.ckpt"):
         _assert_same_weights(tmp_path / "a" / f, tmp_path / "b" / f)
+
+
+def _per_parameter_adam(params, lr):
+    return torch.optim.Adam(params, lr=lr, foreach=False)
+
+
+def test_fits_with_the_multi_tensor_adam_give_the_per_parameter_loops_weights(tmp_path, write_dataset, monkeypatch):
+    """``models.nn.adam`` (foreach) against torch's CPU default (a loop over the parameters):
+    a model fit, resumed once, and a policy fit on it give bitwise the same weights and
+    Adam moments (issue 16)."""
+    from lssm_cli.control import mbac
+    from lssm_cli.models import train
+
+    data = write_dataset(tmp_path / "d.h5", episodes=4)
+    policy = {"hidden": 16, "batch_size": 32, "horizon": 3, "threads": 2}
+    for name, plain in (("fast", False), ("plain", True)):
+        with monkeypatch.context() as m:
+            if plain:
+                m.setattr(train, "adam", _per_parameter_adam)
+                m.setattr(mbac, "adam", _per_parameter_adam)
+            fit([data], tmp_path / f"{name}-m.ckpt", SMALL_FIT, steps=3, seed=3)
+            fit([data], tmp_path / f"{name}-m.ckpt", SMALL_FIT, steps=6, seed=3, resume=True)
+            fit_policy(tmp_path / f"{name}-m.ckpt", [data], tmp_path / f"{name}-p.ckpt", steps=4, seed=5, overrides=policy)
+        assert read_checkpoint(tmp_path / f"{name}-m.ckpt").optimizer_state["param_groups"][0]["foreach"] is (not plain)
+    for kind in ("m", "p"):
+        a, b = read_checkpoint(tmp_path / f"fast-{kind}.ckpt"), read_checkpoint(tmp_path / f"plain-{kind}.ckpt")
+        _assert_same_weights(a.path, b.path)
+        ma, mb = _tensors(a.optimizer_state), _tensors(b.optimizer_state)
+        assert len(ma) == len(mb) > 0 and all(torch.equal(x, y) for x, y in zip(ma, mb))
+
+
+def _tensors(state):
+    """The tensors of a nested state dict, in key order."""
+    if isinstance(state, torch.Tensor):
+        return [state]
+    if isinstance(state, dict):
+        return [t for k in sorted(state, key=str) for t in _tensors(state[k])]
+    if isinstance(state, (list, tuple)):
+        return [t for s in state for t in _tensors(s)]
+    return []

@@ -42,7 +42,7 @@ from lssm_cli.errors import ConfigError, UsageError
 from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import Checkpoint, CheckpointError, MBACPolicyMeta, load_weights, read_checkpoint
 from lssm_cli.models.deploy import online_filter
-from lssm_cli.models.nn import check_fits_in_memory
+from lssm_cli.models.nn import adam, check_fits_in_memory
 from lssm_cli.models.train import load_model, recorded_model
 from lssm_cli.models.trainer import Diverged, OnStep, Optimizers, Trainer, restore
 from lssm_cli.outputs import locks_output
@@ -274,11 +274,11 @@ def filtered_start_states(model: LatentModel, data: Sequences, prev_actions: int
         us = torch.from_numpy(np.stack([data.u[i] for i in chunk]))
         states.append(model.filter(xs, us, sample=False)[:, k - 1 :].flatten(0, 1))
         goals.append(torch.from_numpy(np.stack([data.g[i][k - 1 : t] for i in chunk])).flatten(0, 1))
-        for i in chunk:
-            u = data.u[i]
-            padded = np.concatenate([np.zeros((prev_actions, u.shape[1]), np.float32), u])
-            prevs.append(torch.from_numpy(np.stack([padded[j : j + prev_actions].reshape(-1) for j in range(k - 1, t)])))
-            lasts.append(torch.from_numpy(np.concatenate([np.zeros_like(u[:1]), u])[k - 1 : t]))
+        u = us.numpy()  # (B, t, A); the windows of actions before each step, for the chunk at once
+        padded = np.concatenate([np.zeros((len(chunk), prev_actions, u.shape[2]), np.float32), u], 1)
+        window = np.arange(k - 1, t)[:, None] + np.arange(prev_actions)
+        prevs.append(torch.from_numpy(padded[:, window].reshape(len(chunk) * len(window), prev_actions * u.shape[2])))
+        lasts.append(torch.from_numpy(np.concatenate([np.zeros_like(u[:, :1]), u], 1)[:, k - 1 : t].reshape(-1, u.shape[2])))
     if not states:
         raise UsageError("no episode is long enough to filter a start state")
     return torch.cat(states), torch.cat(goals), torch.cat(prevs), torch.cat(lasts)
@@ -401,8 +401,8 @@ class MBACUpdate:
                  value_range: tuple[float, float], rng: np.random.Generator, meta: MBACPolicyMeta, last: dict[str, float]):
         self.agent, self.params, self.pool, self.hindsight = agent, params, pool, hindsight
         self.reward_range, self.value_range, self.rng, self.meta, self.last = reward_range, value_range, rng, meta, last
-        self.opts = Optimizers(policy=torch.optim.Adam(agent.policy.parameters(), lr=params.policy_lr),
-                               value=torch.optim.Adam(agent.value.parameters(), lr=params.value_lr))
+        self.opts = Optimizers(policy=adam(agent.policy.parameters(), params.policy_lr),
+                               value=adam(agent.value.parameters(), params.value_lr))
 
     def step(self, step: int) -> dict[str, float]:
         agent, params, rng = self.agent, self.params, self.rng

@@ -234,9 +234,17 @@ class Sequences:
             val[int(np.argmax(draws))] = False
         return self.subset(np.flatnonzero(~val).tolist()), self.subset(np.flatnonzero(val).tolist())
 
+    def lengths(self) -> np.ndarray:
+        """Every episode's steps, kept between calls while no episode is added (episodes are
+        only appended, ``extend_from``): the per-step sampling need not walk every episode."""
+        cached = getattr(self, "_lengths", None)
+        if cached is None or len(cached) != len(self.u):
+            cached = self._lengths = np.array([len(u) for u in self.u], dtype=np.int64)
+        return cached
+
     def window_length(self, length: int) -> int:
         """``length`` clipped to the longest episode (in steps)."""
-        return max(1, min(length, max(len(u) for u in self.u)))
+        return max(1, min(length, int(self.lengths().max())))
 
     def sample(self, rng: np.random.Generator, batch_size: int, length: int) -> Batch:
         """``batch_size`` random windows of ``length`` steps (x, u, r, g each ``length`` rows),
@@ -247,7 +255,7 @@ class Sequences:
     def sample_spans(self, rng: np.random.Generator, batch_size: int, length: int) -> tuple[np.ndarray, list[int], int]:
         """Where ``sample``'s windows lie: (episode positions, start steps, length)."""
         length = self.window_length(length)
-        counts = np.array([max(len(u) - length + 1, 0) for u in self.u], dtype=float)
+        counts = np.maximum(self.lengths() - length + 1, 0).astype(float)
         probs = counts / counts.sum()
         eps = rng.choice(len(self.u), size=batch_size, p=probs)
         return eps, [int(rng.integers(0, counts[e])) for e in eps], length

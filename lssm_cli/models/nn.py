@@ -42,6 +42,14 @@ def check_fits_in_memory(build: Callable[[], nn.Module], what: str) -> int:
     return n
 
 
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam (appendix A.1.2) with torch's multi-tensor step (``foreach``), which torch uses
+    by default on GPUs but not on the CPU: the same arithmetic as its per-parameter loop, so
+    the same weights bit for bit, in fewer calls (a small model's step: Adam 2.2 -> 1.5 ms).
+    ``lssm_cli.models.trainer.restore`` keeps the choice when loading a checkpoint's state."""
+    return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
 class ResBlock(nn.Module):
     """x + W2 relu(W1 relu(x)) (He et al., 2016)."""
 

@@ -29,7 +29,7 @@ from lssm_cli.models import model_class
 from lssm_cli.models.base import LatentModel
 from lssm_cli.models.checkpoint import Checkpoint, CheckpointError, ModelDims, ModelMeta, load_weights, read_checkpoint
 from lssm_cli.models.distributed import World, data_parallel, device_for, mean_over, process_group
-from lssm_cli.models.nn import check_fits_in_memory
+from lssm_cli.models.nn import adam, check_fits_in_memory
 from lssm_cli.models.settings import FitConfig, TrainParams  # noqa: F401 (the fit's settings)
 from lssm_cli.models.trainer import Diverged, OnStep, Trainer, restore
 from lssm_cli.outputs import locks_output
@@ -151,7 +151,7 @@ class ELBOUpdate:
         self.seed, self.rng, self.meta, self.relabeller, self.reward_env = seed, rng, meta, relabeller, reward_env
         self.world, self.device, self.rows = world, device, world.rows(train.batch_size)
         self.net = data_parallel(model, world, device)
-        self.opt = torch.optim.Adam(model.parameters(), lr=train.lr)
+        self.opt = adam(model.parameters(), train.lr)
         self.val: dict[str, float] = {}
 
     def lr_at(self, step: int) -> float:

@@ -92,14 +92,27 @@ class Optimizers:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         for name, opt in self.optimizers.items():
-            opt.load_state_dict(state[name])
+            load_optimizer_state(opt, state[name])
+
+
+def load_optimizer_state(optimizer: torch.optim.Optimizer, state: Mapping[str, Any]) -> None:
+    """``optimizer.load_state_dict(state)`` keeping the optimizer's own ``foreach`` choice
+    (torch takes every group setting from ``state``, so a checkpoint saved with the
+    per-parameter step would switch ``models.nn.adam`` back to it; the same arithmetic)."""
+    foreach = [g.get("foreach") for g in optimizer.param_groups]
+    optimizer.load_state_dict(state)
+    for group, flag in zip(optimizer.param_groups, foreach):
+        group["foreach"] = flag
 
 
 def restore(ck: Checkpoint, optimizer: Any, rng: np.random.Generator | None = None, rng_streams: bool = True) -> None:
     """Put back what a fit resumed from ``ck`` continues with: the optimizer state and, with
     ``rng_streams``, torch's global RNG and ``rng`` as saved (``numpy_rng`` in the metadata;
     left as they are where the checkpoint has none)."""
-    optimizer.load_state_dict(ck.optimizer_state)
+    if isinstance(optimizer, torch.optim.Optimizer):
+        load_optimizer_state(optimizer, ck.optimizer_state)
+    else:
+        optimizer.load_state_dict(ck.optimizer_state)
     if not rng_streams:
         return
     if ck.rng_state is not None:

@@ -242,6 +242,36 @@ def test_batched_start_states_equal_filtering_each_episode_alone(panda_config, m
     torch.testing.assert_close(last, expect[3])
 
 
+def _pool_actions_episode_by_episode(data, prev_actions, k):
+    """The start-state pool's action windows as ``filtered_start_states`` built them one
+    episode and one step at a time (the reference for its batched copies)."""
+    from lssm_cli.control.mbac import pool_order
+
+    prevs, lasts = [], []
+    for t, chunk in pool_order(data, k):
+        for i in chunk:
+            u = data.u[i]
+            padded = np.concatenate([np.zeros((prev_actions, u.shape[1]), np.float32), u])
+            prevs.append(torch.from_numpy(np.stack([padded[j : j + prev_actions].reshape(-1) for j in range(k - 1, t)])))
+            lasts.append(torch.from_numpy(np.concatenate([np.zeros_like(u[:1]), u])[k - 1 : t]))
+    return torch.cat(prevs), torch.cat(lasts)
+
+
+@pytest.mark.parametrize("prev_actions, init_steps", [(0, 1), (1, 1), (3, 1), (2, 3)])
+def test_start_state_action_windows_are_the_episode_by_episode_ones(panda_config, make_episode, prev_actions, init_steps):
+    from lssm_cli.control.mbac import filtered_start_states
+    from lssm_cli.data.sequences import Sequences
+
+    rng = np.random.default_rng(3)
+    data = Sequences.from_episodes(panda_config, [make_episode(panda_config, n, rng) for n in (6, 9, 6, 4, 9)])
+    params = SLDSParams(**{**SLDSDVBF.presets["small"], "init_steps": init_steps})
+    model = SLDSDVBF(params, data.obs_dim, data.act_dim, data.goal_dim)
+    _, _, prev, last = filtered_start_states(model, data, prev_actions=prev_actions)
+    ref_prev, ref_last = _pool_actions_episode_by_episode(data, prev_actions, init_steps)
+    assert prev.dtype == ref_prev.dtype and last.dtype == ref_last.dtype
+    assert torch.equal(prev, ref_prev) and torch.equal(last, ref_last)
+
+
 def test_hindsight_goal_pool_is_the_pose_reached_at_each_start(panda_config, make_episode):
     from lssm_cli.config.normalise import Normaliser
     from lssm_cli.control.mbac import achieved_goal_pool, filtered_start_states

@@ -33,3 +33,33 @@ def test_drop_leaves_out_the_bad_episodes_and_counts_them(poisoned, write_datase
 def test_unknown_choice_is_a_usage_error(poisoned):
     with pytest.raises(UsageError, match="on_bad_sample"):
         Sequences.from_datasets([poisoned], on_bad_sample="skip")
+
+
+def _spans_walking_every_episode(data, rng, batch_size, length):
+    """``Sequences.sample_spans`` as it was, walking the episodes at every call (reference)."""
+    length = max(1, min(length, max(len(u) for u in data.u)))
+    counts = np.array([max(len(u) - length + 1, 0) for u in data.u], dtype=float)
+    eps = rng.choice(len(data.u), size=batch_size, p=counts / counts.sum())
+    return eps, [int(rng.integers(0, counts[e])) for e in eps], length
+
+
+def test_sampled_spans_are_the_same_with_the_lengths_kept_and_after_episodes_are_added(tmp_path, panda_config, make_episode):
+    from lssm_cli.data.store import DatasetWriter
+
+    rng = np.random.default_rng(0)
+    path = tmp_path / "d.h5"
+    header = {"robot_config": panda_config, "env_id": "lssm/PandaReach-v0", "policy": "random"}
+    with DatasetWriter(path, **header) as w:
+        for n in (5, 12, 8):
+            w.add(make_episode(panda_config, n, rng))
+    data = Sequences.from_datasets([path])
+    for grow in (False, True):
+        if grow:
+            with DatasetWriter(path, **header, mode="append") as w:
+                w.add(make_episode(panda_config, 30, rng))
+            assert data.extend_from(path) == 1
+        for length in (4, 10, 40):
+            a, b = np.random.default_rng(length), np.random.default_rng(length)
+            got, ref = data.sample_spans(a, 6, length), _spans_walking_every_episode(data, b, 6, length)
+            assert np.array_equal(got[0], ref[0]) and got[1:] == ref[1:]
+    assert data.window_length(40) == 30

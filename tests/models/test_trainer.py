@@ -177,3 +177,20 @@ def test_optimizers_save_and_restore_as_one():
     fresh = Optimizers(policy=torch.optim.Adam(a.parameters()), value=torch.optim.SGD(b.parameters(), lr=0.1))
     fresh.load_state_dict(state)
     assert fresh["value"].param_groups[0]["lr"] == 0.5 and fresh["policy"].state_dict()["state"][0]["step"] == 1
+
+
+def test_restore_keeps_the_optimizers_multi_tensor_choice(tmp_path):
+    """A checkpoint saved by the per-parameter Adam does not switch ``models.nn.adam`` back."""
+    from lssm_cli.models.nn import adam
+
+    out = tmp_path / "t.ckpt"
+    fit_toy(out, 3)
+    assert read_checkpoint(out).optimizer_state["param_groups"][0]["foreach"] is None
+    net = torch.nn.Linear(3, 1)
+    opts = Optimizers(policy=adam(net.parameters(), 0.1))
+    single = adam(net.parameters(), 0.1)
+    ck = read_checkpoint(out)
+    restore(ck, single, rng_streams=False)
+    opts.load_state_dict({"policy": ck.optimizer_state})
+    assert single.param_groups[0]["foreach"] is True and opts["policy"].param_groups[0]["foreach"] is True
+    assert single.param_groups[0]["lr"] == 0.1 and single.state_dict()["state"][0]["step"] == 3
