@@ -11,7 +11,8 @@ steps (cycles at that run's data size: late cycles of a 60,000-step run). Prints
 CPU seconds per part: model updates, policy updates, start-state filtering, collection,
 evaluation, checkpoint writes and reads, other (building, datasets, logs). A short run
 first takes the process's first uses (imports, native loops, the meta device) out of the
-timings.
+timings. Best of ``--repeats`` by CPU seconds. ``--keep DIR`` keeps the run folders;
+``--compare A B`` compares two (e.g. runs of two checkouts) bit for bit.
 """
 
 from __future__ import annotations
@@ -76,9 +77,16 @@ def timed(seconds: dict[str, np.ndarray]):
         yield
 
 
+def _per_parameter_adam(params, lr):
+    return torch.optim.Adam(params, lr=lr, foreach=False)
+
+
 def plain() -> ExitStack:
-    """The loop's optimisations patched out (``--baseline``)."""
+    """``--baseline``: Adam's per-parameter loop (torch's CPU default) instead of
+    ``models.nn.adam``'s multi-tensor step."""
     stack = ExitStack()
+    for owner in (train, mbac):
+        stack.enter_context(mock.patch.object(owner, "adam", _per_parameter_adam))
     return stack
 
 
@@ -137,8 +145,12 @@ def main() -> None:
     ap.add_argument("--eval-every", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--baseline", action="store_true", help="also run the plain path and compare")
-    ap.add_argument("--keep", type=Path, help="keep the run folders here")
+    ap.add_argument("--keep", type=Path, help="keep the run folders in this folder (new)")
+    ap.add_argument("--compare", type=Path, nargs=2, metavar="RUN", help="only compare two run folders bit for bit")
     args = ap.parse_args()
+    if args.compare:
+        print(f"same results: {same_results(*args.compare)}")
+        return
     params = LoopParams(env_steps=args.env_steps, initial_model_steps=100, eval_every=args.eval_every)
     env_steps = None
     if args.source is not None:
@@ -146,7 +158,9 @@ def main() -> None:
         params, env_steps = None, int(state["logged"]["env_steps"]) + args.more
     paths = {"plain (baseline)": True, "as is": False} if args.baseline else {"as is": False}
     best: dict[str, dict[str, np.ndarray]] = {}
-    with tempfile.TemporaryDirectory(dir=args.keep) as d:
+    with ExitStack() as keep:
+        d = str(args.keep) if args.keep else keep.enter_context(tempfile.TemporaryDirectory())
+        Path(d).mkdir(parents=True, exist_ok=True)
         warm = LoopParams(env_steps=100, initial_steps=50, collect_steps=50, iterations=2, initial_model_steps=2, eval_every=50, eval_episodes=1)
         run(args.env, Path(d) / "warm", warm, None, False)  # first uses out of the timings
         load = [os.getloadavg()[0]]
@@ -156,7 +170,7 @@ def main() -> None:
                 if args.source is not None:
                     shutil.copytree(args.source, out, ignore=shutil.ignore_patterns("*.lock", "*.tmp"))
                 s, cycles = run(args.env, out, params, env_steps, baseline)
-                if name not in best or s["total"][0] < best[name]["total"][0]:
+                if name not in best or s["total"][1] < best[name]["total"][1]:  # by CPU: steadier on a shared machine
                     best[name] = s
                 load.append(os.getloadavg()[0])
         same = same_results(Path(d) / "0-True", Path(d) / "0-False") if args.baseline else None
