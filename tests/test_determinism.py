@@ -97,16 +97,7 @@ def test_fits_with_the_multi_tensor_adam_give_the_per_parameter_loops_weights(tm
     for kind in ("m", "p"):
         a, b = read_checkpoint(tmp_path / f"fast-{kind}.ckpt"), read_checkpoint(tmp_path / f"plain-{kind}.ckpt")
         _assert_same_weights(a.path, b.path)
-        ma, mb = _tensors(a.optimizer_state), _tensors(b.optimizer_state)
-        assert len(ma) == len(mb) > 0 and all(torch.equal(x, y) for x, y in zip(ma, mb))
-
-
-def _tensors(state):
-    """The tensors of a nested state dict, in key order."""
-    if isinstance(state, torch.Tensor):
-        return [state]
-    if isinstance(state, dict):
-        return [t for k in sorted(state, key=str) for t in _tensors(state[k])]
-    if isinstance(state, (list, tuple)):
-        return [t for s in state for t in _tensors(s)]
-    return []
+        moments = [(a.optimizer_state, b.optimizer_state)] if kind == "m" else [(a.optimizer_state[n], b.optimizer_state[n]) for n in ("policy", "value")]
+        for sa, sb in moments:  # exactly: no tolerance
+            assert sa["state"]
+            torch.testing.assert_close(sa["state"], sb["state"], rtol=0, atol=0)
