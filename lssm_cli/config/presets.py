@@ -51,7 +51,7 @@ ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "mbac": dict(prev_actions=2, ramp=8, action_range="data", hindsight_goals=0.5, batch_size=128, horizon=10),
     },
     "panda": {
-        "mbac": dict(reward="decoded", horizon=10, gamma=0.99, action_weight=0.25, hindsight_goals=0.5),
+        "mbac": dict(reward="decoded", horizon=10, gamma=0.99, action_weight=0.25, hindsight_goals=0.5, hidden=256),
     },
 }
 """Tuning for the data of one robot, per section, applied over the size preset.
@@ -85,7 +85,10 @@ recorded data hold one goal per episode (about 1,200 at 60,000 env steps), the r
 one per step; continuing the 60,000-step loop's policy for 1,000 steps on its own model and
 data took it from 17.2 to 14.5 cm (median over 50 evaluation episodes; 15.4 cm after 2,000
 steps without hindsight goals) at the same return (README, "Where the error comes from at
-the thesis's budget")."""
+the thesis's budget"). Policy and value networks 256 wide (``hidden``, the thesis preset's)
+over the small preset's 64: on that run's model and data, 10,000 policy steps from scratch
+ended 13.8 cm from the goal against 22.4 cm (median of 50 episodes; the loop's own policy,
+30,400 steps of width 64: 14.8 cm)."""
 
 ENV_PRESET_OF: dict[str, str] = {
     "lssm/DroneSim-v0": "drone",
