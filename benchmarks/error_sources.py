@@ -2,6 +2,7 @@
 comes from").
 
 Run: python benchmarks/error_sources.py MODEL.ckpt HELDOUT.h5 [--policy POLICY.ckpt] [--episodes 20] [--reach-gain 0.4]
+     [--settle 40] [--long-horizon 30]
 
 1. The floor set by the model: the end-effector position decoded from the filtered state
    (posterior means) against the recorded one, on episodes the model never saw, by the
@@ -23,6 +24,13 @@ Run: python benchmarks/error_sources.py MODEL.ckpt HELDOUT.h5 [--policy POLICY.c
    (decoded, ``imagined_goal_distance``) and in the env, on ``--episodes`` fixed seeds;
    the closest it came in each, and the median distance every 10 steps (a policy that
    gets close and drifts away again ends further than its closest).
+6. The objective's optimum (with ``--policy``): from 64 held-out filtered states, the policy
+   runs ``--settle`` steps in the model (mean transitions) to where it settles; from there
+   open-loop commands are optimised by gradient ascent (Adam, starting from the policy's own)
+   on (a) the policy's training objective, eq. 3.13 (its horizon H of imagined rewards plus
+   gamma^H V), and on (b) ``--long-horizon`` steps of imagined rewards alone. If (a) gains
+   little where (b) gets much closer, the policy optimises its objective well and the value
+   function's slope is what keeps it from the goal.
 """
 
 from __future__ import annotations
@@ -39,6 +47,7 @@ from lssm_cli.control.mbac import (
     MBACAgent,
     MBACParams,
     MBACRuntime,
+    discounted_return,
     feature_slices,
     filtered_start_states,
     imagine_rollout,
@@ -195,6 +204,46 @@ def imagination_gap(policy_path: str, episodes: int, seed: int = 7) -> dict:
                                                              for k, p in (("model", model_path), ("env", env_path))}}}
 
 
+def objective_optimum(policy_path: str, data: Sequences, settle: int, long_horizon: int, iters: int = 300) -> dict:
+    policy = MBACRuntime.from_checkpoint(policy_path)
+    agent, params = policy.agent, MBACParams(**policy.meta.params)
+    cut, goal_cut = _ee_slice(policy.robot_config), feature_slices(policy.robot_config, goal=True)["goal_position"]
+    torch.manual_seed(0)
+    with torch.no_grad():
+        states, goals, _, lasts = filtered_start_states(agent.model, data, params.prev_actions)
+        pick = torch.linspace(0, len(states) - 1, 64).long()
+        g = goals[pick]
+        settled, acts, _, _ = imagine_rollout(agent, states[pick], g, settle, None, lasts[pick], policy_noise=False, model_noise=False)
+    z, u_last = settled[:, -1], acts[:, -1]
+
+    def dist_cm(s: torch.Tensor) -> torch.Tensor:  # decoded end effector to goal; normalised units are metres
+        return (agent.model.decode(s)[0][..., cut].clamp(-1, 1) - g[:, None, goal_cut]).norm(dim=-1) * 100
+
+    def objective(horizon: int, value: bool, commands: torch.Tensor | None):
+        s, _, r, c = imagine_rollout(agent, z, g, horizon, None, u_last, commands=commands, policy_noise=False, model_noise=False)
+        return discounted_return(r, agent.value(s[:, -1], c[:, -1]) if value else None, params.gamma), s
+
+    out = {"starts": 64, "settle_steps": settle, "settled_distance_cm": round(float(dist_cm(z[:, None]).median()), 1)}
+    for name, horizon, value in (("policy_objective", params.horizon, params.critic == "value"), ("rewards_only", long_horizon, False)):
+        with torch.no_grad():
+            _, a0, _, _ = imagine_rollout(agent, z, g, horizon, None, u_last, policy_noise=False, model_noise=False)
+            j0, s0 = objective(horizon, value, None)
+        raw = torch.atanh(((a0 - agent.command_mid) / agent.command_half).clamp(-0.999, 0.999)).requires_grad_(True)
+        opt = torch.optim.Adam([raw], lr=0.05)
+        for _ in range(iters):
+            j, _ = objective(horizon, value, torch.tanh(raw))
+            opt.zero_grad()
+            (-j.mean()).backward()
+            opt.step()
+        with torch.no_grad():
+            j1, s1 = objective(horizon, value, torch.tanh(raw))
+        out[name] = {"horizon": horizon, "value": value, "objective_policy": round(j0.mean().item(), 4),
+                     "objective_optimised": round(j1.mean().item(), 4),
+                     "distance_policy_cm": round(float(dist_cm(s0)[:, -1].median()), 1),
+                     "distance_optimised_cm": round(float(dist_cm(s1)[:, -1].median()), 1)}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("model")
@@ -203,6 +252,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--filter-steps", type=int, default=10)
     ap.add_argument("--reach-gain", type=float, default=0.4, help="the reaching P controller's gain, (rad/s) per rad")
+    ap.add_argument("--settle", type=int, default=40, help="model steps the policy runs before its objective is optimised")
+    ap.add_argument("--long-horizon", type=int, default=30, help="imagined steps of the rewards-only optimisation")
     args = ap.parse_args()
     torch.set_num_threads(1)
     model, meta = load_model(args.model)
@@ -213,6 +264,7 @@ def main() -> None:
            "reaching_controller": reaching_controller(args.model, args.episodes, args.reach_gain)}
     if args.policy:
         out["imagination_vs_env"] = imagination_gap(args.policy, args.episodes)
+        out["objective_optimum"] = objective_optimum(args.policy, data, args.settle, args.long_horizon)
     print(json.dumps(out, indent=2))
 
 
