@@ -406,7 +406,7 @@ class PandaReachEnv(gymnasium.Env):
                 # e.g. a joint hit its limit: slacks known at k - 1, losing at least this speed
                 speed = np.abs(np.array([st[1] for st in states], dtype=np.float64))
                 bound = np.maximum(bound, self._speed_bound(u, speed))
-                b0, b1, b2, b3, b4, b5, b6 = bounds = bound.tolist()
+                b0, b1, b2, b3, b4, b5, b6 = bound.tolist()
                 slack -= (k - 1 - ref) * fall
                 ref[:] = k - 1
                 fall = self._pair_rates(bound) / PHYSICS_HZ
