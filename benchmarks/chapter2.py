@@ -40,7 +40,7 @@ validation split), ridge R² of the angular velocity and of the mass, length and
 from each part of the state and from the observations, and the best correlation of a
 dimension of s with each parameter; from step 10 on.
 
-Writes ``DIR/results.json`` and prints the tables in markdown.
+Writes ``DIR/[TAG-]ENV-PRESET-results.json`` (datasets ``ENV-train.h5``, ``ENV-eval.h5`` and checkpoints keyed by env and preset too, so runs of other envs or presets into one folder reuse nothing of each other) and prints the tables in markdown.
 """
 
 from __future__ import annotations
@@ -131,7 +131,7 @@ def main() -> None:
     overrides, tag = json.loads(args.params), f"{args.tag}-" if args.tag else ""
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
-    train, evaluation = args.out / "train.h5", args.out / "eval.h5"
+    train, evaluation = args.out / f"{args.env}-train.h5", args.out / f"{args.env}-eval.h5"
     t0 = time.perf_counter()
     if not train.exists():
         record(train, args.env, args.episodes or episodes, 0, episode_steps=args.episode_steps or episode_steps)
@@ -142,7 +142,7 @@ def main() -> None:
     results: dict = {"settings": {k: str(v) for k, v in vars(args).items()}, "train": TRAIN, "runs": {}}
     for kind in args.models.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
-            ckpt = args.out / f"{tag}{kind}-{seed}.ckpt"
+            ckpt = args.out / f"{tag}{args.env}-{args.preset}-{kind}-{seed}.ckpt"  # reused only for the same env and preset
             t1 = time.perf_counter()
             fields = model_class(kind).Params.model_fields
             params = {k: v for k, v in overrides.items() if k in fields}
@@ -161,7 +161,7 @@ def main() -> None:
             results["runs"][f"{kind}-{seed}"] = run
             print(f"{kind} seed {seed}: RMSE@10 {run['rmse']['10']:.4f} (static {run['static_rmse']['10']:.4f}), "
                   f"fit {fit_s:.0f} s", flush=True)
-            (args.out / f"{tag}results.json").write_text(json.dumps(results, indent=2))
+            (args.out / f"{tag}{args.env}-{args.preset}-results.json").write_text(json.dumps(results, indent=2))
     report(results, args.models.split(","), keys, args.env)
 
 

@@ -28,7 +28,7 @@ Run: python benchmarks/error_sources.py MODEL.ckpt HELDOUT.h5 [--policy POLICY.c
    runs ``--settle`` steps in the model (mean transitions) to where it settles; from there
    open-loop commands are optimised by gradient ascent (Adam, starting from the policy's own)
    on (a) the policy's training objective, eq. 3.13 (its horizon H of imagined rewards plus
-   gamma^H V), and on (b) ``--long-horizon`` steps of imagined rewards alone. If (a) gains
+   gamma^H V, clipped by the ranges of the policy's training data as in training), and on (b) ``--long-horizon`` steps of imagined rewards alone. If (a) gains
    little where (b) gets much closer, the policy optimises its objective well and the value
    function's slope is what keeps it from the goal.
 """
@@ -47,6 +47,7 @@ from lssm_cli.control.mbac import (
     MBACAgent,
     MBACParams,
     MBACRuntime,
+    clip_ranges,
     discounted_return,
     feature_slices,
     filtered_start_states,
@@ -209,24 +210,28 @@ def objective_optimum(policy_path: str, data: Sequences, settle: int, long_horiz
     agent, params = policy.agent, MBACParams(**policy.meta.params)
     cut, goal_cut = _ee_slice(policy.robot_config), feature_slices(policy.robot_config, goal=True)["goal_position"]
     torch.manual_seed(0)
+    # clipped as the policy's training clipped them: by the ranges of its own datasets
+    reward_range, value_range = clip_ranges(Sequences.from_datasets(policy.meta.datasets, robot=policy.robot_config), params)
     with torch.no_grad():
-        states, goals, _, lasts = filtered_start_states(agent.model, data, params.prev_actions)
+        states, goals, prevs, lasts = filtered_start_states(agent.model, data, params.prev_actions)
         pick = torch.linspace(0, len(states) - 1, 64).long()
         g = goals[pick]
-        settled, acts, _, _ = imagine_rollout(agent, states[pick], g, settle, None, lasts[pick], policy_noise=False, model_noise=False)
-    z, u_last = settled[:, -1], acts[:, -1]
+        settled, acts, _, conds = imagine_rollout(agent, states[pick], g, settle, prevs[pick], lasts[pick], reward_range,
+                                                  policy_noise=False, model_noise=False)
+    z, u_last, prev = settled[:, -1], acts[:, -1], conds[:, -1, g.shape[1]:]
 
     def dist_cm(s: torch.Tensor) -> torch.Tensor:  # decoded end effector to goal; normalised units are metres
         return (agent.model.decode(s)[0][..., cut].clamp(-1, 1) - g[:, None, goal_cut]).norm(dim=-1) * 100
 
     def objective(horizon: int, value: bool, commands: torch.Tensor | None):
-        s, _, r, c = imagine_rollout(agent, z, g, horizon, None, u_last, commands=commands, policy_noise=False, model_noise=False)
-        return discounted_return(r, agent.value(s[:, -1], c[:, -1]) if value else None, params.gamma), s
+        s, _, r, c = imagine_rollout(agent, z, g, horizon, prev, u_last, reward_range, commands=commands,
+                                     policy_noise=False, model_noise=False)
+        return discounted_return(r, agent.value(s[:, -1], c[:, -1]).clamp(*value_range) if value else None, params.gamma), s
 
     out = {"starts": 64, "settle_steps": settle, "settled_distance_cm": round(float(dist_cm(z[:, None]).median()), 1)}
     for name, horizon, value in (("policy_objective", params.horizon, params.critic == "value"), ("rewards_only", long_horizon, False)):
         with torch.no_grad():
-            _, a0, _, _ = imagine_rollout(agent, z, g, horizon, None, u_last, policy_noise=False, model_noise=False)
+            _, a0, _, _ = imagine_rollout(agent, z, g, horizon, prev, u_last, reward_range, policy_noise=False, model_noise=False)
             j0, s0 = objective(horizon, value, None)
         raw = torch.atanh(((a0 - agent.command_mid) / agent.command_half).clamp(-0.999, 0.999)).requires_grad_(True)
         opt = torch.optim.Adam([raw], lr=0.05)

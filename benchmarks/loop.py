@@ -1,6 +1,6 @@
 """The learn-to-control loop's speed: where `lssm train` (``run_loop``) spends its time, and
-the loop as it is against the plain path (``--baseline``: the optimisations of issue 16
-patched out) in one process, alternating, with the results compared bit for bit.
+the loop as it is against the plain path (``--baseline``: Adam's per-parameter loop instead
+of its multi-tensor step; the other changes of issue 16 stay in) in one process, alternating, with the results compared bit for bit.
 
 Run: nice -n 10 python benchmarks/loop.py [--env-steps 2000] [--from RUN --more 600] [--repeats 2] [--baseline]
 
@@ -159,6 +159,8 @@ def main() -> None:
     paths = {"plain (baseline)": True, "as is": False} if args.baseline else {"as is": False}
     best: dict[str, dict[str, np.ndarray]] = {}
     with ExitStack() as keep:
+        if args.keep and args.keep.exists() and any(args.keep.iterdir()):
+            raise SystemExit(f"--keep {args.keep}: not empty (its runs would resume and skew the timings)")
         d = str(args.keep) if args.keep else keep.enter_context(tempfile.TemporaryDirectory())
         Path(d).mkdir(parents=True, exist_ok=True)
         warm = LoopParams(env_steps=100, initial_steps=50, collect_steps=50, iterations=2, initial_model_steps=2, eval_every=50, eval_episodes=1)

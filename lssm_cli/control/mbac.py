@@ -448,6 +448,17 @@ class MBACUpdate:
         pass
 
 
+def clip_ranges(data: Sequences, params: MBACParams) -> tuple[tuple[float, float] | None, tuple[float, float]]:
+    """The ranges MBAC clips imagined rewards (``clip_reward``, the reward head only; None:
+    unclipped) and bootstrapped values (``clip_value``) to: the data's rewards and their
+    discounted sums, the values a policy can bootstrap from (and not beyond)."""
+    rewards_seen = np.concatenate(data.r)
+    seen = (float(rewards_seen.min()), float(rewards_seen.max()))
+    reward_range = seen if params.clip_reward and params.reward == "head" else None
+    value_range = tuple(r / (1.0 - params.gamma) for r in seen) if params.clip_value and params.gamma < 1 else (-math.inf, math.inf)
+    return reward_range, value_range
+
+
 @locks_output("out")
 def fit_policy(
     model_path: str | Path | None,
@@ -511,11 +522,7 @@ def fit_policy(
     hindsight = None
     if params.hindsight_goals > 0:
         hindsight = achieved_goal_pool(data, _achieved_goal_fn(meta.env_id, data), getattr(agent.model.params, "init_steps", 1))
-    rewards_seen = np.concatenate(data.r)
-    seen = (float(rewards_seen.min()), float(rewards_seen.max()))
-    reward_range = seen if params.clip_reward and params.reward == "head" else None
-    # discounted sums of such rewards: the values a policy can bootstrap from (and not beyond)
-    value_range = tuple(r / (1.0 - params.gamma) for r in seen) if params.clip_value and params.gamma < 1 else (-math.inf, math.inf)
+    reward_range, value_range = clip_ranges(data, params)
     torch.manual_seed(seed + start_step)  # MBAC's resume rule: the random streams start from (seed, step)
     rng = np.random.default_rng([seed, start_step])
     update = MBACUpdate(agent, params, pool, hindsight, reward_range, value_range, rng, meta,

@@ -66,7 +66,8 @@ def scale_physics(physics, defaults: PhysicsDefaults, bodies=slice(None), mass: 
                   stiffness: float = 1.0) -> None:
     """Set ``bodies``' masses and inertias to ``mass`` times the defaults, every joint's
     damping and stiffness to ``damping`` and ``stiffness`` times theirs, and recompute the
-    model's constants (``mj_setConst``, on scratch data: the state is kept)."""
+    model's constants (``mj_setConst``, on scratch data: the state is kept) and the mean
+    inertia and mass of ``model.stat``, as compiling the scaled XML would."""
     import mujoco  # dm_control's dependency: present whenever a physics is
 
     m = physics.model
@@ -77,6 +78,9 @@ def scale_physics(physics, defaults: PhysicsDefaults, bodies=slice(None), mass: 
     m.dof_damping[:] = defaults.dof_damping * damping
     m.jnt_stiffness[:] = defaults.jnt_stiffness * stiffness
     mujoco.mj_setConst(m.ptr, mujoco.MjData(m.ptr))
+    # what the compiler also derives and mj_setConst leaves: the solver scales its tolerance by them
+    m.stat.meaninertia = float(m.dof_M0.mean())
+    m.stat.meanmass = float(m.body_mass[1:].mean())
     physics.forward()
 
 

@@ -105,6 +105,8 @@ def test_scaled_masses_equal_the_compiled_model_of_the_heavier_xml():
     for field in ("body_mass", "body_inertia", "body_subtreemass", "dof_M0", "dof_invweight0", "body_invweight0",
                   "actuator_acc0"):
         assert getattr(env.physics.model, field) == pytest.approx(getattr(ref, field), rel=1e-6), field
+    for field in ("meaninertia", "meanmass"):  # the solver's tolerance scale, which mj_setConst leaves
+        assert getattr(env.physics.model.stat, field) == pytest.approx(getattr(ref.stat, field), rel=1e-6), field
     env.set_parameters(mass_scale=1.0)  # scales apply to the suite's values, not compound
     assert env.physics.model.body_mass.sum() == pytest.approx(14.0)
 
