@@ -104,7 +104,8 @@ steps without hindsight goals) at the same return (README, "Where the error come
 the thesis's budget"). Policy and value networks 256 wide (``hidden``, the thesis preset's)
 over the small preset's 64: on that run's model and data, 10,000 policy steps from scratch
 ended 13.8 cm from the goal against 22.4 cm (median of 50 episodes; the loop's own policy,
-30,400 steps of width 64: 14.8 cm)."""
+30,400 steps of width 64: 14.8 cm); ``lssm train --env-steps 60000``, 3 seeds: 9.7 ± 0.8 cm
+against 12.6 ± 2.2 (README, Benchmarks)."""
 
 ENV_PRESET_OF: dict[str, str] = {
     "lssm/DroneSim-v0": "drone",
