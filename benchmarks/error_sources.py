@@ -224,24 +224,23 @@ def objective_optimum(policy_path: str, data: Sequences, settle: int, long_horiz
         return (agent.model.decode(s)[0][..., cut].clamp(-1, 1) - g[:, None, goal_cut]).norm(dim=-1) * 100
 
     def objective(horizon: int, value: bool, commands: torch.Tensor | None):
-        s, _, r, c = imagine_rollout(agent, z, g, horizon, prev, u_last, reward_range, commands=commands,
+        s, a, r, c = imagine_rollout(agent, z, g, horizon, prev, u_last, reward_range, commands=commands,
                                      policy_noise=False, model_noise=False)
-        return discounted_return(r, agent.value(s[:, -1], c[:, -1]).clamp(*value_range) if value else None, params.gamma), s
+        return discounted_return(r, agent.value(s[:, -1], c[:, -1]).clamp(*value_range) if value else None, params.gamma), s, a
 
     out = {"starts": 64, "settle_steps": settle, "settled_distance_cm": round(float(dist_cm(z[:, None]).median()), 1)}
     for name, horizon, value in (("policy_objective", params.horizon, params.critic == "value"), ("rewards_only", long_horizon, False)):
-        with torch.no_grad():
-            _, a0, _, _ = imagine_rollout(agent, z, g, horizon, prev, u_last, reward_range, policy_noise=False, model_noise=False)
-            j0, s0 = objective(horizon, value, None)
+        with torch.no_grad():  # the policy's own commands: the start of the search
+            j0, s0, a0 = objective(horizon, value, None)
         raw = torch.atanh(((a0 - agent.command_mid) / agent.command_half).clamp(-0.999, 0.999)).requires_grad_(True)
         opt = torch.optim.Adam([raw], lr=0.05)
         for _ in range(iters):
-            j, _ = objective(horizon, value, torch.tanh(raw))
+            j, _, _ = objective(horizon, value, torch.tanh(raw))
             opt.zero_grad()
             (-j.mean()).backward()
             opt.step()
         with torch.no_grad():
-            j1, s1 = objective(horizon, value, torch.tanh(raw))
+            j1, s1, _ = objective(horizon, value, torch.tanh(raw))
         out[name] = {"horizon": horizon, "value": value, "objective_policy": round(j0.mean().item(), 4),
                      "objective_optimised": round(j1.mean().item(), 4),
                      "distance_policy_cm": round(float(dist_cm(s0)[:, -1].median()), 1),
