@@ -373,6 +373,10 @@ def learn_sac(
             verbose=0,
             **her,
         )
+        # a logger of our own: SB3's default makes an empty SB3-<date> folder in the temp dir per learn()
+        from stable_baselines3.common.logger import Logger
+
+        model.set_logger(Logger(folder=None, output_formats=[]))
         t0 = time.perf_counter()
 
         def snapshot(steps: int, returns: list[float]) -> None:

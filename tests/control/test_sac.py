@@ -365,3 +365,14 @@ def test_safety_stops_become_truncations_sb3_bootstraps_over():
         finally:
             env.close()
     assert sac.resolve_params(None)["safety_stop"] == "terminal"  # Table A.5: the env's terminations
+
+
+def test_training_leaves_no_folder_in_the_temp_dir(tmp_path, monkeypatch, one_thread):
+    """SB3's default logger makes an SB3-<date> folder in the temp dir at every learn()."""
+    import tempfile
+
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
+    sac.train_sac("panda-sim", 50, tmp_path / "p.ckpt", seed=0, params=PARAMS)
+    assert [p.name for p in temp.iterdir() if p.name.startswith("SB3-")] == []
