@@ -2,7 +2,7 @@
 comes from").
 
 Run: python benchmarks/error_sources.py MODEL.ckpt HELDOUT.h5 [--policy POLICY.ckpt] [--episodes 20] [--reach-gain 0.4]
-     [--settle 40] [--long-horizon 30]
+     [--settle 40] [--long-horizon 30] [--mc-steps 300]
 
 1. The floor set by the model: the end-effector position decoded from the filtered state
    (posterior means) against the recorded one, on episodes the model never saw, by the
@@ -31,6 +31,13 @@ Run: python benchmarks/error_sources.py MODEL.ckpt HELDOUT.h5 [--policy POLICY.c
    gamma^H V, clipped by the ranges of the policy's training data as in training), and on (b) ``--long-horizon`` steps of imagined rewards alone. If (a) gains
    little where (b) gets much closer, the policy optimises its objective well and the value
    function's slope is what keeps it from the goal.
+7. The value's calibration (with ``--policy``): from 256 held-out filtered states, rollouts
+   as in training (H steps, the policy's and the model's noise); at z_H, where eq. 3.13
+   reads the value, V(z_H) against the policy's own discounted return from there, the Monte
+   Carlo sum of ``--mc-steps`` imagined rewards (mean of 3 rollouts), by the decoded
+   distance to the goal at z_H. A V above its return is an optimistic critic; a return that
+   hardly changes with the distance means the policy drifts back from closer states (then
+   V^pi is flat there whatever the critic).
 """
 
 from __future__ import annotations
@@ -248,6 +255,34 @@ def objective_optimum(policy_path: str, data: Sequences, settle: int, long_horiz
     return out
 
 
+def value_calibration(policy_path: str, data: Sequences, mc_steps: int, starts: int = 256, samples: int = 3) -> dict:
+    policy = MBACRuntime.from_checkpoint(policy_path)
+    agent, params = policy.agent, MBACParams(**policy.meta.params)
+    cut, goal_cut = _ee_slice(policy.robot_config), feature_slices(policy.robot_config, goal=True)["goal_position"]
+    torch.manual_seed(0)
+    reward_range, value_range = clip_ranges(Sequences.from_datasets(policy.meta.datasets, robot=policy.robot_config), params)
+    with torch.no_grad():
+        states, goals, prevs, lasts = filtered_start_states(agent.model, data, params.prev_actions)
+        pick = torch.linspace(0, len(states) - 1, starts).long()
+        g = goals[pick]
+        s, a, _, c = imagine_rollout(agent, states[pick], g, params.horizon, prevs[pick], lasts[pick], reward_range)
+        z, u_last, prev = s[:, -1], a[:, -1], c[:, -1, g.shape[1]:]
+        value = agent.value(z, c[:, -1]).clamp(*value_range)
+        mc = torch.stack([discounted_return(imagine_rollout(agent, z, g, mc_steps, prev, u_last, reward_range)[2], None,
+                                            params.gamma) for _ in range(samples)]).mean(0)
+        dist = ((agent.model.decode(z)[0][:, cut].clamp(-1, 1) - g[:, goal_cut]).norm(dim=-1) * 100).numpy()
+    value, mc = value.numpy(), mc.numpy()
+    rows = []
+    for lo, hi in ((0, 5), (5, 10), (10, 15), (15, 20), (20, 30), (30, np.inf)):
+        m = (dist >= lo) & (dist < hi)
+        if m.any():
+            rows.append({"distance_cm": [lo, hi], "states": int(m.sum()), "value": round(float(value[m].mean()), 3),
+                         "return": round(float(mc[m].mean()), 3)})
+    return {"starts": starts, "mc_steps": mc_steps, "value_mean": round(float(value.mean()), 3),
+            "return_mean": round(float(mc.mean()), 3), "correlation": round(float(np.corrcoef(value, mc)[0, 1]), 3),
+            "by_distance": rows}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("model")
@@ -258,6 +293,7 @@ def main() -> None:
     ap.add_argument("--reach-gain", type=float, default=0.4, help="the reaching P controller's gain, (rad/s) per rad")
     ap.add_argument("--settle", type=int, default=40, help="model steps the policy runs before its objective is optimised")
     ap.add_argument("--long-horizon", type=int, default=30, help="imagined steps of the rewards-only optimisation")
+    ap.add_argument("--mc-steps", type=int, default=300, help="imagined steps of the value's Monte Carlo check")
     args = ap.parse_args()
     torch.set_num_threads(1)
     model, meta = load_model(args.model)
@@ -269,6 +305,7 @@ def main() -> None:
     if args.policy:
         out["imagination_vs_env"] = imagination_gap(args.policy, args.episodes)
         out["objective_optimum"] = objective_optimum(args.policy, data, args.settle, args.long_horizon)
+        out["value_calibration"] = value_calibration(args.policy, data, args.mc_steps)
     print(json.dumps(out, indent=2))
 
 

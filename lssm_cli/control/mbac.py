@@ -12,7 +12,9 @@ with reparameterised samples, and collects the model's predicted rewards.
   term: the Monte Carlo sum of rewards over the horizon (the thesis's ablation).
 - Value (eq. 3.9): regression on n-step targets y_t = sum_{i=t}^{H-1} gamma^{i-t} r_i +
   gamma^{H-t} V'(z_H) for every imagined state, V' a target network updated by
-  phi' <- a phi + (1 - a) phi' (eq. 3.10).
+  phi' <- a phi + (1 - a) phi' (eq. 3.10). ``value_horizon`` H_v > H continues the rollout
+  to H_v steps for these targets only (the policy's objective still ends at H), so V is also
+  fitted where the objective reads it, at z_H.
 Networks are dense with tanh activations (appendix A.2.1).
 """
 
@@ -215,6 +217,21 @@ def imagine_rollout(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int,
     return torch.stack(states, 1), torch.stack(actions, 1), torch.stack(rewards, 1), torch.stack(conds, 1)
 
 
+def extend_rollout(agent: MBACAgent, rollout: tuple[Tensor, Tensor, Tensor, Tensor], goal: Tensor, prev: Tensor | None,
+                   steps: int, reward_range: tuple[float, float] | None = None, **kwargs):
+    """``rollout`` (``imagine_rollout``'s four outputs, started with previous actions ``prev``)
+    continued for ``steps`` more steps of the same policy: the same as one rollout of the
+    summed length drawing the same noise."""
+    states, actions, rewards, conds = rollout
+    if prev is None:
+        prev = states.new_zeros(states.shape[0], agent.prev_actions * agent.model.act_dim)
+    for u in actions.unbind(1):
+        prev = agent.shift(prev, u)
+    more, more_u, more_r, more_c = imagine_rollout(agent, states[:, -1], goal, steps, prev, actions[:, -1], reward_range, **kwargs)
+    return (torch.cat([states, more[:, 1:]], 1), torch.cat([actions, more_u], 1), torch.cat([rewards, more_r], 1),
+            torch.cat([conds, more_c[:, 1:]], 1))
+
+
 @torch.no_grad()
 def imagined_goal_distance(agent: MBACAgent, state: Tensor, goal: Tensor, horizon: int, achieved: slice, target: slice,
                            prev: Tensor | None = None, u_last: Tensor | None = None) -> Tensor:
@@ -414,9 +431,15 @@ class MBACUpdate:
             later = torch.minimum(idx + torch.from_numpy(rng.integers(0, params.hindsight_steps + 1, len(idx))), ach_ends[idx])
             swap = torch.from_numpy(rng.random(len(idx)) < params.hindsight_goals)
             goal = torch.where(swap.unsqueeze(1), ach_goals[later], goal)
-        states, actions, rewards, conds = imagine_rollout(agent, z0, goal, params.horizon, pool_prev[idx], pool_last[idx], self.reward_range)
+        h = params.horizon
+        states, actions, rewards, conds = imagine_rollout(agent, z0, goal, h, pool_prev[idx], pool_last[idx], self.reward_range)
         last_v = agent.value(states[:, -1], conds[:, -1]).clamp(*self.value_range) if params.critic == "value" else None
         ret = discounted_return(rewards, last_v, params.gamma)
+        v_states, _, v_rewards, v_conds = states, actions, rewards, conds
+        if params.critic == "value" and params.value_horizon > h:  # the value's targets only: no gradient
+            with torch.no_grad():
+                v_states, _, v_rewards, v_conds = extend_rollout(agent, (states, actions, rewards, conds), goal, pool_prev[idx],
+                                                                 params.value_horizon - h, self.reward_range)
         policy_loss = -ret.mean()
         if not math.isfinite(policy_loss.item()):
             raise Diverged("policy objective", policy_loss.item())
@@ -426,8 +449,8 @@ class MBACUpdate:
         value_loss = torch.zeros(())
         if params.critic == "value":
             with torch.no_grad():
-                y = n_step_targets(rewards, agent.target(states[:, -1], conds[:, -1]).clamp(*self.value_range), params.gamma)
-            value_loss = ((agent.value(states[:, :-1].detach(), conds[:, :-1].detach()) - y) ** 2).mean()
+                y = n_step_targets(v_rewards, agent.target(v_states[:, -1], v_conds[:, -1]).clamp(*self.value_range), params.gamma)
+            value_loss = ((agent.value(v_states[:, :-1].detach(), v_conds[:, :-1].detach()) - y) ** 2).mean()
             self.opts["value"].zero_grad(set_to_none=True)
             value_loss.backward()
             self.opts["value"].step()

@@ -18,6 +18,14 @@ Sequences live in the policy's output space, [-1, 1] per command, and become act
 through the agent's command range and ramp (``MBACAgent.command_action``). The model's
 transitions are its means unless ``model_noise``; the random draws come from the
 generator ``reset`` is given, so an evaluation on fixed seeds repeats.
+
+``GradientPlanner`` (``--planner grad``) searches the same space by gradient ascent instead
+of sampling (model-predictive control through the differentiable model, as MBAC's own
+policy objective is optimised): the warm start (the last plan one step on, else the
+policy's mean rollout) is improved by ``iterations`` Adam steps of size ``lr`` on eq. 3.13,
+the commands parameterised as tanh(a) so they stay in [-1, 1]; the action is the first step
+of the better, in the model, of that plan and the policy's own. A sampled search covers 7
+joints times 20 steps poorly; the gradient of the imagined return points the way.
 """
 
 from __future__ import annotations
@@ -34,14 +42,15 @@ from lssm_cli.errors import ConfigError, UsageError
 
 
 class PlannerParams(BaseModel):
-    """Settings of the MPPI planner (defaults from TD-MPC2, horizon as the policy's objective)."""
+    """Settings of the planners (MPPI's defaults from TD-MPC2, horizon as the policy's
+    objective); ``samples`` to ``select`` are MPPI's, ``lr`` the gradient planner's."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     horizon: int = Field(5, ge=1, description="Steps of each action sequence (then the learned value).")
     samples: int = Field(256, ge=2, description="Action sequences scored per iteration, the policy's included.")
     policy_samples: int = Field(24, ge=0, description="Of them, rollouts of the policy (the first its mean): the warm start.")
-    iterations: int = Field(4, ge=1, description="MPPI iterations per control step.")
+    iterations: int = Field(4, ge=1, description="MPPI iterations (grad: Adam steps) per control step.")
     elites: int = Field(32, ge=1, description="Best sequences the next mean and std are fitted to.")
     temperature: float = Field(0.5, gt=0, description="Elite weights softmax(temperature * return).")
     min_std: float = Field(0.05, gt=0, description="Smallest sampling std (commands in [-1, 1]).")
@@ -50,7 +59,8 @@ class PlannerParams(BaseModel):
     value: bool = Field(True, description="Add gamma^H V(z_H) of the learned value function (eq. 3.13); false: rewards only.")
     model_noise: bool = Field(False, description="Sample the model's transitions instead of taking their means.")
     threads: int = Field(1, ge=0, description="torch CPU threads while planning (0: leave torch's setting): its many small operations run fastest on one.")
-    select: Literal["best", "mean", "sample"] = Field("best", description="The action: the first step of the best of the final mean and the last elites (so never worse in the model than the policy's own plan), of the final mean (MPPI), or of an elite drawn by weight (TD-MPC2).")
+    select: Literal["best", "mean", "sample"] = Field("best", description="mppi: the action: the first step of the best of the final mean and the last elites (so never worse in the model than the policy's own plan), of the final mean (MPPI), or of an elite drawn by weight (TD-MPC2).")
+    lr: float = Field(0.05, gt=0, description="grad: Adam's step size on the commands (before tanh).")
 
     @model_validator(mode="after")
     def _sizes(self) -> "PlannerParams":
@@ -63,7 +73,7 @@ class PlannerParams(BaseModel):
         return self
 
 
-PLANNERS = ("mppi",)
+PLANNERS = ("mppi", "grad")
 
 
 def planner_params(overrides: dict[str, Any] | None, source: str = "--set planner") -> PlannerParams:
@@ -81,8 +91,11 @@ def commands_of(agent: MBACAgent, actions: Tensor) -> Tensor:
     return ((c - agent.command_mid) / agent.command_half).clamp(-1.0, 1.0)
 
 
-class MPPIPlanner:
-    """MPPI in an MBAC agent's model (see the module doc); ``plan`` gives one action."""
+class Planner:
+    """What the planners share: scoring command sequences by eq. 3.13 in the agent's model,
+    the policy's own plans, the warm start, threads and seeding; ``plan`` gives one action."""
+
+    name = ""
 
     def __init__(self, agent: MBACAgent, params: PlannerParams, gamma: float):
         self.agent = agent
@@ -93,7 +106,7 @@ class MPPIPlanner:
         self.last: dict[str, float] = {}
 
     def params(self) -> dict[str, Any]:
-        return {"name": "mppi", **self.p.model_dump()}
+        return {"name": self.name, **self.p.model_dump()}
 
     def reset(self, generator: torch.Generator) -> None:
         """A new episode: no warm start; random draws from ``generator``."""
@@ -122,7 +135,6 @@ class MPPIPlanner:
             seqs = torch.cat([seqs, commands_of(self.agent, sampled)])
         return seqs
 
-    @torch.no_grad()
     def plan(self, state: Tensor, goal: Tensor, prev: Tensor, u_last: Tensor) -> Tensor:
         """The action (1, act_dim) to take in belief ``state`` (1, S) for ``goal`` (1, G), with
         the previous-action window ``prev`` (1, k * act_dim) and last action ``u_last``."""
@@ -130,18 +142,32 @@ class MPPIPlanner:
         if self.p.threads:
             torch.set_num_threads(self.p.threads)
         try:
-            return self._plan(state, goal, prev, u_last)
+            if self.p.model_noise:  # the model draws from torch's generator: seed it from ours
+                torch.manual_seed(int(torch.randint(2**62, (1,), generator=self.generator)))
+            with torch.no_grad():
+                pi = self._policy_sequences(state, goal, prev, u_last)
+            start = pi[0].clone()  # the policy's own plan
+            if self.mean is not None:  # warm start: the last plan one step on, its end from the policy
+                start[:-1] = self.mean[1:]
+            self.mean = self._search(state, goal, prev, u_last, pi, start)
+            return self.agent.command_action(self.mean[:1], u_last)
         finally:
             torch.set_num_threads(threads)
 
-    def _plan(self, state: Tensor, goal: Tensor, prev: Tensor, u_last: Tensor) -> Tensor:
+    def _search(self, state: Tensor, goal: Tensor, prev: Tensor, u_last: Tensor, pi: Tensor, start: Tensor) -> Tensor:
+        """The plan (H, C) from the policy's sequences ``pi`` and the warm start ``start``."""
+        raise NotImplementedError
+
+
+class MPPIPlanner(Planner):
+    """MPPI in an MBAC agent's model (see the module doc)."""
+
+    name = "mppi"
+
+    @torch.no_grad()
+    def _search(self, state: Tensor, goal: Tensor, prev: Tensor, u_last: Tensor, pi: Tensor, start: Tensor) -> Tensor:
         p, gen = self.p, self.generator
-        if p.model_noise:  # the model draws from torch's generator: seed it from ours
-            torch.manual_seed(int(torch.randint(2**62, (1,), generator=gen)))
-        pi = self._policy_sequences(state, goal, prev, u_last)
-        mean = pi[0].clone()  # the policy's own plan
-        if self.mean is not None:  # warm start: the last plan one step on, its end from the policy
-            mean[:-1] = self.mean[1:]
+        mean = start
         std = torch.full_like(mean, p.max_std)
         policy = pi[: p.policy_samples]
         for _ in range(p.iterations):
@@ -159,11 +185,31 @@ class MPPIPlanner:
             final = self.score(state, goal, prev, u_last, mean.unsqueeze(0))
             if final[0] < elite_ret[0]:  # topk sorts: the best elite first
                 mean = elite[0]
-        self.mean = mean
         self.last = {"best_return": float(elite_ret.max())}
         if p.policy_samples:  # the policy's mean rollout is sequence 0 in every iteration
             self.last["policy_return"] = float(returns[0])
-        return self.agent.command_action(mean[:1], u_last)
+        return mean
+
+
+class GradientPlanner(Planner):
+    """Gradient ascent on eq. 3.13 over the command sequence (see the module doc)."""
+
+    name = "grad"
+
+    def _search(self, state: Tensor, goal: Tensor, prev: Tensor, u_last: Tensor, pi: Tensor, start: Tensor) -> Tensor:
+        with torch.inference_mode(False), torch.enable_grad():  # the runtime acts in inference mode
+            state, goal, prev, u_last, start = (t.clone() for t in (state, goal, prev, u_last, start))
+            raw = torch.atanh(start.clamp(-0.999, 0.999)).unsqueeze(0).requires_grad_(True)
+            opt = torch.optim.Adam([raw], lr=self.p.lr)
+            for _ in range(self.p.iterations):
+                objective = self.score(state, goal, prev, u_last, torch.tanh(raw)).sum()
+                (raw.grad,) = torch.autograd.grad(-objective, raw)  # the model's and value's weights untouched
+                opt.step()
+        with torch.no_grad():
+            seqs = torch.cat([torch.tanh(raw), pi[:1]])
+            returns = self.score(state, goal, prev, u_last, seqs)
+        self.last = {"best_return": float(returns.max()), "policy_return": float(returns[1])}
+        return seqs[int(returns.argmax())]
 
 
 def attach_planner(policy, name: str, overrides: dict[str, Any] | None = None):
@@ -175,5 +221,5 @@ def attach_planner(policy, name: str, overrides: dict[str, Any] | None = None):
     if not isinstance(agent, MBACAgent):
         raise UsageError(f"--planner {name} plans in a learned model: it needs an MBAC policy, not {getattr(policy, 'name', policy)}")
     params = planner_params(overrides)
-    policy.planner = MPPIPlanner(agent, params, gamma=agent.gamma)
+    policy.planner = {"mppi": MPPIPlanner, "grad": GradientPlanner}[name](agent, params, gamma=agent.gamma)
     return policy

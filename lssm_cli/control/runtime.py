@@ -36,7 +36,7 @@ class LearnedPolicyParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     deterministic: bool = Field(False, description="Act with the policy's mean instead of sampling from it.")
-    planner: Optional[Literal["mppi"]] = Field(None, description="Plan every action in the policy's model (MBAC): mppi, warm-started from the policy (control.planner); none: the policy acts.")
+    planner: Optional[Literal["mppi", "grad"]] = Field(None, description="Plan every action in the policy's model (MBAC), warm-started from the policy (control.planner): mppi (sampled) or grad (gradient ascent on the imagined return); none: the policy acts.")
     planner_settings: dict[str, Any] = Field({}, description="The planner's settings (PlannerParams: samples, horizon, iterations, ...), e.g. {\"samples\": 64}.")
 
     @field_validator("planner_settings")

@@ -33,6 +33,7 @@ class MBACParams(BaseModel):
     policy_lr: float = Field(1e-4, gt=0, description="Adam learning rate of the policy.")
     value_lr: float = Field(3e-4, gt=0, description="Adam learning rate of the value function.")
     target_rate: float = Field(5e-3, gt=0, le=1, description="Target network rate alpha in eq. 3.10.")
+    value_horizon: int = Field(0, ge=0, description="Imagined steps the value is trained on (eq. 3.9's targets): the policy's rollout continued past its horizon H with the same policy, the extra steps outside the policy's objective; 0: H. The value is then also trained on the states where the objective bootstraps it (step H and beyond), which with value_horizon = H it only extrapolates to.")
     critic: Literal["value", "mc"] = Field("value", description="value: eq. 3.13 with V; mc: Monte Carlo sum over the horizon.")
     prev_actions: int = Field(0, ge=0, description="Previous actions the policy and value also see (eq. 3.14); 0: pi(u | z, goal).")
     action_range: Literal["full", "data"] = Field("full", description="Range of the policy's commands: full: [-1, 1]; data: per command the 0.5-99.5 percent range of the data's actions (sub-commands pooled with ramp), so the policy cannot pick actions where the model never saw any.")

@@ -100,7 +100,7 @@ def evaluate(
     episodes (``evaluate.split``); ``episodes``, ``success_cm`` and ``success_deg`` are the
     episodes protocol's; ``filter_steps``, ``horizons``, ``samples`` and ``max_windows`` the
     model's (``evaluate_model``). With data, a drone MBAC policy's quiver plot averages over
-    them (default: its training data). ``planner`` (``mppi``, with ``planner_params``) plans
+    them (default: its training data). ``planner`` (``mppi`` or ``grad``, with ``planner_params``) plans
     an MBAC policy's every action in its model (``control.planner``). ``examples`` keeps
     what plots are drawn from in the result without drawing them. ``probes``, keys of the
     episodes' infos, adds a model's latent probes (``evaluate.probes``)."""
@@ -109,12 +109,12 @@ def evaluate(
     planning = {"planner": planner, "planner_params": planner_params}
     if is_scripted(target):
         if planner is not None or planner_params:
-            raise UsageError("a planner (mppi, with its settings) is for MBAC policies")
+            raise UsageError("a planner (mppi or grad, with its settings) is for MBAC policies")
         return _policy(str(target), None, data, env, protocol, episodes, success_cm, success_deg, seed, plots, on_progress,
                        examples=examples)
     ck = read_checkpoint(target)
     if (planner is None and planner_params) or (planner is not None and ck.meta.kind != "mbac-policy"):
-        raise UsageError("a planner (mppi, with its settings) is for MBAC policies")
+        raise UsageError("a planner (mppi or grad, with its settings) is for MBAC policies")
     if probes and ck.meta.kind != "model":
         raise UsageError("probes read hidden quantities out of a model's latent state; they need a model checkpoint")
     if ck.meta.kind == "model":

@@ -48,7 +48,7 @@ class LoopParams(BaseModel):
     robot: Optional[str] = Field(None, description="Robot config file the model reads the data through (e.g. examples/robots/drone-mocapvel.yaml); default: the env's own, which also records the data.")
     model_params: dict[str, Any] = Field(default_factory=dict, description="Model hyperparameter overrides on the preset (the model section).")
     model_train: dict[str, Any] = Field(default_factory=dict, description="Model training overrides (the train section).")
-    collect_policy: LearnedPolicyParams = Field(default_factory=LearnedPolicyParams, description="How the learned policy collects: deterministic, planner (mppi: plan every action in the model), planner_settings, e.g. --set loop.collect_policy.planner=mppi --set 'loop.collect_policy.planner_settings={\"samples\": 64, \"policy_samples\": 8}'.")
+    collect_policy: LearnedPolicyParams = Field(default_factory=LearnedPolicyParams, description="How the learned policy collects: deterministic, planner (mppi or grad: plan every action in the model), planner_settings, e.g. --set loop.collect_policy.planner=mppi --set 'loop.collect_policy.planner_settings={\"samples\": 64, \"policy_samples\": 8}'.")
 
     @model_validator(mode="before")
     @classmethod

@@ -232,7 +232,7 @@ def test_evaluate_with_the_mppi_planner_repeats_and_is_refused_without_an_mbac_p
                 ["evaluate", "random", "--env", "point-mass", "--planner", "mppi"],
                 ["evaluate", d / "p.ckpt", "--set", "planner.samples=32"]):
         r = invoke(*bad)
-        assert r.exit_code == 2 and r.output.strip() == "error: a planner (mppi, with its settings) is for MBAC policies"
+        assert r.exit_code == 2 and r.output.strip() == "error: a planner (mppi or grad, with its settings) is for MBAC policies"
     r = invoke("evaluate", d / "p.ckpt", "--planner", "mppi", "--set", "planner.elites=999")
     assert r.exit_code == 2 and r.output.startswith("error: --set planner: elites (999)")
 

@@ -7,6 +7,7 @@ from lssm_cli.control.mbac import (
     MBACParams,
     MBACRuntime,
     discounted_return,
+    extend_rollout,
     fit_policy,
     imagine_rollout,
     n_step_targets,
@@ -205,6 +206,32 @@ def test_policy_conditioned_on_previous_actions():
     torch.testing.assert_close(conds[:, 0, 3:], prev)
     torch.testing.assert_close(conds[:, 2, 3:], torch.cat([prev[:, 4:], actions[:, 0], actions[:, 1]], -1))
     torch.testing.assert_close(conds[:, 4, -2:], actions[:, 3])
+
+
+def test_an_extended_rollout_is_one_rollout_of_the_summed_length():
+    """value_horizon's continuation: the previous-action window and the last action carry over."""
+    agent = _agent(prev_actions=2)
+    z0, goal, prev, u_last = torch.randn(5, agent.model.state_dim), torch.randn(5, 3), torch.randn(5, 4), torch.randn(5, 2)
+    torch.manual_seed(3)
+    whole = imagine_rollout(agent, z0, goal, 7, prev, u_last)
+    torch.manual_seed(3)
+    part = imagine_rollout(agent, z0, goal, 3, prev, u_last)
+    for a, b in zip(whole, extend_rollout(agent, part, goal, prev, 4)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_a_longer_value_horizon_trains_the_value_on_more_steps_and_leaves_the_policy_step(point_mass_run, tmp_path):
+    """value_horizon > horizon changes the value's targets only: after one update the policy
+    is the one value_horizon = 0 gives, the value is not."""
+    nets = {}
+    for vh in (0, 12):
+        fit_policy(point_mass_run / "m.ckpt", [point_mass_run / "pm.h5"], tmp_path / f"p{vh}.ckpt", steps=1, seed=0,
+                   overrides={"value_horizon": vh})
+        agent = MBACRuntime.from_checkpoint(tmp_path / f"p{vh}.ckpt").agent
+        nets[vh] = agent.policy.state_dict(), agent.value.state_dict()
+    for k, w in nets[0][0].items():
+        torch.testing.assert_close(nets[12][0][k], w, rtol=0, atol=0)
+    assert any(not torch.equal(nets[12][1][k], w) for k, w in nets[0][1].items())
 
 
 def test_start_states_carry_the_actions_before_them(panda_config, make_episode):

@@ -1,5 +1,6 @@
-"""MPPI at run time (``control/planner.py``) on the point mass, in an exact model of it: it
-improves a deliberately weak policy and reaches the known optimum."""
+"""Planning at run time (``control/planner.py``: MPPI and gradient ascent) on the point mass,
+in an exact model of it: each improves a deliberately weak policy and reaches the known
+optimum."""
 
 import itertools
 
@@ -9,7 +10,7 @@ import torch
 from torch import nn
 
 from lssm_cli.control.mbac import MBACAgent, MBACParams, MBACRuntime
-from lssm_cli.control.planner import MPPIPlanner, PlannerParams, attach_planner, planner_params
+from lssm_cli.control.planner import GradientPlanner, MPPIPlanner, PlannerParams, attach_planner, planner_params
 from lssm_cli.envs import default_robot_config, make_env
 from lssm_cli.errors import ConfigError, UsageError
 from lssm_cli.models.base import Belief, LatentModel, ModelParams
@@ -65,15 +66,16 @@ def weak_agent() -> MBACAgent:
 
 
 def optimal_return(p: float, g: float, horizon: int) -> tuple[float, float]:
-    """(first action, return) of the optimum: each step's reward depends only on where that
-    step lands, so the greedy u = argmin (p + 0.2 u - g)^2 + 0.01 u^2 is optimal for the sum."""
-    ret, first = 0.0, None
-    for _ in range(horizon):
-        u = float(np.clip(STEP * (g - p) / (STEP**2 + COST), -1.0, 1.0))
-        first = u if first is None else first
-        p = float(np.clip(p + STEP * u, -1.0, 1.0))
-        ret -= (p - g) ** 2 + COST * u**2
-    return first, ret
+    """(first action, return) of the optimal plan: minimise sum_t (p_{t+1} - g)^2 + 0.01 u_t^2
+    with p_{t+1} = p + 0.2 sum_{i<=t} u_i, |u_t| <= 1 (a convex QP; the positions stay between
+    p and g, inside the clip), by projected gradient descent in float64 to convergence."""
+    a = STEP * np.tril(np.ones((horizon, horizon)))
+    b = np.full(horizon, p - g)
+    step = 1.0 / (2.0 * (np.linalg.eigvalsh(a.T @ a).max() + COST))
+    u = np.zeros(horizon)
+    for _ in range(20_000):
+        u = np.clip(u - step * (2.0 * a.T @ (a @ u + b) + 2.0 * COST * u), -1.0, 1.0)
+    return float(u[0]), float(-(((a @ u + b) ** 2).sum() + COST * (u**2).sum()))
 
 
 def _inputs(p, g):
@@ -81,10 +83,15 @@ def _inputs(p, g):
     return t(p), t(g), torch.zeros(1, 0), torch.zeros(1, 1)
 
 
+PLANNERS = {"mppi": (MPPIPlanner, {}), "grad": (GradientPlanner, {"iterations": 300, "lr": 0.1})}
+
+
+@pytest.mark.parametrize("name", PLANNERS)
 @pytest.mark.parametrize("p, g", [(-0.8, 0.7), (0.5, 0.45), (0.3, -0.6), (0.9, 0.9)])
-def test_mppi_improves_a_weak_policy_to_the_known_optimum(p, g):
-    params = PlannerParams(horizon=4)
-    planner = MPPIPlanner(weak_agent(), params, gamma=1.0)
+def test_the_planners_improve_a_weak_policy_to_the_known_optimum(name, p, g):
+    cls, settings = PLANNERS[name]
+    params = PlannerParams(horizon=4, **settings)
+    planner = cls(weak_agent(), params, gamma=1.0)
     planner.reset(torch.Generator().manual_seed(1))
     state, goal, prev, u_last = _inputs(p, g)
     u = float(planner.plan(state, goal, prev, u_last))
@@ -127,12 +134,16 @@ def test_the_plan_warm_starts_the_next_step_and_repeats_for_one_seed():
     assert planner.mean is None and kept.shape == (3, 1)
 
 
-def test_an_mbac_runtime_with_the_planner_reaches_the_optimal_return_in_the_env():
+@pytest.mark.parametrize("name", PLANNERS)
+def test_an_mbac_runtime_with_a_planner_reaches_the_optimal_return_in_the_env(name):
     robot = default_robot_config("point-mass")
     env = make_env("point-mass")
     weak = MBACRuntime(weak_agent(), robot, deterministic=True, source="weak")
-    planned = attach_planner(MBACRuntime(weak_agent(), robot, deterministic=True, source="weak"), "mppi", {"horizon": 3})
+    fast = {"grad": {"iterations": 20, "lr": 0.3}}.get(name, {})  # the warm start carries the search on
+    planned = attach_planner(MBACRuntime(weak_agent(), robot, deterministic=True, source="weak"), name,
+                             {"horizon": 3, **fast})
     assert weak.params().get("planner") is None and planned.params()["planner"]["horizon"] == 3
+    assert planned.params()["planner"]["name"] == name
     r_weak = evaluate_policy(weak, env, episodes=4, seed=3)[0]["return_mean"]
     r_plan = evaluate_policy(planned, env, episodes=4, seed=3)[0]["return_mean"]
 
@@ -165,3 +176,12 @@ def test_planner_settings_and_policies_are_checked():
         attach_planner(object(), "cem")
     with pytest.raises(UsageError, match="needs an MBAC policy"):
         attach_planner(object(), "mppi")
+
+
+def test_the_gradient_planner_keeps_the_policys_plan_when_the_search_does_worse():
+    """With a step size far too large the search overshoots; the plan is then the policy's."""
+    planner = GradientPlanner(weak_agent(), PlannerParams(horizon=3, iterations=1, lr=50.0), gamma=1.0)
+    planner.reset(torch.Generator().manual_seed(0))
+    state, goal, prev, u_last = _inputs(0.4, 0.4)  # at the goal: holding still is optimal
+    assert float(planner.plan(state, goal, prev, u_last)) == 0.0
+    assert planner.last["best_return"] == planner.last["policy_return"] == pytest.approx(0.0, abs=1e-9)
