@@ -122,9 +122,13 @@ class Planner:
         last_v = self.agent.value(states[:, -1], conds[:, -1]) if self.p.value else None
         return discounted_return(rewards, last_v, self.gamma).nan_to_num(nan=-torch.inf)
 
+    def _policy_count(self) -> int:
+        """How many policy rollouts the search starts from (the first the policy's mean)."""
+        return max(self.p.policy_samples, 1)
+
     def _policy_sequences(self, state, goal, prev, u_last) -> Tensor:
         """(policy_samples, H, C): the policy's mean rollout, then sampled ones."""
-        k = max(self.p.policy_samples, 1)
+        k = self._policy_count()
         _, actions, _, _ = imagine_rollout(self.agent, state, goal, self.p.horizon, prev, u_last,
                                            policy_noise=False, model_noise=self.p.model_noise)
         seqs = commands_of(self.agent, actions)
@@ -195,6 +199,9 @@ class GradientPlanner(Planner):
     """Gradient ascent on eq. 3.13 over the command sequence (see the module doc)."""
 
     name = "grad"
+
+    def _policy_count(self) -> int:
+        return 1  # the policy's mean plan: the one it is compared with
 
     def _search(self, state: Tensor, goal: Tensor, prev: Tensor, u_last: Tensor, pi: Tensor, start: Tensor) -> Tensor:
         with torch.inference_mode(False), torch.enable_grad():  # the runtime acts in inference mode
