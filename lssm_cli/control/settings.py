@@ -52,6 +52,12 @@ class MBACParams(BaseModel):
     checkpoint_every: int = Field(200, ge=1, description="Steps between checkpoints.")
     threads: int = Field(0, ge=0, description="torch CPU threads (0: torch's default).")
 
+    @model_validator(mode="after")
+    def _value_horizon(self) -> "MBACParams":
+        if 0 < self.value_horizon < self.horizon:
+            raise ValueError(f"value_horizon ({self.value_horizon}) must be 0 or at least horizon ({self.horizon})")
+        return self
+
 
 class MBACFit(BaseModel):
     """The presets an MBAC fit starts from (the settings tree's root)."""

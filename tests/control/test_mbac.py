@@ -234,6 +234,15 @@ def test_a_longer_value_horizon_trains_the_value_on_more_steps_and_leaves_the_po
     assert any(not torch.equal(nets[12][1][k], w) for k, w in nets[0][1].items())
 
 
+def test_a_value_horizon_shorter_than_the_policys_is_refused():
+    from lssm_cli.control.settings import resolve_params
+    from lssm_cli.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="value_horizon"):
+        resolve_params("small", {"horizon": 10, "value_horizon": 5})
+    assert resolve_params("small", {"horizon": 10, "value_horizon": 10}).value_horizon == 10
+
+
 def test_start_states_carry_the_actions_before_them(panda_config, make_episode):
     from lssm_cli.control.mbac import filtered_start_states
     from lssm_cli.data.sequences import Sequences
