@@ -20,11 +20,12 @@ transitions are its means unless ``model_noise``; the random draws come from the
 generator ``reset`` is given, so an evaluation on fixed seeds repeats.
 
 ``GradientPlanner`` (``--planner grad``) searches the same space by gradient ascent instead
-of sampling (model-predictive control through the differentiable model, as MBAC's own
-policy objective is optimised): the warm start (the last plan one step on, else the
+of sampling (model-predictive control through the differentiable model, by the gradient
+MBAC's own policy objective is optimised with, here unclipped as the planners score): the warm start (the last plan one step on, else the
 policy's mean rollout) is improved by ``iterations`` Adam steps of size ``lr`` on eq. 3.13,
 the commands parameterised as tanh(a) so they stay in [-1, 1]; the action is the first step
-of the better, in the model, of that plan and the policy's own. A sampled search covers 7
+of the better, in the model (with ``model_noise``: on one draw each), of that plan and the
+policy's own, and the policy's where the search's is not finite. A sampled search covers 7
 joints times 20 steps poorly; the gradient of the imagined return points the way.
 """
 
@@ -43,18 +44,20 @@ from lssm_cli.errors import ConfigError, UsageError
 
 class PlannerParams(BaseModel):
     """Settings of the planners (MPPI's defaults from TD-MPC2, horizon as the policy's
-    objective); ``samples`` to ``select`` are MPPI's, ``lr`` the gradient planner's."""
+    objective): ``samples``, ``policy_samples``, ``elites``, ``temperature``, ``min_std``,
+    ``max_std`` and ``select`` are MPPI's (the gradient planner records but ignores them),
+    ``lr`` the gradient planner's, the rest shared."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     horizon: int = Field(5, ge=1, description="Steps of each action sequence (then the learned value).")
-    samples: int = Field(256, ge=2, description="Action sequences scored per iteration, the policy's included.")
-    policy_samples: int = Field(24, ge=0, description="Of them, rollouts of the policy (the first its mean): the warm start.")
+    samples: int = Field(256, ge=2, description="mppi: action sequences scored per iteration, the policy's included.")
+    policy_samples: int = Field(24, ge=0, description="mppi: of them, rollouts of the policy (the first its mean): the warm start.")
     iterations: int = Field(4, ge=1, description="MPPI iterations (grad: Adam steps) per control step.")
-    elites: int = Field(32, ge=1, description="Best sequences the next mean and std are fitted to.")
-    temperature: float = Field(0.5, gt=0, description="Elite weights softmax(temperature * return).")
-    min_std: float = Field(0.05, gt=0, description="Smallest sampling std (commands in [-1, 1]).")
-    max_std: float = Field(1.0, gt=0, description="Sampling std of the first iteration and the largest.")
+    elites: int = Field(32, ge=1, description="mppi: best sequences the next mean and std are fitted to.")
+    temperature: float = Field(0.5, gt=0, description="mppi: elite weights softmax(temperature * return).")
+    min_std: float = Field(0.05, gt=0, description="mppi: smallest sampling std (commands in [-1, 1]).")
+    max_std: float = Field(1.0, gt=0, description="mppi: sampling std of the first iteration and the largest.")
     gamma: float | None = Field(None, gt=0, le=1, description="Discount; None: the policy's.")
     value: bool = Field(True, description="Add gamma^H V(z_H) of the learned value function (eq. 3.13); false: rewards only.")
     model_noise: bool = Field(False, description="Sample the model's transitions instead of taking their means.")
@@ -215,8 +218,10 @@ class GradientPlanner(Planner):
         with torch.no_grad():
             seqs = torch.cat([torch.tanh(raw), pi[:1]])
             returns = self.score(state, goal, prev, u_last, seqs)
+            if not bool(torch.isfinite(seqs[0]).all()):
+                returns[0] = -torch.inf
         self.last = {"best_return": float(returns.max()), "policy_return": float(returns[1])}
-        return seqs[int(returns.argmax())]
+        return seqs[0] if returns[0] > returns[1] else seqs[1]  # ties and failures: the policy's
 
 
 def attach_planner(policy, name: str, overrides: dict[str, Any] | None = None):

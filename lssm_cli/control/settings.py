@@ -56,6 +56,8 @@ class MBACParams(BaseModel):
     def _value_horizon(self) -> "MBACParams":
         if 0 < self.value_horizon < self.horizon:
             raise ValueError(f"value_horizon ({self.value_horizon}) must be 0 or at least horizon ({self.horizon})")
+        if self.value_horizon and self.critic == "mc":
+            raise ValueError("value_horizon trains the value function, which critic=mc does not have")
         return self
 
 

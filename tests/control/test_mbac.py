@@ -241,6 +241,8 @@ def test_a_value_horizon_shorter_than_the_policys_is_refused():
     with pytest.raises(ConfigError, match="value_horizon"):
         resolve_params("small", {"horizon": 10, "value_horizon": 5})
     assert resolve_params("small", {"horizon": 10, "value_horizon": 10}).value_horizon == 10
+    with pytest.raises(ConfigError, match="critic=mc"):
+        resolve_params("small", {"critic": "mc", "value_horizon": 10})
 
 
 def test_start_states_carry_the_actions_before_them(panda_config, make_episode):

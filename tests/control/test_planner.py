@@ -83,7 +83,7 @@ def _inputs(p, g):
     return t(p), t(g), torch.zeros(1, 0), torch.zeros(1, 1)
 
 
-PLANNERS = {"mppi": (MPPIPlanner, {}), "grad": (GradientPlanner, {"iterations": 300, "lr": 0.1})}
+PLANNERS = {"mppi": (MPPIPlanner, {}), "grad": (GradientPlanner, {"iterations": 60, "lr": 0.3})}
 
 
 @pytest.mark.parametrize("name", PLANNERS)
@@ -182,6 +182,6 @@ def test_the_gradient_planner_keeps_the_policys_plan_when_the_search_does_worse(
     """With a step size far too large the search overshoots; the plan is then the policy's."""
     planner = GradientPlanner(weak_agent(), PlannerParams(horizon=3, iterations=1, lr=50.0), gamma=1.0)
     planner.reset(torch.Generator().manual_seed(0))
-    state, goal, prev, u_last = _inputs(0.4, 0.4)  # at the goal: holding still is optimal
+    state, goal, prev, u_last = _inputs(0.4, 0.45)  # one step of 50 overshoots to +1
     assert float(planner.plan(state, goal, prev, u_last)) == 0.0
-    assert planner.last["best_return"] == planner.last["policy_return"] == pytest.approx(0.0, abs=1e-9)
+    assert planner.last["best_return"] == planner.last["policy_return"] == pytest.approx(-3 * 0.05**2, abs=1e-6)
