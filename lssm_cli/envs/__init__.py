@@ -6,7 +6,8 @@
 (``pendulum-tv``, the ``dmc`` extra); ``lssm/ReacherTV-v0`` and ``lssm/CheetahTV-v0`` its reacher
 (mass) and cheetah (mass, damping, stiffness) (``reacher-tv``, ``cheetah-tv``).
 ``lssm/SwitchingBox-v0`` is a 2-D point mass in a box with friction and spring regions, a
-small switching system (``switching-box``).
+small switching system (``switching-box``); ``lssm/Maze3Ball-v0`` three balls bouncing in a
+walled maze, thesis 2.4.1 (``maze-3ball``); both ``envs.balls``'s physics.
 pybullet and dm_control are imported only when an env is built, so importing ``lssm_cli`` stays fast.
 """
 
@@ -31,10 +32,13 @@ SWITCHING_BOX_ID = "lssm/SwitchingBox-v0"
 
 REACHER_TV_ID, CHEETAH_TV_ID = "lssm/ReacherTV-v0", "lssm/CheetahTV-v0"
 
+MAZE_3BALL_ID = "lssm/Maze3Ball-v0"
+
 ENV_ALIASES = {"panda-sim": PANDA_REACH_ID, "point-mass": POINT_MASS_ID, "drone-sim": DRONE_SIM_ID,
                "pendulum-tv": PENDULUM_TV_ID, "switching-box": SWITCHING_BOX_ID,
                "reacher-tv": REACHER_TV_ID, "cheetah-tv": CHEETAH_TV_ID}
 """Short names accepted by ``make_env`` (the builtin robot config of the same name)."""
+ENV_ALIASES["maze-3ball"] = MAZE_3BALL_ID
 
 _ENTRY_POINTS = {
     PANDA_REACH_ID: "lssm_cli.envs.panda:PandaReachEnv",
@@ -44,10 +48,12 @@ _ENTRY_POINTS = {
     SWITCHING_BOX_ID: "lssm_cli.envs.switching_box:SwitchingBoxEnv",
     REACHER_TV_ID: "lssm_cli.envs.reacher_tv:TimeVaryingReacherEnv",
     CHEETAH_TV_ID: "lssm_cli.envs.cheetah_tv:TimeVaryingCheetahEnv",
+    MAZE_3BALL_ID: "lssm_cli.envs.maze:MazeEnv",
 }
 _ROBOT_CONFIGS = {PANDA_REACH_ID: "panda-sim", POINT_MASS_ID: "point-mass", DRONE_SIM_ID: "drone-sim",
                   PENDULUM_TV_ID: "pendulum-tv", SWITCHING_BOX_ID: "switching-box",
                   REACHER_TV_ID: "reacher-tv", CHEETAH_TV_ID: "cheetah-tv"}
+_ROBOT_CONFIGS[MAZE_3BALL_ID] = "maze-3ball"
 
 for _id, _entry in _ENTRY_POINTS.items():
     if _id not in gymnasium.registry:
