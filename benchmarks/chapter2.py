@@ -1,7 +1,7 @@
 """Thesis Table 2.2 on the time-varying pendulum, reacher and cheetah (section 2.4.6), at a
 small scale, and the latent probes of figure 2.10.
 
-Run: nice -n 10 python benchmarks/chapter2.py [--env pendulum-tv] [--preset small] [--episodes 150]
+Run: nice -n 10 python benchmarks/chapter2.py [--env pendulum-tv|...|maze-3ball] [--preset small] [--episodes 150]
      [--episode-steps 250] [--steps 3000] [--seeds 0,1] [--eval-episodes 100]
      [--models slds-dvbf,...] [--params '{"beta": 1.0}'] [--tag NAME] [--out DIR]
 (the README's figures: these defaults, and ``--steps 1000``). Data and checkpoints already in
@@ -12,6 +12,15 @@ Run: nice -n 10 python benchmarks/chapter2.py [--env pendulum-tv] [--preset smal
 (``lssm_cli.envs.switching_box``), uniform random forces, 300 episodes of 100 steps by
 default; evaluation episodes of 60 steps, filter 50, predict 10; probes of the velocity,
 the region (one-vs-rest F1 of the spring and high-friction regions) and wall bounces.
+
+``--env maze-3ball``: thesis Table 2.1's protocol on the three balls in a maze
+(``lssm_cli.envs.maze``; positions observed), uniform random forces, 1500 episodes of 20
+steps by default (the thesis: 50,000; training windows are whole episodes); 100 evaluation
+episodes of 20 steps (seed 1), filter 10 observations, predict 10 open loop; MSE at 1, 5 and
+10 steps beside Table 2.1's (whose static baseline repeats the first observation, ours the
+last filtered one); probes of the six velocities (their mean R², the thesis's 0.92 from z),
+wall contacts (any ball, ball 0: F1, the thesis's 0.46 from s with a decision tree) and
+ball-ball collisions, from step 3 on.
 
 ``--env reacher-tv`` / ``cheetah-tv``: dm_control's reacher (link masses 25-400%) and
 cheetah (mass, damping, stiffness 50-200%) with time-varying physics, positions only, the
@@ -57,7 +66,7 @@ from lssm_cli.control.runtime import make_collection_policy
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.data.store import DatasetWriter
 from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
-from lssm_cli.evaluate.model_eval import evaluate_model
+from lssm_cli.evaluate.model_eval import evaluate_model, evaluation_windows
 from lssm_cli.evaluate.probes import probe_model
 from lssm_cli.models import model_class
 from lssm_cli.models.train import FitConfig, fit, load_model
@@ -71,6 +80,11 @@ THESIS = {
     "cheetah-tv": {"lstm": (0.111, 0.041), "rssm": (0.076, 0.004), "dvbf-fusion": (0.130, 0.008), "slds-dvbf": (0.098, 0.005)},
 }
 """Table 2.2: RMSE at 10 steps, mean ± std over 10 training runs, per env."""
+TABLE21 = {
+    "maze-3ball": {"static": (1.40e-2, 5.74e-1, 2.65), "lstm": (7.20e-3, 1.58e-1, 2.60e-1), "dvbf-fusion": (4.33e-3, 2.03e-2, 4.88e-2),
+                   "slds-dvbf": (1.30e-3, 5.52e-3, 1.38e-2)},
+}
+"""Table 2.1: MSE at 1, 5, 10 steps (one run; SLDS-DVBF: Gaussian switching, "Ours (Normal)")."""
 TRAIN = {"threads": 1, "batch_size": 32, "min_window": 32, "max_window": 48, "log_every": 250, "checkpoint_every": 100_000,
          "val_windows": 32}
 HORIZONS, CHANGE_AT = (1, 5, 10), 50
@@ -84,7 +98,11 @@ ENVS = {
     "cheetah-tv": (("velocity_rootz", "velocity_rooty", "velocity_bthigh", "velocity_fthigh", "mass_scale",
                     "damping_scale", "stiffness_scale"), "ou", 80, 89, {"change_prob": 0.0, "change_at": CHANGE_AT}, 150, 250),
     "switching-box": (("velocity_x", "velocity_y", "spring", "high_friction", "wall"), "random", 50, 60, {}, 300, 100),
+    "maze-3ball": ((*(f"velocity_{a}{i}" for i in range(3) for a in "xy"), "wall", "wall0", "collision"), "random", 10, 20,
+                   {}, 1500, 20),
 }
+PROBE_SKIP = {"maze-3ball": 3}
+"""Observations the filter sees before its state is probed, where not 10 (short episodes)."""
 DERIVED = {"spring": ("region", 2), "high_friction": ("region", 0)}
 """Probe keys made from a recorded one: (key, value) -> the flag key == value."""
 
@@ -103,13 +121,13 @@ def record(path: Path, env_name: str, episodes: int, seed: int, **env_kwargs) ->
     env.close()
 
 
-def probes(ckpt: Path, data: Path, keys) -> dict:
+def probes(ckpt: Path, data: Path, keys, skip: int = 10) -> dict:
     model, meta = load_model(ckpt)
     every = Sequences.from_datasets([data], robot=meta.robot, keep_raw=True)
     for ep in every.raw:
         ep.infos.update({name: (np.asarray(ep.infos[key]) == value).astype(np.float64)
                          for name, (key, value) in DERIVED.items() if name in keys})
-    return probe_model(model, every, meta, keys, skip=10)[0]["keys"]
+    return probe_model(model, every, meta, keys, skip=skip)[0]["keys"]
 
 
 def main() -> None:
@@ -122,7 +140,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--models", default=",".join(MODELS))
     ap.add_argument("--preset", default="small", help="model and training preset (small; thesis; pendulum-tv, "
-                    "reacher-tv, cheetah-tv: Table A.3); the harness's TRAIN settings apply over it")
+                    "reacher-tv, cheetah-tv: Table A.3; maze-3ball: Table A.2); the harness's TRAIN settings apply over it")
     ap.add_argument("--params", default="{}", help="JSON of model hyperparameters (those a model has)")
     ap.add_argument("--tag", default="", help="prefix of checkpoints and results (an ablation)")
     ap.add_argument("--out", type=Path, default=Path("chapter2-bench"))
@@ -139,6 +157,7 @@ def main() -> None:
         record(evaluation, args.env, args.eval_episodes, 1, episode_steps=eval_steps, **eval_kwargs)
     print(f"data: {time.perf_counter() - t0:.0f} s")
     eval_data = Sequences.from_datasets([evaluation])
+    eval_windows = len(list(evaluation_windows(eval_data, filter_steps + max(HORIZONS), max_windows=0)))
     results: dict = {"settings": {k: str(v) for k, v in vars(args).items()}, "train": TRAIN, "runs": {}}
     for kind in args.models.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
@@ -153,8 +172,9 @@ def main() -> None:
             model, _ = load_model(ckpt)
             m = evaluate_model(model, eval_data, filter_steps=filter_steps, horizons=HORIZONS, samples=20, seed=0,
                                max_windows=0)
-            run = {"rmse": m["model"]["rmse"], "static_rmse": m["static"]["rmse"], "fit_seconds": fit_s,
-                   "params": params, "probes": probes(ckpt, train, keys)}
+            run = {"rmse": m["model"]["rmse"], "static_rmse": m["static"]["rmse"], "mse": m["model"]["mse"],
+                   "static_mse": m["static"]["mse"], "windows": eval_windows, "fit_seconds": fit_s, "params": params,
+                   "probes": probes(ckpt, train, keys, PROBE_SKIP.get(args.env, 10))}
             if hasattr(model, "diagnostics"):  # the SLDS-DVBF's information flow over the filtered steps
                 x = torch.from_numpy(np.stack([e[:filter_steps] for e in eval_data.x]))
                 run["diagnostics"] = model.diagnostics(x, torch.from_numpy(np.stack([e[:filter_steps] for e in eval_data.u])))
@@ -167,6 +187,8 @@ def main() -> None:
 
 def report(results: dict, kinds, keys, env: str) -> None:
     runs = results["runs"]
+    if env in TABLE21:
+        table21(runs, kinds, env)
     print("\n| model | RMSE@1 | RMSE@5 | RMSE@10 | thesis RMSE@10 |\n|---|---|---|---|---|")
     for kind in kinds:
         mine = [r for k, r in runs.items() if k.rsplit("-", 1)[0] == kind]
@@ -186,6 +208,14 @@ def report(results: dict, kinds, keys, env: str) -> None:
     print("| model | quantity | from z / state | from s | from [z, s] | from observations | best s corr |\n|---|---|---|---|---|---|---|")
     for kind in kinds:
         mine = [r["probes"] for k, r in runs.items() if k.rsplit("-", 1)[0] == kind]
+        velocities = [q for q in keys if q.startswith("velocity_")]
+        if len(velocities) > 2:  # the thesis's figure: R² averaged over all agents and directions
+            sc = [{name: np.mean([p[q]["scores"][name] for q in velocities]) for name in p[velocities[0]]["scores"]}
+                  for p in mine]
+            first = "z" if "z" in sc[0] else "state"
+            print(f"| {kind} | velocities (mean of {len(velocities)}) | "
+                  + " | ".join(f"{np.mean([s[n] for s in sc]):.2f}" if n in sc[0] else "-"
+                               for n in (first, "s", "z,s", "observations")) + " | - |")
         for q in keys:
             sc = [p[q]["scores"] for p in mine]
             first = "z" if "z" in sc[0] else "state"
@@ -196,6 +226,21 @@ def report(results: dict, kinds, keys, env: str) -> None:
             corr = [abs(p[q]["correlation"]["best"]) for p in mine if p[q].get("correlation", {}).get("part") == "s"]
             print(f"| {kind} | {q} | {cell(first)} | {cell('s')} | {cell('z,s')} | {cell('observations')} | "
                   + (f"{np.mean(corr):.2f} |" if corr else "- |"))
+
+
+def table21(runs: dict, kinds, env: str) -> None:
+    """Table 2.1's rows: MSE at 1, 5, 10 steps, mean ± std over the runs, the thesis's beside."""
+    thesis = TABLE21[env]
+    print("\n| model | MSE@1 | MSE@5 | MSE@10 | thesis MSE@1 | @5 | @10 |\n|---|---|---|---|---|---|---|")
+
+    def row(name, mine, key):
+        cells = [f"{np.mean([r[key][h] for r in mine]):.2e} ± {np.std([r[key][h] for r in mine]):.1e}" for h in ("1", "5", "10")]
+        t = thesis.get(name)
+        print(f"| {name} | " + " | ".join(cells) + (" | " + " | ".join(f"{v:.2e}" for v in t) if t else " | - | - | -") + " |")
+
+    for kind in kinds:
+        row(kind, [r for k, r in runs.items() if k.rsplit("-", 1)[0] == kind], "mse")
+    row("static", list(runs.values())[:1], "static_mse")
 
 
 if __name__ == "__main__":

@@ -85,7 +85,7 @@ def evaluate(
     planner: Optional[str] = typer.Option(None, "--planner", help="MBAC policy: plan every action in its model (mppi: MPPI warm-started from the policy, scored by imagined rewards and the learned value)."),
     set_: Optional[list[str]] = set_option("with --planner mppi: planner.samples=256, planner.horizon=5, planner.iterations=4"),
     protocol: Protocol = typer.Option(Protocol.auto, "--protocol", help="Policy: episodes (fixed seeds), fly-to-marker (thesis 3.5.2, the drone's nine start/goal pairs), or auto (fly-to-marker on drone-sim)."),
-    probe: Optional[list[str]] = typer.Option(None, "--probe", help="Model: also read this hidden quantity (a key of the episodes' infos, e.g. a velocity or a physics parameter) out of the filtered latent state: ridge R² (continuous) or logistic F1 (events) from z, s, [z, s] and the raw observations, fitted on training episodes, scored on held-out ones (repeatable; see docs/dataset-format.md).", show_default=False),
+    probe: Optional[list[str]] = typer.Option(None, "--probe", help="Model: also read this hidden quantity (a key of the episodes' infos, e.g. a velocity or a physics parameter) out of the filtered latent state: ridge R² (continuous) or logistic and decision-tree F1 (events) from z, s, [z, s] and the raw observations, fitted on training episodes, scored on held-out ones (repeatable; see docs/dataset-format.md).", show_default=False),
     on_bad_sample: BadSample = on_bad_sample_option(),
     json_out: bool = typer.Option(False, "--json", help="Print the metrics as JSON on stdout."),
 ) -> None:
@@ -150,7 +150,9 @@ def _print_probes(p: dict) -> None:
     for col in ("quantity", "score", *sets):
         t.add_column(col)
     for key, e in keys.items():
-        t.add_row(key, e["metric"].upper(), *(f"{e['scores'][s]:.3f}" for s in sets))
+        t.add_row(key, e["metric"].upper() + (" (logistic)" if "tree_scores" in e else ""), *(f"{e['scores'][s]:.3f}" for s in sets))
+        if "tree_scores" in e:
+            t.add_row(key, "F1 (tree)", *(f"{e['tree_scores'][s]:.3f}" for s in sets))
     console().print(t)
     for key, e in keys.items():
         if "correlation" in e:

@@ -62,6 +62,18 @@ for _env, (_z, _s) in TIME_VARYING_SIZES.items():
     TRAIN_PRESETS[_env] = {**TRAIN_PRESETS["thesis"], "batch_size": 256, "lr": 5e-4, "lr_decay_rate": 0.97,
                            "lr_decay_steps": 2000}
 
+# Table A.2's maze column (z 32, s 16, beta 0.1, batch 256; the Concrete temperatures 0.75 and 2
+# annealed 0.97 every 100 steps are the field defaults) with A.1.2's networks, its backward
+# LSTM for q_meas(s) and an initial network on the first 3 observations, A.1.3's sigmoid mixing
+# (used for the maze); the base systems, which A.2 does not give, as the time-varying presets.
+# Windows are whole episodes (A.2: 20 steps).
+MODEL_PRESETS["slds-dvbf"]["maze-3ball"] = {**MODEL_PRESETS["slds-dvbf"]["pendulum-tv"], "z_dim": 32, "s_dim": 16,
+                                            "s_meas": "backward", "init_steps": 3}
+MODEL_PRESETS["dvbf-fusion"]["maze-3ball"] = {**MODEL_PRESETS["dvbf-fusion"]["thesis"], "z_dim": 32}
+MODEL_PRESETS["rssm"]["maze-3ball"] = {**MODEL_PRESETS["rssm"]["thesis"], "z_dim": 32}
+MODEL_PRESETS["lstm"]["maze-3ball"] = dict(MODEL_PRESETS["lstm"]["thesis"])
+TRAIN_PRESETS["maze-3ball"] = {**TRAIN_PRESETS["pendulum-tv"], "min_window": 20, "max_window": 20}
+
 ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "drone": {
         "mbac": dict(prev_actions=2, ramp=8, action_range="data", hindsight_goals=0.5, batch_size=128, horizon=10),

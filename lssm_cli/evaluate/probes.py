@@ -15,7 +15,10 @@ what the latent adds, from the raw observation x_t:
 - binary targets (booleans, or values all 0 or 1): logistic regression, class-balanced (a
   rare event otherwise pulls every prediction to "no"), L2-regularised, full-batch Adam
   in numpy;
-  scored by F1 of the positive class at probability 0.5.
+  scored by F1 of the positive class at probability 0.5; and, as the thesis's maze
+  read-out (2.4.1), a class-balanced decision tree (``tree_f1``: CART on the Gini
+  impurity, depth ``TREE_DEPTH``), which can carve out the regions near walls that no
+  linear read-out of a position can (``tree_scores``).
 
 For continuous targets also the Pearson correlation of each dimension of s (the whole
 state for a model without switching variables) with the target on the held-out steps,
@@ -41,6 +44,10 @@ RIDGE = 1e-3
 
 LOGISTIC_STEPS, LOGISTIC_LR, LOGISTIC_L2 = 300, 0.05, 1e-4
 """The classifier's full-batch Adam steps, step size and L2 penalty (standardised features)."""
+
+TREE_DEPTH, TREE_MIN_LEAF, TREE_THRESHOLDS = 6, 20, 32
+"""The decision tree's depth, least training rows per leaf, and candidate thresholds per
+feature and node (its quantiles)."""
 
 OBSERVATIONS = "observations"
 """The read-out from the raw (normalised) observation x_t: the reference."""
@@ -109,6 +116,57 @@ def logistic_f1(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_
         w -= LOGISTIC_LR * (m / (1 - b1**i)) / (np.sqrt(v / (1 - b2**i)) + 1e-8)
     pred = b @ w[:-1] + w[-1] > 0
     return f1_score(y_test.astype(bool), pred)
+
+
+def _tree(x: np.ndarray, y: np.ndarray, w: np.ndarray, depth: int, min_leaf: int):
+    """A CART node on rows (x, y, weights w): a leaf's prediction (bool) or (feature,
+    threshold, left, right), the split that most lowers the weighted Gini impurity."""
+    wpos, wall = float(w @ y), float(w.sum())
+    leaf = wpos > 0.5 * wall
+    if depth == 0 or len(y) < 2 * min_leaf or wpos in (0.0, wall):
+        return leaf
+    best, best_gain = None, 1e-12 * wall
+    parent = 2 * wpos * (1 - wpos / wall)
+    for f in range(x.shape[1]):
+        thresholds = np.unique(np.quantile(x[:, f], np.linspace(0, 1, TREE_THRESHOLDS + 2)[1:-1]))
+        left = x[:, f, None] <= thresholds[None]  # (rows, thresholds)
+        n_left = left.sum(0)
+        lw, lp = w @ left, (w * y) @ left
+        rw, rp = wall - lw, wpos - lp
+        with np.errstate(divide="ignore", invalid="ignore"):
+            child = np.where(lw > 0, 2 * lp * (1 - lp / lw), 0.0) + np.where(rw > 0, 2 * rp * (1 - rp / rw), 0.0)
+        gain = np.where((n_left >= min_leaf) & (len(y) - n_left >= min_leaf), parent - child, -np.inf)
+        k = int(np.argmax(gain))
+        if gain[k] > best_gain:
+            best, best_gain = (f, float(thresholds[k])), gain[k]
+    if best is None:
+        return leaf
+    f, t = best
+    go = x[:, f] <= t
+    return (f, t, _tree(x[go], y[go], w[go], depth - 1, min_leaf), _tree(x[~go], y[~go], w[~go], depth - 1, min_leaf))
+
+
+def _tree_predict(node, x: np.ndarray) -> np.ndarray:
+    if not isinstance(node, tuple):
+        return np.full(len(x), bool(node))
+    f, t, left, right = node
+    go = x[:, f] <= t
+    out = np.empty(len(x), bool)
+    out[go], out[~go] = _tree_predict(left, x[go]), _tree_predict(right, x[~go])
+    return out
+
+
+def tree_f1(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray, depth: int = TREE_DEPTH,
+            min_leaf: int = TREE_MIN_LEAF) -> float:
+    """Held-out F1 of a class-balanced decision tree (CART, Gini impurity, each class half
+    the weight, depth ``depth``, at least ``min_leaf`` training rows per leaf; deterministic)."""
+    y = y_train.astype(bool)
+    pos = y.sum()
+    if pos == 0 or pos == len(y):
+        return f1_score(y_test.astype(bool), np.full(len(x_test), pos > 0))
+    w = np.where(y, 0.5 / pos, 0.5 / (len(y) - pos))
+    node = _tree(x_train.astype(np.float64), y.astype(np.float64), w, depth, min_leaf)
+    return f1_score(y_test.astype(bool), _tree_predict(node, x_test.astype(np.float64)))
 
 
 def f1_score(truth: np.ndarray, pred: np.ndarray) -> float:
@@ -187,8 +245,8 @@ def correlation_part(model: LatentModel) -> str:
 
 def score_probes(model: LatentModel, train: ProbeData, test: ProbeData) -> dict:
     """Every key's read-out scores (module doc), plain JSON types: per key ``kind``
-    (regression or classification), ``metric`` (r2 or f1), ``scores`` by feature set,
-    row counts, the event rate (classification) or the per-dimension correlations of
+    (regression or classification), ``metric`` (r2 or f1), ``scores`` by feature set
+    (classification: logistic; ``tree_scores`` the decision tree's), row counts, the event rate (classification) or the per-dimension correlations of
     ``correlation_part`` (regression: ``dims``, ``best_dim``, ``best``)."""
     out = {}
     corr_part = correlation_part(model)
@@ -197,9 +255,12 @@ def score_probes(model: LatentModel, train: ProbeData, test: ProbeData) -> dict:
         binary = is_binary(np.concatenate([y_train, y_test]))
         entry = {"kind": "classification" if binary else "regression", "metric": "f1" if binary else "r2",
                  "train_steps": int(len(y_train)), "test_steps": int(len(y_test)), "scores": {}}
+        if binary:
+            entry["tree_scores"] = {}
         for name, xs in train.features.items():
             if binary:
                 entry["scores"][name] = logistic_f1(xs, y_train.astype(bool), test.features[name], y_test.astype(bool))
+                entry["tree_scores"][name] = tree_f1(xs, y_train, test.features[name], y_test)
             else:
                 entry["scores"][name] = ridge_r2(xs, y_train, test.features[name], y_test)
         if binary:

@@ -54,7 +54,7 @@ class FitConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     model: str = Field("slds-dvbf", description="Model kind: slds-dvbf, dvbf-fusion (one linear system), rssm or lstm.")
-    preset: str = Field("small", description="Named sizes: small (tests, CPU demo), thesis (Table A.4), or pendulum-tv, reacher-tv, cheetah-tv (Table A.3).")
+    preset: str = Field("small", description="Named sizes: small (tests, CPU demo), thesis (Table A.4), or pendulum-tv, reacher-tv, cheetah-tv (Table A.3), maze-3ball (Table A.2).")
     params: dict[str, Any] = Field(default_factory=dict, description="Model hyperparameters overriding the preset.")
     train: dict[str, Any] = Field(default_factory=dict, description="Training settings overriding the preset.")
 

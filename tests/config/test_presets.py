@@ -1,4 +1,5 @@
-"""Table A.3's presets for the time-varying suite tasks resolve for every model kind."""
+"""Table A.3's presets for the time-varying suite tasks and Table A.2's for the maze resolve for
+every model kind."""
 
 import pytest
 
@@ -18,3 +19,13 @@ def test_table_a3_presets(env, z, s):
         assert getattr(baseline, "z_dim", z) == z
     over, _ = FitConfig(model="slds-dvbf", preset=env, params={"z_dim": 4}).resolve()
     assert over.z_dim == 4 and over.s_dim == s  # overrides still win
+
+
+def test_table_a2_maze_preset():
+    params, train = FitConfig(model="slds-dvbf", preset="maze-3ball").resolve()
+    assert (params.z_dim, params.s_dim, params.beta, params.mixing) == (32, 16, 0.1, "sigmoid")
+    assert (params.temp_posterior, params.temp_prior, params.temp_anneal_steps, params.temp_anneal_rate) == (0.75, 2.0, 100, 0.97)
+    assert (params.s_meas, params.init_steps, params.hidden) == ("backward", 3, 256)
+    assert (train.batch_size, train.min_window, train.max_window) == (256, 20, 20)
+    for kind in ("dvbf-fusion", "rssm"):
+        assert FitConfig(model=kind, preset="maze-3ball").resolve()[0].z_dim == 32

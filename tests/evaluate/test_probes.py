@@ -7,7 +7,7 @@ import pytest
 from typer.testing import CliRunner
 
 from lssm_cli.cli.main import app
-from lssm_cli.evaluate.probes import correlations, f1_score, is_binary, logistic_f1, ridge_r2
+from lssm_cli.evaluate.probes import correlations, f1_score, is_binary, logistic_f1, ridge_r2, tree_f1
 
 runner = CliRunner()
 
@@ -35,6 +35,18 @@ def test_logistic_f1_on_a_planted_event():
     assert logistic_f1(a, event(a), b, event(b)) > 0.85
     random = logistic_f1(a, rng.random(len(a)) < 0.1, b, rng.random(len(b)) < 0.1)
     assert random < 0.3
+
+
+def test_tree_f1_carves_out_a_band_no_linear_read_out_can():
+    # the event "within 0.1 of a wall at x0 = 0", as near a maze's inner wall: a band, rare
+    rng = np.random.default_rng(2)
+    a, b = _features(rng, n=4000)
+    event = lambda x: np.abs(x[:, 0]) < 0.1  # noqa: E731
+    assert 0.03 < event(a).mean() < 0.2
+    assert tree_f1(a, event(a), b, event(b)) > 0.9
+    assert logistic_f1(a, event(a), b, event(b)) < 0.4
+    assert tree_f1(a, rng.random(len(a)) < 0.1, b, rng.random(len(b)) < 0.1) < 0.3
+    assert tree_f1(a, np.zeros(len(a), bool), b, event(b)) == 0.0  # never an event in training: predicts none
 
 
 def test_f1_and_correlations_closed_forms():
@@ -84,11 +96,14 @@ def test_evaluate_probe_json(tmp_path, probed):
     assert lin["metric"] == "r2" and lin["scores"]["observations"] > 0.99
     assert abs(noise["scores"]["observations"]) < 0.2 and noise["test_steps"] == lin["test_steps"] > 0
     assert event["kind"] == "classification" and event["scores"]["observations"] > 0.7
+    assert set(event["tree_scores"]) == set(event["scores"]) and event["tree_scores"]["observations"] > 0.5
+    assert "tree_scores" not in lin
     assert 0.1 < event["event_rate"]["test"] < 0.3
     c = lin["correlation"]
     assert c["part"] == "s" and len(c["dims"]) == 4 and abs(c["best"]) == pytest.approx(max(map(abs, c["dims"])))
-    human = runner.invoke(app, [*args, "--probe", "linear"])
+    human = runner.invoke(app, [*args, "--probe", "linear", "--probe", "event"])
     assert human.exit_code == 0 and "latent probes" in human.stdout and "most correlated s[" in human.stdout
+    assert "F1 (tree)" in human.stdout
 
 
 def test_evaluate_probe_plot(tmp_path, probed):
