@@ -204,8 +204,10 @@ def report(results: dict, kinds, keys, env: str) -> None:
         if mine:
             cols = ("measurement_weight", "kl_z", "kl_s", "s_channel", "alpha_entropy")
             print(f"| {kind} | " + " | ".join(f"{np.mean([d[c] for d in mine]):.3f}" for c in cols) + " |")
-    print("\nprobes (held-out training episodes; R² or F1, mean over runs; corr: best |r| of one dimension of s)")
-    print("| model | quantity | from z / state | from s | from [z, s] | from observations | best s corr |\n|---|---|---|---|---|---|---|")
+    print("\nprobes (held-out training episodes; R² or F1 of a logistic or tree classifier, mean over runs; corr: best |r| of "
+          "one dimension of s)")
+    print("| model | quantity | from z / state | from s | from [z, s] | from observations | best s corr / event rate |\n"
+          "|---|---|---|---|---|---|---|")
     for kind in kinds:
         mine = [r["probes"] for k, r in runs.items() if k.rsplit("-", 1)[0] == kind]
         velocities = [q for q in keys if q.startswith("velocity_")]
@@ -224,8 +226,13 @@ def report(results: dict, kinds, keys, env: str) -> None:
                 return f"{np.mean([s[name] for s in sc]):.2f}" if name in sc[0] else "-"
 
             corr = [abs(p[q]["correlation"]["best"]) for p in mine if p[q].get("correlation", {}).get("part") == "s"]
-            print(f"| {kind} | {q} | {cell(first)} | {cell('s')} | {cell('z,s')} | {cell('observations')} | "
-                  + (f"{np.mean(corr):.2f} |" if corr else "- |"))
+            label = f"{q} (logistic)" if "tree_scores" in mine[0][q] else q
+            rate = mine[0][q].get("event_rate", {}).get("test")  # F1 of always "event": 2 rate / (1 + rate)
+            print(f"| {kind} | {label} | {cell(first)} | {cell('s')} | {cell('z,s')} | {cell('observations')} | "
+                  + (f"{np.mean(corr):.2f} |" if corr else f"event rate {rate:.3f} |" if rate is not None else "- |"))
+            if "tree_scores" in mine[0][q]:
+                tree = [p[q]["tree_scores"] for p in mine]
+                print(f"| {kind} | {q} (tree) | " + " | ".join(cell(n, tree) for n in (first, "s", "z,s", "observations")) + " | - |")
 
 
 def table21(runs: dict, kinds, env: str) -> None:
