@@ -36,6 +36,16 @@ def test_spaces_and_infos():
             assert np.hypot(*(u.p[2 * i:2 * i + 2] - u.p[2 * j:2 * j + 2])) >= 2 * R
 
 
+def test_gymnasium_check_env_passes_without_warnings():
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(MazeEnv(), skip_render_check=True)
+
+
 def test_determinism_by_seed():
     def run(seed, **kw):
         env = MazeEnv(**kw)
