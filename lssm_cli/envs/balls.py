@@ -17,8 +17,9 @@ Euler steps of h = dt / substeps, each followed by the collisions, in this order
   into the wall loses its normal component times (1 + e): v <- v - (1 + e) (v . n) n.
 
 No ball moves more than ``max_speed`` h per substep, and a ball pushed by another moves at
-most as far again, so a ball whose path per substep is below r (``BallsEnv`` checks it) is
-caught by the wall it reaches before its centre can cross it.
+most as far again, so with 2 ``max_speed`` h < r (``BallsEnv`` checks it where there are
+inner walls or several balls) a ball is caught by the wall it reaches before its centre can
+cross it.
 """
 
 from __future__ import annotations
