@@ -10,7 +10,8 @@ with the region chosen by the x coordinate before the step: x < -1/3 high fricti
 (c = 4 /s, so a coasting velocity loses 20% per step: v <- (1 - dt c) v), -1/3 <= x < 1/3 low friction
 (c = 0.2 /s), x >= 1/3 a spring field towards p_0 = (2/3, 0) (k = 20 /s^2, a period of
 1.4 s, and c = 0.2 /s). A step that leaves the box is reflected back in, its velocity
-component reversed (restitution 1; ``envs.balls``, the maze's physics with one ball of radius 0). Start: position and velocity uniform in [-1, 1]^2.
+component reversed (restitution 1; ``envs.balls``, the maze's physics with one ball of
+radius 0). Start: position and velocity uniform in [-1, 1]^2.
 
 Observations: the position only. ``infos`` of every step hold what they hide:
 ``velocity_x``, ``velocity_y`` (m/s), ``region`` (0 high friction, 1 low friction, 2
