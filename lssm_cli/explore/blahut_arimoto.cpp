@@ -7,18 +7,23 @@
 //                         the solver's padded rows and solved (what an EG step needs).
 //
 // Each problem runs on its own with the numpy version's stopping rule, so a batch gives the
-// numbers of solving one problem at a time. One iteration is one pass over the channel's
-// rows in blocks of W rows: the block's D_i = KL(c_i || r) (W dot products with ln r, summed
-// across lanes by one transpose), q'_i = q_i exp(D_i) and their shares q'_i c_i of the next
-// marginal, held in registers; q and r are normalised by Z = sum_i q'_i after the pass (numpy
-// normalises q first, then multiplies: the values agree to rounding, about 1e-15). Rows are
-// padded with zeros to whole vectors of W doubles (a zero column or a row with q_i = 0 adds
-// exact zeros) in 64-byte aligned buffers. exp and log are glibc's vector versions (libmvec,
-// -fopenmp-simd). The code is compiled for AVX-512 (W = 8), AVX2 and plain x86-64 (W = 4),
-// picked by the CPU at run time; where a row is at most 8 AVX-512 vectors (S <= 64) or 4 AVX2
-// ones (S <= 16) its length is a compile-time constant, so the accumulators stay in registers. Channels are built as
-// products with each candidate's (S, A S) transition matrix, summed over the middle state in
-// order (numpy's BLAS may block that sum: values agree to rounding). Build: native.py.
+// numbers of solving one problem at a time. For the iterations the channel is stored by blocks
+// of W rows, column by column (one vector per column, lane r holding row r of the block), so no
+// column padding enters them and every product is a whole-vector multiply-add: the block's
+// D_i = KL(c_i || r) as -H(c_i) - sum_j c_ij ln r_j (ln r_j broadcast), q'_i = q_i exp(D_i), and
+// the next marginal's lane-wise partial sums of q'_i c_ij, added across lanes once an iteration.
+// kG blocks go together (their exps are independent chains; their columns are read a second
+// time while still in L1). q and r are normalised by Z = sum_i q'_i after the pass (numpy
+// normalises q first, then multiplies: the values agree to rounding, about 1e-15). Zero rows pad
+// the inputs to whole groups of blocks (a zero row with q_i = 0 adds exact zeros); buffers are
+// 64-byte aligned. exp and log are inline vector code (vexp, vlog: within 2 and 1 ulp of glibc's;
+// a library call would cost every live vector register). The code is compiled for AVX-512
+// (W = 8), AVX2 and plain x86-64 (W = 4), picked by the CPU at run time. Channels are built row
+// by row, padded to whole vectors, as products with each candidate's (S, A S) transition matrix,
+// summed over the middle state in order (numpy's BLAS may block that sum: values agree to
+// rounding); where a row is at most 8 AVX-512 vectors (S <= 64) or 4 AVX2 ones (S <= 16) its
+// length is a compile-time constant, so the build's accumulators stay in registers. Build:
+// native.py.
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -26,12 +31,6 @@
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && defined(__linux__)
 #define LSSM_X86_LEVELS 1
-extern "C" {  // libmvec's vector exp and log where a loop vectorises (linked with -lmvec)
-#pragma omp declare simd notinbranch
-double exp(double);
-#pragma omp declare simd notinbranch
-double log(double);
-}
 #endif
 
 namespace {
@@ -52,17 +51,9 @@ inline double* zeroed(std::vector<double>& v, int64_t n) {
 }
 
 struct Work {
-    std::vector<double> c, lr, neg_h, q, qn, ra, tmp, model, rows, stage0, stage1;
+    std::vector<double> c, lr, neg_h, q, qn, bc, acc, model, rows, stage0, stage1;
     std::vector<const double*> rowp;
 };
-
-// ln of the marginal, r_j floored where a column has zeros (and in the padding)
-__attribute__((always_inline)) inline void log_marginal(double* __restrict r, int64_t m) {
-    for (int64_t j = 0; j < m; ++j)
-        if (r[j] < kTiny) r[j] = kTiny;
-#pragma omp simd
-    for (int64_t j = 0; j < m; ++j) r[j] = log(r[j]);
-}
 
 // lane r of the result: the sum of the lanes of a[r]
 template <int W, typename V>
@@ -92,90 +83,158 @@ __attribute__((always_inline)) inline double hsum(const V& a) {
     return s;
 }
 
-// Problems with n inputs and m outputs, rows of MV vectors (MV = 0: the runtime mv).
-template <int W, int MV>
+// exp of each lane: 2^k e^r
+// with k = round(x / ln 2), r = x - k ln 2 (Cody-Waite: exact), e^r by its Taylor series to
+// r^13 (|r| <= ln 2 / 2: truncation below 1e-17 relative), 2^k put into the exponent bits.
+// Within a few ulp of glibc's exp on the |x| <= 700 it is used for (D_i is in [0, 691]).
+template <int W, typename V>
+__attribute__((always_inline)) inline V vexp(V x) {
+    typedef typename Block<W>::mask M;
+    const V lo = V{} - 700.0, hi = V{} + 700.0;
+    x = x < lo ? lo : x;
+    x = x > hi ? hi : x;
+    const V shifter = V{} + 0x1.8p52;
+    const V t = x * 1.4426950408889634 + shifter;  // k in the low mantissa bits
+    const V k = t - shifter;
+    V r = x - k * 0x1.62e42fee00000p-1;
+    r = r - k * 0x1.a39ef35793c76p-33;
+    // Estrin's scheme (a short dependency chain): c_i = 1 / i!
+    const V r2 = r * r, r4 = r2 * r2, r8 = r4 * r4;
+    const V p01 = r + 1.0, p23 = r * (1.0 / 6.0) + 0.5, p45 = r * (1.0 / 120.0) + 1.0 / 24.0;
+    const V p67 = r * (1.0 / 5040.0) + 1.0 / 720.0, p89 = r * (1.0 / 362880.0) + 1.0 / 40320.0;
+    const V p1011 = r * (1.0 / 39916800.0) + 1.0 / 3628800.0, p1213 = r * (1.0 / 6227020800.0) + 1.0 / 479001600.0;
+    const V q0 = p23 * r2 + p01, q1 = p67 * r2 + p45, q2 = p1011 * r2 + p89;
+    const V o0 = q1 * r4 + q0, o1 = p1213 * r4 + q2;
+    const V p = o1 * r8 + o0;
+    const M bits = ((M)t - (M)shifter + 1023) << 52;
+    return p * (V)bits;
+}
+
+// ln of each lane for normal positive x (fdlibm's log: x = 2^k m, m in [sqrt(2)/2, sqrt(2)),
+// f = m - 1, s = f / (2 + f), ln(1 + f) = f - f^2/2 + s (f^2/2 + R(s^2)); under 1 ulp there)
+template <int W, typename V>
+__attribute__((always_inline)) inline V vlog(V x) {
+    typedef typename Block<W>::mask M;
+    const M bits = (M)x;
+    V m = (V)((bits & 0x000fffffffffffffLL) | 0x3ff0000000000000LL);
+    V dk = (V)((bits >> 52) | 0x4330000000000000LL) - (0x1.0p52 + 1023.0);
+    const M big = m > 1.4142135623730951;
+    m = big ? m * 0.5 : m;
+    dk = big ? dk + 1.0 : dk;
+    const V f = m - 1.0, s = f / (f + 2.0), z = s * s, w = z * z;
+    const V t1 = w * ((w * 1.531383769920937332e-01 + 2.222219843214978396e-01) * w + 3.999999999940941908e-01);
+    const V t2 = z * (((w * 1.479819860511658591e-01 + 1.818357216161805012e-01) * w + 2.857142874366239149e-01) * w + 6.666666666666735130e-01);
+    const V hfsq = 0.5 * f * f;
+    return dk * 6.93147180369123816490e-01 - ((hfsq - (s * (hfsq + (t1 + t2)) + dk * 1.90821492927058770002e-10)) - f);
+}
+
+// ln of the marginal, r_j floored where a column has zeros (and in the padding); m whole vectors
+template <int W>
+__attribute__((always_inline)) inline void log_marginal(double* __restrict r, int64_t m) {
+    typedef typename Block<W>::type V;
+    V* rv = reinterpret_cast<V*>(r);
+    const V tiny = V{} + kTiny;
+    for (int64_t v = 0; v < m / W; ++v) rv[v] = vlog<W>(rv[v] < tiny ? tiny : rv[v]);
+}
+
+// Problems with n inputs and m outputs. Rows are built padded to NV vectors (NV = 0: the
+// runtime nv), then packed by block for the iterations (pack).
+template <int W, int NV>
 struct Solver {
     typedef typename Block<W>::type V;
     static constexpr int64_t kW = W;
-    int64_t n, m, mv, ld, nb;
-    double *c, *lr, *neg_h, *q, *qn, *tmp;
-    V* ra;
+    static constexpr int64_t kG = 4;  // blocks whose exps are taken together (independent chains)
+    int64_t n, m, nv, ld, nb, nbp;
+    double *c, *lr, *neg_h, *q, *qn, *bc, *accb;
 
     __attribute__((always_inline)) Solver(int64_t n_, int64_t m_, Work& w)
-        : n(n_), m(m_), mv(MV > 0 ? MV : (m_ + kW - 1) / kW), ld(mv * kW), nb((n_ + kW - 1) / kW) {
+        : n(n_), m(m_), nv(NV > 0 ? NV : (m_ + kW - 1) / kW), ld(nv * kW), nb((n_ + kW - 1) / kW),
+          nbp((nb + kG - 1) / kG * kG) {
         c = zeroed(w.c, nb * kW * ld);
         lr = zeroed(w.lr, ld);
-        neg_h = zeroed(w.neg_h, nb * kW);
-        q = zeroed(w.q, nb * kW);
-        qn = zeroed(w.qn, nb * kW);
-        tmp = zeroed(w.tmp, ld);
-        ra = reinterpret_cast<V*>(zeroed(w.ra, 2 * ld));
+        neg_h = zeroed(w.neg_h, nbp * kW);
+        q = zeroed(w.q, nbp * kW);
+        qn = zeroed(w.qn, nbp * kW);
+        bc = zeroed(w.bc, nbp * m * kW);
+        accb = zeroed(w.acc, ld * kW);
     }
-    __attribute__((always_inline)) int64_t blocks() const { return MV > 0 ? MV : mv; }
+    __attribute__((always_inline)) int64_t blocks() const { return NV > 0 ? NV : nv; }
     __attribute__((always_inline)) double* row(int64_t i) { return c + i * ld; }
 
-    // -sum_j c_ij ln c_ij of rows 0..n-1 (0 ln 0 = 0); call once the rows are in place
+    // -sum_j c_ij ln c_ij of every row (0 ln 0 = 0), W rows at once; call after pack
     __attribute__((always_inline)) void entropies() {
+        const V* cp = reinterpret_cast<const V*>(bc);
+        V* hv = reinterpret_cast<V*>(neg_h);
+        const V tiny = V{} + kTiny;
+        for (int64_t b = 0; b < nbp; ++b) {
+            V h = V{};
+            for (int64_t j = 0; j < m; ++j) {
+                const V cj = cp[b * m + j];
+                const V l = vlog<W>(cj > tiny ? cj : tiny);
+                h += cj > 0.0 ? cj * l : V{};
+            }
+            hv[b] = h;
+        }
+    }
+
+    // the padded rows by block of W rows, column by column: (nbp, m, W), lane r = row r of the
+    // block (zero rows pad n to nbp blocks, a multiple of kG)
+    __attribute__((always_inline)) void pack() {
         for (int64_t i = 0; i < n; ++i) {
-            const double* ci = row(i);
-            for (int64_t j = 0; j < ld; ++j) tmp[j] = ci[j] > kTiny ? ci[j] : kTiny;
-#pragma omp simd
-            for (int64_t j = 0; j < ld; ++j) tmp[j] = log(tmp[j]);
-            double h = 0.0;
-            for (int64_t j = 0; j < m; ++j) h += ci[j] > 0.0 ? ci[j] * tmp[j] : 0.0;
-            neg_h[i] = h;
+            const double* ri = row(i);
+            double* dst = bc + (i / kW) * m * kW + i % kW;
+            for (int64_t j = 0; j < m; ++j) dst[j * kW] = ri[j];
         }
     }
 
     // q_io (n): the start distribution on entry, the source at the stopping iteration on exit
     __attribute__((always_inline)) void solve(double tol, int64_t max_iter, double* q_io, double* capacity,
                                               int64_t* iterations) {
-        const int64_t k = blocks();
-        const V* __restrict cp = reinterpret_cast<const V*>(c);
-        V* __restrict lrv = reinterpret_cast<V*>(lr);
+        const int64_t mp = (m + kW - 1) / kW * kW;  // columns of acc, a whole number of vectors
+        const V* __restrict cp = reinterpret_cast<const V*>(bc);
+        V* __restrict acc = reinterpret_cast<V*>(accb);
         V* __restrict qv = reinterpret_cast<V*>(q);
         V* __restrict qnv = reinterpret_cast<V*>(qn);
+        V* __restrict lrv = reinterpret_cast<V*>(lr);
         const V* __restrict hv = reinterpret_cast<const V*>(neg_h);
+        const V* cr = reinterpret_cast<const V*>(c);
         for (int64_t i = 0; i < n; ++i) q[i] = q_io[i];
         for (int64_t i = 0; i < n; ++i)  // r = q c
-            for (int64_t v = 0; v < k; ++v) lrv[v] += q[i] * cp[i * k + v];
-        log_marginal(lr, ld);
+            for (int64_t v = 0; v < nv; ++v) lrv[v] += q[i] * cr[i * nv + v];
+        log_marginal<W>(lr, ld);
         double prev = 0.0;
         for (int64_t it = 0;; ++it) {
             V est = V{}, zs = V{};
-            V regs[MV > 0 ? 2 * MV : 1], lrr[MV > 0 ? MV : 1];
-            V* __restrict acc2 = MV > 0 ? regs : ra;
-            for (int64_t v = 0; v < 2 * k; ++v) acc2[v] = V{};
-            if constexpr (MV > 0)
-                for (int v = 0; v < MV; ++v) lrr[v] = lrv[v];
-            const V* lrs = MV > 0 ? lrr : lrv;
-            for (int64_t b = 0; b < nb; ++b) {
-                const V* blk = cp + b * kW * k;
-                V dot[W];
-                for (int r = 0; r < W; ++r) {
-                    const V* ci = blk + r * k;
-                    V a = ci[0] * lrs[0];
-                    for (int64_t v = 1; v < k; ++v) a += ci[v] * lrs[v];
-                    dot[r] = a;
-                }
-                const V d = hv[b] - transpose_sum<W>(dot);  // D_i = KL(c_i || r) >= 0
-                est += qv[b] * d;                         // I(q) = sum_i q_i D_i
-                // r >= q_i c_i gives D_i <= -ln q_i, so q_i exp(D_i) <= 1 never overflows
-                double e[W];
-#pragma omp simd
-                for (int r = 0; r < W; ++r) e[r] = exp(d[r]);
-                V qb = qv[b];
-                for (int r = 0; r < W; ++r) qb[r] *= e[r];
-                qnv[b] = qb;
-                zs += qb;
-                for (int r = 0; r < W; r += 2) {
-                    const V* c0 = blk + r * k;
-                    const V* c1 = c0 + k;
-                    const double q0 = qb[r], q1 = qb[r + 1];
-                    for (int64_t v = 0; v < k; ++v) {
-                        acc2[v] += q0 * c0[v];
-                        acc2[k + v] += q1 * c1[v];
+            for (int64_t j = 0; j < m; ++j) acc[j] = V{};
+            for (int64_t b0 = 0; b0 < nbp; b0 += kG) {
+                const V* blk = cp + b0 * m;
+                V p0[kG], p1[kG], d[kG];
+                for (int g = 0; g < kG; ++g) p0[g] = p1[g] = V{};
+                int64_t j = 0;
+                for (; j + 1 < m; j += 2) {  // D_i's dot products, lane by lane (two partial sums)
+                    const double l0 = lr[j], l1 = lr[j + 1];
+                    for (int g = 0; g < kG; ++g) {
+                        p0[g] += blk[g * m + j] * l0;
+                        p1[g] += blk[g * m + j + 1] * l1;
                     }
+                }
+                if (j < m)
+                    for (int g = 0; g < kG; ++g) p0[g] += blk[g * m + j] * lr[j];
+                for (int g = 0; g < kG; ++g) {
+                    d[g] = hv[b0 + g] - (p0[g] + p1[g]);  // D_i = KL(c_i || r) >= 0
+                    est += qv[b0 + g] * d[g];              // I(q) = sum_i q_i D_i
+                }
+                // r >= q_i c_i gives D_i <= -ln q_i, so q_i exp(D_i) <= 1 never overflows
+                V qb[kG];
+                for (int g = 0; g < kG; ++g) {
+                    qb[g] = qv[b0 + g] * vexp<W>(d[g]);
+                    qnv[b0 + g] = qb[g];
+                    zs += qb[g];
+                }
+                for (j = 0; j < m; ++j) {  // the next marginal, lane by lane
+                    V t = acc[j];
+                    for (int g = 0; g < kG; ++g) t += qb[g] * blk[g * m + j];
+                    acc[j] = t;
                 }
             }
             const double estv = hsum<W>(est);
@@ -187,9 +246,9 @@ struct Solver {
             }
             prev = estv;
             const double iz = 1.0 / hsum<W>(zs);
-            for (int64_t b = 0; b < nb; ++b) qv[b] = qnv[b] * iz;
-            for (int64_t v = 0; v < k; ++v) lrv[v] = (acc2[v] + acc2[k + v]) * iz;
-            log_marginal(lr, ld);
+            for (int64_t b = 0; b < nbp; ++b) qv[b] = qnv[b] * iz;
+            for (int64_t j0 = 0; j0 < mp; j0 += kW) lrv[j0 / kW] = transpose_sum<W>(acc + j0) * iz;
+            log_marginal<W>(lr, ld);
         }
     }
 };
@@ -281,6 +340,7 @@ __attribute__((always_inline)) inline void run(const Call& call, Work& w) {
             continue;
         }
         std::memset(sv.lr, 0, sv.ld * sizeof(double));
+        sv.pack();
         sv.entropies();
         sv.solve(call.tol, call.max_iter, call.source + k * call.n, call.capacity + k, call.iterations + k);
     }
@@ -290,7 +350,7 @@ __attribute__((always_inline)) inline void run(const Call& call, Work& w) {
 // 16 with AVX2), else the runtime length
 template <int W, int MAX>
 __attribute__((always_inline)) inline void run_any(const Call& call) {
-    Work w;
+    static thread_local Work w;  // buffers kept between calls (no allocation, no page faults)
     const int64_t mv = (call.m + W - 1) / W;
     if constexpr (MAX >= 8) {
         switch (mv) {

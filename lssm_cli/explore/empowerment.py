@@ -217,14 +217,15 @@ def candidate_empowerment(
     p = np.ascontiguousarray(predictive, dtype=np.float64)
     s_n, a_n, _ = p.shape
     st, rw, nr = _candidates(p, states, rows, new_rows, horizon)
-    lib = _native.library() if native and max_iter >= 1 else None
-    if lib is None:
+    fn = _native.raw_empowerment() if native and max_iter >= 1 else None
+    if fn is None:
         return blahut_arimoto(t_step_channels(p, st, horizon, rw, nr), tol, max_iter, init=init, native=native)
     k, n = len(st), a_n**horizon
     q = _start(init, (k,), n)
     capacity, iterations = np.empty(k), np.zeros(k, dtype=np.int64)
-    if k:
-        lib.lssm_empowerment(p, s_n, a_n, horizon, st, k, rw, rw.shape[1], nr, tol, max_iter, q, capacity, iterations)
+    if k:  # every array is C-contiguous float64 / int64 here (_candidates, _start), so addresses suffice
+        fn(p.ctypes.data, s_n, a_n, horizon, st.ctypes.data, k, rw.ctypes.data, rw.shape[1], nr.ctypes.data, tol,
+           max_iter, q.ctypes.data, capacity.ctypes.data, iterations.ctypes.data)
     return BAResult(capacity, q, iterations)
 
 

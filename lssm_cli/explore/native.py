@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import ctypes
 import os
-import platform
 import warnings
 from pathlib import Path
 
@@ -29,21 +28,16 @@ _F64 = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
 _I64 = np.ctypeslib.ndpointer(np.int64, flags="C_CONTIGUOUS")
 
 
-FLAGS = ["-O3", "-std=c++17", "-fPIC", "-shared", "-fopenmp-simd", "-Wno-psabi"]
-
-
-def _libs() -> list[str]:
-    """glibc's vector maths (libmvec) where the source uses it (x86-64 Linux)."""
-    return ["-lmvec"] if platform.machine() == "x86_64" and platform.system() == "Linux" else []
+FLAGS = ["-O3", "-std=c++17", "-fPIC", "-shared", "-Wno-psabi"]
 
 
 def _library_path() -> Path:
-    key = native.library_key(SOURCE.read_bytes(), native.compiler_version(native.compiler()).encode(), " ".join(FLAGS + _libs()).encode())
+    key = native.library_key(SOURCE.read_bytes(), native.compiler_version(native.compiler()).encode(), " ".join(FLAGS).encode())
     return native.cache_dir() / f"lssm_ba_{key}.so"
 
 
 def _compile(out: Path) -> None:
-    native.run_compiler([native.compiler(), *FLAGS, str(SOURCE), "-o", str(out), *_libs()], SOURCE.name)
+    native.run_compiler([native.compiler(), *FLAGS, str(SOURCE), "-o", str(out)], SOURCE.name)
 
 
 def library():
@@ -64,12 +58,23 @@ def library():
                 fn = getattr(lib, name)
                 fn.restype, fn.argtypes = None, args
             lib.lssm_force_level.restype, lib.lssm_force_level.argtypes = ctypes.c_int, [ctypes.c_int]
+            raw = lib["lssm_empowerment"]  # a second handle taking addresses: no per-call array checks
+            vp = ctypes.c_void_p
+            raw.restype, raw.argtypes = None, [vp, i64, i64, i64, vp, i64, vp, i64, vp, f64, i64, vp, vp, vp]
+            _loaded["raw_empowerment"] = raw
         except (RuntimeError, OSError) as e:
             warnings.warn(f"lssm: native Blahut-Arimoto loop unavailable ({e}); exploration uses the numpy loop "
                           "(same results, slower). LSSM_NATIVE=0 silences this.", stacklevel=2)
             lib = None
     _loaded["lib"] = lib
     return lib
+
+
+def raw_empowerment():
+    """``lssm_empowerment`` taking array addresses (``a.ctypes.data``) instead of checked arrays,
+    or None (see ``library``): for callers that have already made every array C-contiguous of
+    the right dtype (``empowerment.candidate_empowerment``); about 25 us less a call."""
+    return _loaded.get("raw_empowerment") if library() is not None else None
 
 
 def kernel():

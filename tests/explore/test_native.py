@@ -199,3 +199,41 @@ def test_candidates_out_of_range_are_refused_before_the_compiled_step_indexes_th
     bad[1, 0] = [3, 5]  # action 5 of 3
     with pytest.raises(IndexError):
         candidate_empowerment(pred, states, 2, bad, new, native=use_native)
+
+
+def _learned_room(steps=20_000, seed=3):
+    """Counts of a sharp model of the 7x7 room (random transitions, about 80 per (s, a)): the
+    late-run regime, where Blahut-Arimoto runs hundreds of iterations and many q_i underflow."""
+    world = load_grid(GRIDS / "empty-room.txt")
+    rng = np.random.default_rng(seed)
+    s, a = rng.integers(world.num_states, size=steps), rng.integers(world.num_actions, size=steps)
+    counts = np.zeros((world.num_states, world.num_actions, world.num_states), dtype=np.int64)
+    np.add.at(counts, (s, a, world.successor[s, a]), 1)
+    return world, counts
+
+
+@needs_compiler
+def test_compiled_loop_equals_numpy_on_a_sharp_model():
+    world, counts = _learned_room()
+    m = DirichletModel(world.num_states, world.num_actions, counts=counts)
+    c = t_step_channels(m.predictive, np.array([0, 8, 24, 48]), 3)
+    ref, nat = blahut_arimoto(c, native=False), blahut_arimoto(c)
+    assert ref.iterations.min() > 100  # the regime of a long run's later steps
+    np.testing.assert_array_equal(nat.iterations, ref.iterations)
+    np.testing.assert_allclose(nat.capacity, ref.capacity, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(nat.source, ref.source, rtol=0, atol=1e-13)
+
+
+@needs_compiler
+def test_explore_from_a_learned_model_chooses_the_same_actions_with_either_loop(monkeypatch):
+    world, counts = _learned_room()
+    runs = []
+    for use_native in (True, False):
+        monkeypatch.setenv("LSSM_NATIVE", "1" if use_native else "0")
+        monkeypatch.setattr(native, "_loaded", {})
+        run = ExplorationRun(world, ExploreConfig(criterion="eg", horizon=3, steps=30, seed=1))
+        run.model.set_counts(counts)
+        run.advance()
+        runs.append(run)
+    np.testing.assert_array_equal(runs[0].actions, runs[1].actions)
+    np.testing.assert_allclose(runs[0].scores, runs[1].scores, rtol=0, atol=1e-12)
