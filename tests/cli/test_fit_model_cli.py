@@ -287,8 +287,10 @@ def test_damaged_checkpoints_fail_in_one_line(tmp_path, dataset):
 def test_the_first_use_build_is_announced_and_kept_out_of_the_rate(tmp_path, dataset, monkeypatch):
     from lssm_cli.models import native
 
+    build_s = 3.0  # well above what 4 small steps take on a loaded 2-core machine (1.7 s at load 7)
+
     def slow_failing_compile(out):
-        time.sleep(1.0)
+        time.sleep(build_s)
         raise RuntimeError("no compiler in this test")
 
     monkeypatch.setattr(native, "_loaded", {})  # as in a fresh process
@@ -298,7 +300,7 @@ def test_the_first_use_build_is_announced_and_kept_out_of_the_rate(tmp_path, dat
         r = invoke("fit-model", dataset, "--out", tmp_path / "m.ckpt", "--steps", 4, "--json")
     assert r.exit_code == 0, r.output
     assert native.BUILD_MESSAGE in " ".join(r.stderr.split())  # said off a terminal too
-    assert json.loads(r.stdout)["seconds"] < 1.0  # 4 small steps; the 1 s build is not in them
+    assert json.loads(r.stdout)["seconds"] < build_s  # 4 small steps; the build is not in them
 
 
 def test_resume_print_config_shows_the_checkpoints_config(tmp_path, dataset):
