@@ -40,6 +40,14 @@ validation split), ridge R² of the angular velocity and of the mass, length and
 from each part of the state and from the observations, and the best correlation of a
 dimension of s with each parameter; from step 10 on.
 
+``--adaptation`` (figure 2.9, ``evaluate.adaptation``): instead of Table 2.2, ``--eval-episodes``
+fresh episodes of 150 steps (seed 2) changed once after 50 steps, and their controls: the
+same seeds (start state, actions) with the new physics from the start, no change; each model (checkpoints in ``DIR`` reused, else
+trained as above) filters every whole episode and predicts 1 and 10 steps open loop from
+every filter step (20 rollouts); RMSE over the launch step's offset from the change, the
+static baseline's too, and the recovery: the first offset from which the error stays
+within 20% of the control's. Writes ``DIR/[TAG-]ENV-PRESET-adaptation.json`` and ``.png``.
+
 Writes ``DIR/[TAG-]ENV-PRESET-results.json`` (datasets ``ENV-train.h5``, ``ENV-eval.h5`` and checkpoints keyed by env and preset too, so runs of other envs or presets into one folder reuse nothing of each other) and prints the tables in markdown.
 """
 
@@ -50,6 +58,7 @@ import json
 import time
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 import torch
 
@@ -57,7 +66,14 @@ from lssm_cli.control.runtime import make_collection_policy
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.data.store import DatasetWriter
 from lssm_cli.envs import default_robot_config, make_env, resolve_env_id
-from lssm_cli.evaluate.model_eval import evaluate_model
+from lssm_cli.evaluate.adaptation import (
+    TOL,
+    adaptation_curves,
+    adaptation_summary,
+    change_steps,
+)
+from lssm_cli.evaluate.adaptation_plots import plot_adaptation
+from lssm_cli.evaluate.model_eval import evaluate_model, prediction_examples
 from lssm_cli.evaluate.probes import probe_model
 from lssm_cli.models import model_class
 from lssm_cli.models.train import FitConfig, fit, load_model
@@ -89,11 +105,13 @@ DERIVED = {"spring": ("region", 2), "high_friction": ("region", 0)}
 """Probe keys made from a recorded one: (key, value) -> the flag key == value."""
 
 
-def record(path: Path, env_name: str, episodes: int, seed: int, **env_kwargs) -> None:
+def record(path: Path, env_name: str, episodes: int, seed: int, options=None, **env_kwargs) -> None:
     """``episodes`` episodes of ``env_name`` built with ``env_kwargs`` under its exploration
-    (``ENVS``), seeded as ``lssm collect --seed`` seeds them."""
+    (``ENVS``), seeded as ``lssm collect --seed`` seeds them; ``options``: each episode's reset options."""
     robot = default_robot_config(env_name)
     env = make_env(env_name, **env_kwargs)
+    if options is not None:
+        env = ResetOptions(env, options)
     explore = ENVS[env_name][1]
     policy = make_collection_policy(explore, robot, {})
     with DatasetWriter(path, robot_config=robot, env_id=resolve_env_id(env_name), policy=explore, seed=seed,
@@ -101,6 +119,17 @@ def record(path: Path, env_name: str, episodes: int, seed: int, **env_kwargs) ->
         for i in range(episodes):
             w.add(run_episode(env, policy, *episode_seeds(seed, i)))
     env.close()
+
+
+class ResetOptions(gymnasium.Wrapper):
+    """Resets ``env`` with the next of ``options`` each time."""
+
+    def __init__(self, env, options):
+        super().__init__(env)
+        self.options = list(options)
+
+    def reset(self, *, seed=None, options=None):
+        return self.env.reset(seed=seed, options=self.options.pop(0))
 
 
 def probes(ckpt: Path, data: Path, keys) -> dict:
@@ -126,7 +155,10 @@ def main() -> None:
     ap.add_argument("--params", default="{}", help="JSON of model hyperparameters (those a model has)")
     ap.add_argument("--tag", default="", help="prefix of checkpoints and results (an ablation)")
     ap.add_argument("--out", type=Path, default=Path("chapter2-bench"))
+    ap.add_argument("--adaptation", action="store_true", help="figure 2.9's adaptation protocol instead of Table 2.2")
     args = ap.parse_args()
+    if args.adaptation and args.env not in ADAPT_ENVS:
+        ap.error(f"--adaptation needs a time-varying env: {', '.join(ADAPT_ENVS)}")
     keys, _, filter_steps, eval_steps, eval_kwargs, episodes, episode_steps = ENVS[args.env]
     overrides, tag = json.loads(args.params), f"{args.tag}-" if args.tag else ""
     torch.set_num_threads(1)
@@ -135,6 +167,8 @@ def main() -> None:
     t0 = time.perf_counter()
     if not train.exists():
         record(train, args.env, args.episodes or episodes, 0, episode_steps=args.episode_steps or episode_steps)
+    if args.adaptation:
+        return adaptation(args, train, tag, overrides)
     if not evaluation.exists():
         record(evaluation, args.env, args.eval_episodes, 1, episode_steps=eval_steps, **eval_kwargs)
     print(f"data: {time.perf_counter() - t0:.0f} s")
@@ -142,13 +176,8 @@ def main() -> None:
     results: dict = {"settings": {k: str(v) for k, v in vars(args).items()}, "train": TRAIN, "runs": {}}
     for kind in args.models.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
-            ckpt = args.out / f"{tag}{args.env}-{args.preset}-{kind}-{seed}.ckpt"  # reused only for the same env and preset
             t1 = time.perf_counter()
-            fields = model_class(kind).Params.model_fields
-            params = {k: v for k, v in overrides.items() if k in fields}
-            if not ckpt.exists():
-                fit([train], ckpt, FitConfig(model=kind, preset=args.preset, params=params, train=TRAIN), steps=args.steps,
-                    seed=seed)
+            ckpt, params = trained(args, kind, seed, train, tag, overrides)
             fit_s = time.perf_counter() - t1
             model, _ = load_model(ckpt)
             m = evaluate_model(model, eval_data, filter_steps=filter_steps, horizons=HORIZONS, samples=20, seed=0,
@@ -163,6 +192,94 @@ def main() -> None:
                   f"fit {fit_s:.0f} s", flush=True)
             (args.out / f"{tag}{args.env}-{args.preset}-results.json").write_text(json.dumps(results, indent=2))
     report(results, args.models.split(","), keys, args.env)
+
+
+def trained(args, kind: str, seed: int, train: Path, tag: str, overrides: dict) -> tuple[Path, dict]:
+    """The checkpoint of ``kind`` and ``seed`` in ``args.out`` (trained now if absent; keyed by
+    env and preset, so runs of others reuse nothing of it) and the overrides it takes."""
+    ckpt = args.out / f"{tag}{args.env}-{args.preset}-{kind}-{seed}.ckpt"
+    fields = model_class(kind).Params.model_fields
+    params = {k: v for k, v in overrides.items() if k in fields}
+    if not ckpt.exists():
+        fit([train], ckpt, FitConfig(model=kind, preset=args.preset, params=params, train=TRAIN), steps=args.steps, seed=seed)
+    return ckpt, params
+
+
+ADAPT = {"steps": 150, "change_at": CHANGE_AT, "before": 40, "horizons": (1, 10), "samples": 20, "seed": 2,
+         "figure_filter": 80, "figure_predict": 40}
+"""The adaptation protocol's episodes (length, change step, seed), window and figure."""
+ADAPT_ENVS = {"pendulum-tv": ("mass", "length", "damping"), "reacher-tv": ("mass_scale",),
+              "cheetah-tv": ("mass_scale", "damping_scale", "stiffness_scale")}
+"""The time-varying envs and the recorded parameters whose change is t_c."""
+
+
+def adaptation(args, train: Path, tag: str, overrides: dict) -> None:
+    """Figure 2.9's protocol (module doc): curves and recovery per model and seed, a table and a figure."""
+    data, keys = {}, ADAPT_ENVS[args.env]
+    for part in ("change", "control"):  # the control: the same seeds with the new physics from the start
+        path = args.out / f"{args.env}-adapt-{part}.h5"
+        if not path.exists():
+            new = None if part == "change" else [{"parameters": {k: float(ep.infos[k][-1]) for k in keys}}
+                                                 for ep in data["change"].raw]
+            record(path, args.env, args.eval_episodes, ADAPT["seed"], options=new, episode_steps=ADAPT["steps"],
+                   change_prob=0.0, change_at=ADAPT["change_at"] if part == "change" else None)
+        data[part] = Sequences.from_datasets([path], keep_raw=True)
+    steps = change_steps(data["change"].raw, keys)
+    if set(steps) != {ADAPT["change_at"]} or set(change_steps(data["control"].raw, keys)) != {None}:
+        raise SystemExit(f"{args.env}: the adaptation episodes do not change once at step {ADAPT['change_at']}")
+    kinds, out, rows = args.models.split(","), {"settings": {k: str(v) for k, v in vars(args).items()}, "protocol": ADAPT,
+                                                "tol": TOL, "runs": {}}, []
+    for kind in kinds:
+        runs = []
+        for seed in (int(s) for s in args.seeds.split(",")):
+            t1 = time.perf_counter()
+            model, _ = load_model(trained(args, kind, seed, train, tag, overrides)[0])
+            t2 = time.perf_counter()
+            curves = adaptation_curves(model, data["change"], steps, control=data["control"], horizons=ADAPT["horizons"],
+                                       before=ADAPT["before"], samples=ADAPT["samples"], seed=0)
+            runs.append(curves)
+            out["runs"][f"{kind}-{seed}"] = {"curves": curves, "summary": adaptation_summary(curves),
+                                            "fit_seconds": t2 - t1, "eval_seconds": time.perf_counter() - t2}
+            s = out["runs"][f"{kind}-{seed}"]["summary"]["model"]["10"]
+            print(f"{kind} seed {seed}: 10-step RMSE before {s['before']:.4f}, peak {s['peak']:.4f}, late {s['late']:.4f} "
+                  f"(control {s['late_control']:.4f}), recovery {s['recovery']}; eval {time.perf_counter() - t2:.0f} s",
+                  flush=True)
+            if seed == int(args.seeds.split(",")[0]):
+                ex = prediction_examples(model, data["change"], filter_steps=ADAPT["figure_filter"],
+                                         horizon=ADAPT["figure_predict"], windows=1)[0]
+        rows.append((kind, ex, runs))
+        (args.out / f"{tag}{args.env}-{args.preset}-adaptation.json").write_text(json.dumps(out, indent=2))
+    figure = plot_adaptation(rows, ADAPT["change_at"], args.out / f"{tag}{args.env}-{args.preset}-adaptation.png")
+    adaptation_report(out["runs"], kinds)
+    print(f"\nfigure: {figure}")
+
+
+def adaptation_report(runs: dict, kinds) -> None:
+    def cell(values, fmt=".4f"):
+        return f"{np.mean(values):{fmt}} ± {np.std(values):{fmt}}"
+
+    def steps(values):
+        got = [v for v in values if v is not None]
+        each = ", ".join("never" if v is None else str(v) for v in values)
+        return (cell(got, ".1f") if len(got) == len(values) else f"{len(got)}/{len(values)} recover") + f" ({each})"
+
+    print("\n| model | horizon | before | at change | peak (offset) | late | late, no change | recovery vs no change "
+          "(per seed) | recovery vs before |\n|---|---|---|---|---|---|---|---|---|")
+    first = next(iter(runs.values()))["summary"]
+    for kind in kinds:
+        mine = [r["summary"]["model"] for k, r in runs.items() if k.rsplit("-", 1)[0] == kind]
+        for h in mine[0]:
+            s = [m[h] for m in mine]
+            print(f"| {kind} | {h} | {cell([x['before'] for x in s])} | {cell([x['at_change'] for x in s])} | "
+                  f"{cell([x['peak'] for x in s])} ({', '.join(str(x['peak_offset']) for x in s)}) | "
+                  f"{cell([x['late'] for x in s])} | {cell([x['late_control'] for x in s])} | "
+                  f"{steps([x['recovery'] for x in s])} | {steps([x['recovery_pre'] for x in s])} |")
+    for h, s in first["static"].items():
+        print(f"| static | {h} | {s['before']:.4f} | {s['at_change']:.4f} | {s['peak']:.4f} ({s['peak_offset']}) | "
+              f"{s['late']:.4f} | {s['late_control']:.4f} | {s['recovery']} | {s['recovery_pre']} |")
+    print(f"(recovery: the first offset from the change from which the RMSE stays within {1 + first['tol']:.1f}x the "
+          f"reference to the window's end, {first['late_offsets'][1]} steps after it; late: offsets "
+          f"{first['late_offsets'][0]}..{first['late_offsets'][1]})")
 
 
 def report(results: dict, kinds, keys, env: str) -> None:

@@ -7,7 +7,8 @@ parameters at every reset, redraws them all after every step with probability
 ``change_prob`` (thesis: 0.005) or, for Table 2.2's evaluation episodes, once after
 ``change_at`` steps (with ``change_prob=0``), and reports in ``infos`` every step what the
 observations hide (``_hidden``: velocities, ...) and the parameters in force for the next
-transition. Episodes are truncated after ``episode_steps`` (thesis: 500); ``warmup_steps``
+transition; ``reset(options={"parameters": ...})`` starts with given ones (an adaptation
+protocol's control episodes). Episodes are truncated after ``episode_steps`` (thesis: 500); ``warmup_steps``
 uniform random actions after a reset randomise the start before the first observation.
 
 ``scale_physics`` writes scaled masses, damping and stiffness into a compiled model: masses
@@ -186,8 +187,10 @@ class TimeVaryingSuiteEnv(gymnasium.Env):
         self.physics.step()
 
     def reset(self, *, seed=None, options=None):
+        """``options={"parameters": {...}}`` sets those parameters after the draw (which still
+        consumes the generator: the start state and later draws are those of the plain reset)."""
         super().reset(seed=seed)
-        self.set_parameters(**self.draw_parameters())
+        self.set_parameters(**{**self.draw_parameters(), **(options or {}).get("parameters", {})})
         with self.physics.reset_context():
             self.physics.data.qvel[:] = 0.0
             self._reset_state()

@@ -152,6 +152,18 @@ def test_the_evaluation_protocol_changes_the_physics_once():
     assert len(set(masses[:50])) == 1 and len(set(masses[50:])) == 1 and masses[49] != masses[50]
 
 
+def test_reset_options_set_the_parameters_and_keep_the_start():
+    plain, given = TimeVaryingReacherEnv(change_prob=0.0), TimeVaryingReacherEnv(change_prob=0.0)
+    obs, info = plain.reset(seed=4)
+    obs2, info2 = given.reset(seed=4, options={"parameters": {"mass_scale": 3.0}})
+    assert info2["mass_scale"] == 3.0 != info["mass_scale"]
+    assert given.physics.model.body_mass[1:].sum() != pytest.approx(plain.physics.model.body_mass[1:].sum())
+    np.testing.assert_array_equal(obs["orientation"], obs2["orientation"])  # the same start state
+    for _ in range(3):
+        a, b = plain.step(np.ones(2, np.float32))[0], given.step(np.ones(2, np.float32))[0]
+    assert not np.allclose(a["orientation"], b["orientation"])  # the heavier links move differently
+
+
 def test_warmup_steps_randomise_the_start():
     still = TimeVaryingReacherEnv()
     assert still.reset(seed=0)[1]["velocity_shoulder"] == 0.0  # the suite's start is at rest
