@@ -35,6 +35,8 @@ from lssm_cli.models.base import LatentModel
 TOL = 0.2
 """Default recovery tolerance: within 20% of the reference."""
 
+_ROWS = 16384  # rollouts predicted in one batch
+
 
 def change_steps(episodes: Sequence[Episode], keys: Sequence[str]) -> list[int | None]:
     """t_c of every episode: the first step i >= 1 whose recorded parameters ``keys``
@@ -66,29 +68,41 @@ def launch_errors(model: LatentModel, data: Sequences, horizons: Sequence[int], 
     hmax, cols = max(horizons), [h - 1 for h in horizons]
     first = getattr(model.params, "init_steps", 1) - 1
     dev = _device(model)
-    mine, static = [], []
+    lengths = [len(x) for x in data.x]
+    if min(lengths) - hmax <= first:
+        raise UsageError(f"an episode of {min(lengths)} observations is too short for horizon {hmax}")
+    mine: list[np.ndarray] = [np.empty(0)] * len(data)
     was_training = model.training
     model.eval()
     try:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            for x, u in zip(data.x, data.u):
-                n = len(x) - hmax  # launches t = 0 .. T - H
-                if n <= first:
-                    raise UsageError(f"an episode of {len(x)} observations is too short for horizon {hmax}")
-                states = model.filter(torch.from_numpy(x[None, :n]).to(dev), torch.from_numpy(u[None, :n]).to(dev))[0]
-                launch = torch.arange(first, n)
-                future = torch.from_numpy(np.stack([u[t : t + hmax] for t in launch.tolist()])).to(dev)
-                mu, _ = model.predict(states[launch].repeat_interleave(samples, 0), future.repeat_interleave(samples, 0))
-                mean = mu.reshape(len(launch), samples, hmax, -1).double().mean(1).cpu().numpy()
-                truth = np.stack([x[t + 1 : t + 1 + hmax] for t in launch.tolist()]).astype(np.float64)
-                se = np.full((n, len(horizons)), np.nan)
-                se[first:] = ((mean - truth) ** 2).mean(-1)[:, cols]
-                mine.append(se)
-                xs = x.astype(np.float64)
-                static.append(np.stack([((xs[h : h + n] - xs[:n]) ** 2).mean(-1) for h in horizons], 1))
+            for length in sorted(set(lengths)):  # episodes of one length in batches of ~_ROWS rollouts
+                n = length - hmax  # launches t = 0 .. T - H
+                same = [e for e, m in enumerate(lengths) if m == length]
+                per = max(1, _ROWS // ((n - first) * samples))
+                for i in range(0, len(same), per):
+                    idx = same[i : i + per]
+                    x = np.stack([data.x[e] for e in idx])
+                    u = np.stack([data.u[e] for e in idx])
+                    states = model.filter(torch.from_numpy(x[:, :n]).to(dev), torch.from_numpy(u[:, :n]).to(dev))
+                    launch = np.arange(first, n)
+                    future = torch.from_numpy(np.stack([u[:, t : t + hmax] for t in launch], 1)).to(dev)  # (B, L, H, A)
+                    b, nl = len(idx), len(launch)
+                    start = states[:, first:n].reshape(b * nl, -1).repeat_interleave(samples, 0)
+                    mu, _ = model.predict(start, future.reshape(b * nl, hmax, -1).repeat_interleave(samples, 0))
+                    mean = mu.reshape(b, nl, samples, hmax, -1).double().mean(2).cpu().numpy()
+                    truth = np.stack([x[:, t + 1 : t + 1 + hmax] for t in launch], 1).astype(np.float64)
+                    se = np.full((b, n, len(horizons)), np.nan)
+                    se[:, first:] = ((mean - truth) ** 2).mean(-1)[..., cols]
+                    for j, e in enumerate(idx):
+                        mine[e] = se[j]
     finally:
         model.train(was_training)
+    static = []
+    for x in data.x:
+        xs, n = x.astype(np.float64), len(x) - hmax
+        static.append(np.stack([((xs[h : h + n] - xs[:n]) ** 2).mean(-1) for h in horizons], 1))
     return mine, static
 
 

@@ -16,6 +16,7 @@ from lssm_cli.evaluate.adaptation import (
     adaptation_curves,
     adaptation_summary,
     change_steps,
+    launch_errors,
     recovery_step,
 )
 from lssm_cli.models.base import LatentModel
@@ -136,6 +137,16 @@ def test_no_change_gives_no_spike():
         np.testing.assert_allclose(c["static"]["change"][str(h)], h * A, atol=1e-6)
         assert s["model"][str(h)]["recovery"] == 0 and s["static"][str(h)]["recovery"] == 0
         assert s["static"][str(h)]["peak"] == pytest.approx(s["static"][str(h)]["before"], rel=1e-5)
+
+
+def test_episodes_of_other_lengths_are_batched_apart_in_their_order():
+    long, short = ramps(CHANGE), ramps(CHANGE, steps=70)
+    mixed = Sequences(ROBOT, [long.x[0], short.x[1], long.x[2]], [long.u[0], short.u[1], long.u[2]],
+                      [long.r[0], short.r[1], long.r[2]], [long.g[0], short.g[1], long.g[2]])
+    model, static = launch_errors(VelocityModel(M), mixed, (1, 10), samples=1)
+    assert [len(e) for e in model] == [91, 61, 91] and [len(e) for e in static] == [91, 61, 91]
+    for e, alone in ((0, long), (1, short), (2, long)):
+        np.testing.assert_allclose(model[e], launch_errors(VelocityModel(M), alone, (1, 10), samples=1)[0][e], atol=1e-9)
 
 
 def test_recovery_step_is_where_the_curve_stays_within_tolerance():
