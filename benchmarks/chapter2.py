@@ -206,8 +206,8 @@ def trained(args, kind: str, seed: int, train: Path, tag: str, overrides: dict) 
 
 
 ADAPT = {"steps": 150, "change_at": CHANGE_AT, "before": 40, "horizons": (1, 10), "samples": 20, "seed": 2,
-         "figure_filter": 80, "figure_predict": 40}
-"""The adaptation protocol's episodes (length, change step, seed), window and figure."""
+         "tol": TOL, "smooth": 5, "soon": 10, "late": 20, "figure_filter": 80, "figure_predict": 40}
+"""The adaptation protocol's episodes (length, change step, seed), window, summary and figure."""
 ADAPT_ENVS = {"pendulum-tv": ("mass", "length", "damping"), "reacher-tv": ("mass_scale",),
               "cheetah-tv": ("mass_scale", "damping_scale", "stiffness_scale")}
 """The time-varying envs and the recorded parameters whose change is t_c."""
@@ -217,7 +217,7 @@ def adaptation(args, train: Path, tag: str, overrides: dict) -> None:
     """Figure 2.9's protocol (module doc): curves and recovery per model and seed, a table and a figure."""
     data, keys = {}, ADAPT_ENVS[args.env]
     for part in ("change", "control"):  # the control: the same seeds with the new physics from the start
-        path = args.out / f"{args.env}-adapt-{part}.h5"
+        path = args.out / f"{args.env}-adapt-{part}-{args.eval_episodes}.h5"
         if not path.exists():
             new = None if part == "change" else [{"parameters": {k: float(ep.infos[k][-1]) for k in keys}}
                                                  for ep in data["change"].raw]
@@ -228,7 +228,8 @@ def adaptation(args, train: Path, tag: str, overrides: dict) -> None:
     if set(steps) != {ADAPT["change_at"]} or set(change_steps(data["control"].raw, keys)) != {None}:
         raise SystemExit(f"{args.env}: the adaptation episodes do not change once at step {ADAPT['change_at']}")
     kinds, out, rows = args.models.split(","), {"settings": {k: str(v) for k, v in vars(args).items()}, "protocol": ADAPT,
-                                                "tol": TOL, "runs": {}}, []
+                                                "runs": {}}, []
+    summary = {k: ADAPT[k] for k in ("tol", "smooth", "soon", "late")}
     for kind in kinds:
         runs = []
         for seed in (int(s) for s in args.seeds.split(",")):
@@ -238,7 +239,7 @@ def adaptation(args, train: Path, tag: str, overrides: dict) -> None:
             curves = adaptation_curves(model, data["change"], steps, control=data["control"], horizons=ADAPT["horizons"],
                                        before=ADAPT["before"], samples=ADAPT["samples"], seed=0)
             runs.append(curves)
-            out["runs"][f"{kind}-{seed}"] = {"curves": curves, "summary": adaptation_summary(curves),
+            out["runs"][f"{kind}-{seed}"] = {"curves": curves, "summary": adaptation_summary(curves, **summary),
                                             "fit_seconds": t2 - t1, "eval_seconds": time.perf_counter() - t2}
             s = out["runs"][f"{kind}-{seed}"]["summary"]["model"]["10"]
             print(f"{kind} seed {seed}: 10-step RMSE before {s['before']:.4f}, peak {s['peak']:.4f}, late {s['late']:.4f} "
@@ -263,23 +264,21 @@ def adaptation_report(runs: dict, kinds) -> None:
         each = ", ".join("never" if v is None else str(v) for v in values)
         return (cell(got, ".1f") if len(got) == len(values) else f"{len(got)}/{len(values)} recover") + f" ({each})"
 
-    print("\n| model | horizon | before | at change | peak (offset) | late | late, no change | recovery vs no change "
-          "(per seed) | recovery vs before |\n|---|---|---|---|---|---|---|---|---|")
     first = next(iter(runs.values()))["summary"]
-    for kind in kinds:
-        mine = [r["summary"]["model"] for k, r in runs.items() if k.rsplit("-", 1)[0] == kind]
+    (a0, a1), (l0, l1) = first["after_offsets"], first["late_offsets"]
+    print(f"\n| model | horizon | before | right after ({a0}..{a1}) | / no change | late ({l0}..{l1}) | / no change | "
+          "peak (offset per seed) | recovery vs no change (per seed) |\n|---|---|---|---|---|---|---|---|---|")
+    rows = [(kind, [r["summary"]["model"] for k, r in runs.items() if k.rsplit("-", 1)[0] == kind]) for kind in kinds]
+    for kind, mine in rows + [("static", [first["static"]])]:
         for h in mine[0]:
             s = [m[h] for m in mine]
-            print(f"| {kind} | {h} | {cell([x['before'] for x in s])} | {cell([x['at_change'] for x in s])} | "
-                  f"{cell([x['peak'] for x in s])} ({', '.join(str(x['peak_offset']) for x in s)}) | "
-                  f"{cell([x['late'] for x in s])} | {cell([x['late_control'] for x in s])} | "
-                  f"{steps([x['recovery'] for x in s])} | {steps([x['recovery_pre'] for x in s])} |")
-    for h, s in first["static"].items():
-        print(f"| static | {h} | {s['before']:.4f} | {s['at_change']:.4f} | {s['peak']:.4f} ({s['peak_offset']}) | "
-              f"{s['late']:.4f} | {s['late_control']:.4f} | {s['recovery']} | {s['recovery_pre']} |")
-    print(f"(recovery: the first offset from the change from which the RMSE stays within {1 + first['tol']:.1f}x the "
-          f"reference to the window's end, {first['late_offsets'][1]} steps after it; late: offsets "
-          f"{first['late_offsets'][0]}..{first['late_offsets'][1]})")
+            print(f"| {kind} | {h} | {cell([x['before'] for x in s])} | {cell([x['after'] for x in s])} | "
+                  f"{cell([x['after'] / x['after_control'] for x in s], '.2f')} | {cell([x['late'] for x in s])} | "
+                  f"{cell([x['late'] / x['late_control'] for x in s], '.2f')} | {cell([x['peak'] for x in s])} "
+                  f"({', '.join(str(x['peak_offset']) for x in s)}) | {steps([x['recovery'] for x in s])} |")
+    print(f"(RMSE pooled over the launch offsets from the change; recovery: the first offset from which the RMSE, "
+          f"averaged over {first['smooth']} offsets, stays within {1 + first['tol']:.1f}x the no-change episodes' to "
+          f"the window's end at {l1})")
 
 
 def report(results: dict, kinds, keys, env: str) -> None:

@@ -167,26 +167,47 @@ def recovery_step(curve: Sequence[float], reference: float | Sequence[float], to
     return None if bad[-1] == len(c) - 1 else int(bad[-1]) + 1
 
 
-def adaptation_summary(curves: dict, tol: float = TOL, late: int = 20, atol: float = 0.0) -> dict:
-    """Per predictor (model, static) and horizon, from ``adaptation_curves``: ``before`` (the
-    pre-change level), ``at_change`` (r = 0), ``peak`` (the largest from r = -h + 1 on) and
-    its offset, ``late`` (the mean of the last ``late`` offsets) and the control's there, and
-    the recovery step against the control curve and against the pre-change level (``tol``,
-    ``atol``)."""
+def _pool(c: np.ndarray, rows: np.ndarray) -> float:
+    """The RMSE over the offsets ``rows`` of an RMSE curve (every offset has the same episodes)."""
+    return float(np.sqrt(np.mean(c[rows] ** 2)))
+
+
+def _smooth(c: np.ndarray, width: int) -> np.ndarray:
+    """Centred moving average over ``width`` offsets (fewer at the ends)."""
+    if width <= 1:
+        return c
+    kernel = np.ones(width)
+    return np.convolve(c, kernel, "same") / np.convolve(np.ones_like(c), kernel, "same")
+
+
+def adaptation_summary(curves: dict, tol: float = TOL, soon: int = 10, late: int = 20, smooth: int = 1,
+                       atol: float = 0.0) -> dict:
+    """Per predictor (model, static) and horizon, from ``adaptation_curves``, RMSE pooled over
+    windows of offsets: ``before`` (r <= -h: predictions ending before the change), ``after``
+    (0 <= r < ``soon``), ``late`` (the last ``late`` offsets), each also on the control
+    (``*_control``); ``at_change`` (r = 0), ``peak`` (the largest from r = -h + 1 on) and its
+    offset; the recovery step (``recovery_step`` with ``tol``, ``atol``, both curves from r = 0
+    on averaged over ``smooth`` offsets first) against the control curve and against the
+    pre-change level (``recovery_pre``)."""
     r = np.asarray(curves["offsets"])
     zero = int(np.flatnonzero(r == 0)[0])
-    out: dict = {"tol": tol, "atol": atol, "late_offsets": [int(r[-late:][0]), int(r[-1])]}
+    late = min(late, len(r) - zero)  # from the change on at the most
+    windows = {"after": (r >= 0) & (r < soon), "late": r >= r[-late]}
+    out: dict = {"tol": tol, "atol": atol, "smooth": smooth, "after_offsets": [0, soon - 1],
+                 "late_offsets": [int(r[-late]), int(r[-1])]}
     for key in ("model", "static"):
         out[key] = {}
         for h in curves["horizons"]:
             c = np.asarray(curves[key]["change"][str(h)])
-            pre = float(np.sqrt(np.mean(c[r <= -h] ** 2)))
-            crossing = r > -h
+            pre, crossing = _pool(c, r <= -h), r > -h
             s = {"before": pre, "at_change": float(c[zero]), "peak": float(c[crossing].max()),
-                 "peak_offset": int(r[crossing][np.argmax(c[crossing])]), "late": float(c[-late:].mean()),
-                 "recovery_pre": recovery_step(c[zero:], pre, tol, atol)}
+                 "peak_offset": int(r[crossing][np.argmax(c[crossing])]),
+                 "recovery_pre": recovery_step(_smooth(c[zero:], smooth), pre, tol, atol)}
+            s.update({name: _pool(c, rows) for name, rows in windows.items()})
             if "control" in curves[key]:
                 ctl = np.asarray(curves[key]["control"][str(h)])
-                s.update(late_control=float(ctl[-late:].mean()), recovery=recovery_step(c[zero:], ctl[zero:], tol, atol))
+                s.update({f"{name}_control": _pool(ctl, rows) for name, rows in windows.items()},
+                         before_control=_pool(ctl, r <= -h),
+                         recovery=recovery_step(_smooth(c[zero:], smooth), _smooth(ctl[zero:], smooth), tol, atol))
             out[key][str(h)] = s
     return out

@@ -116,6 +116,9 @@ def test_curves_and_recovery_match_the_hand_computation():
         assert m["before"] == pytest.approx(0.0, abs=1e-6) and m["late"] == pytest.approx(0.0, abs=1e-6)
         assert m["peak"] == pytest.approx(h * (B - A), abs=1e-6) and m["peak_offset"] == 0
         assert m["at_change"] == pytest.approx(h * (B - A), abs=1e-6)
+        soon = [h * (B - A) * (M - o) / M for o in range(M)] + [0.0] * (10 - M)  # offsets 0..9
+        assert m["after"] == pytest.approx(np.sqrt(np.mean(np.square(soon))), abs=1e-6)
+        assert m["after_control"] == pytest.approx(0.0, abs=1e-6) and m["before_control"] == pytest.approx(0.0, abs=1e-6)
         # the static baseline's error doubles for good (B = 2A): it never comes back
         st = s["static"][str(h)]
         assert st["recovery"] is None and st["recovery_pre"] is None
@@ -156,6 +159,18 @@ def test_recovery_step_is_where_the_curve_stays_within_tolerance():
     assert recovery_step([3.0, 1.0, 1.0, 1.0, 1.5], ref, tol=0.2) is None  # out at the end: not recovered
     assert recovery_step([2.0, 2.0], [1.0, 2.0], tol=0.0) == 1
     assert recovery_step([1e-7, 0.0], 0.0) == 1 and recovery_step([1e-7, 0.0], 0.0, atol=1e-6) == 0
+
+
+def test_smoothing_lets_a_late_excursion_pass_and_windows_pool_the_rmse():
+    ones = [1.0] * 10
+    c = {"offsets": list(range(-3, 7)), "horizons": [1],
+         "model": {"change": {"1": [1.0, 1.0, 1.0, 3.0, 1.0, 1.0, 1.0, 1.5, 1.0, 1.0]}, "control": {"1": ones}},
+         "static": {"change": {"1": ones}, "control": {"1": ones}}}
+    assert adaptation_summary(c, tol=0.2)["model"]["1"]["recovery"] == 5  # after the 1.5 at offset 4
+    s = adaptation_summary(c, tol=0.2, smooth=3, soon=2, late=3)["model"]["1"]
+    assert s["recovery"] == 2  # (1 + 1.5 + 1) / 3 is within 1.2; (3 + 1 + 1) / 3 at offset 1 is not
+    assert s["after"] == pytest.approx(np.sqrt((9 + 1) / 2)) and s["late"] == pytest.approx(np.sqrt((1.5**2 + 2) / 3))
+    assert s["before"] == pytest.approx(1.0) and s["peak"] == 3.0 and s["peak_offset"] == 0
 
 
 def test_windows_that_do_not_fit_are_refused():
