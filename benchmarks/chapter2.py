@@ -40,13 +40,15 @@ validation split), ridge R² of the angular velocity and of the mass, length and
 from each part of the state and from the observations, and the best correlation of a
 dimension of s with each parameter; from step 10 on.
 
-``--adaptation`` (figure 2.9, ``evaluate.adaptation``): instead of Table 2.2, ``--eval-episodes``
-fresh episodes of 150 steps (seed 2) changed once after 50 steps, and their controls: the
-same seeds (start state, actions) with the new physics from the start, no change; each model (checkpoints in ``DIR`` reused, else
-trained as above) filters every whole episode and predicts 1 and 10 steps open loop from
-every filter step (20 rollouts); RMSE over the launch step's offset from the change, the
-static baseline's too, and the recovery: the first offset from which the error stays
-within 20% of the control's. Writes ``DIR/[TAG-]ENV-PRESET-adaptation.json`` and ``.png``.
+``--adaptation`` (figure 2.9, ``evaluate.adaptation``): instead of Table 2.2,
+``--eval-episodes`` fresh episodes of 150 steps (seed 2) changed once after 50 steps, and
+their controls: the same seeds (start state, actions) with the new physics from the start
+and no change. Each model (checkpoints in ``DIR`` reused, else trained as above) filters
+every whole episode and predicts 1 and 10 steps open loop from every filter step (20
+rollouts): the RMSE over the launch step's offset from the change, the static baseline's
+too, and the recovery: the first offset from which the error (averaged over 5 offsets)
+stays within 20% of the controls'. Writes ``DIR/[TAG-]ENV-PRESET-adaptation.json`` and
+``.png`` (datasets ``ENV-adapt-change-N.h5``, ``ENV-adapt-control-N.h5``).
 
 Writes ``DIR/[TAG-]ENV-PRESET-results.json`` (datasets ``ENV-train.h5``, ``ENV-eval.h5`` and checkpoints keyed by env and preset too, so runs of other envs or presets into one folder reuse nothing of each other) and prints the tables in markdown.
 """
@@ -240,7 +242,7 @@ def adaptation(args, train: Path, tag: str, overrides: dict) -> None:
                                        before=ADAPT["before"], samples=ADAPT["samples"], seed=0)
             runs.append(curves)
             out["runs"][f"{kind}-{seed}"] = {"curves": curves, "summary": adaptation_summary(curves, **summary),
-                                            "fit_seconds": t2 - t1, "eval_seconds": time.perf_counter() - t2}
+                                            "fit_or_load_seconds": t2 - t1, "eval_seconds": time.perf_counter() - t2}
             s = out["runs"][f"{kind}-{seed}"]["summary"]["model"]["10"]
             print(f"{kind} seed {seed}: 10-step RMSE before {s['before']:.4f}, peak {s['peak']:.4f}, late {s['late']:.4f} "
                   f"(control {s['late_control']:.4f}), recovery {s['recovery']}; eval {time.perf_counter() - t2:.0f} s",
