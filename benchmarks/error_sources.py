@@ -212,18 +212,25 @@ def imagination_gap(policy_path: str, episodes: int, seed: int = 7) -> dict:
                                                              for k, p in (("model", model_path), ("env", env_path))}}}
 
 
-def objective_optimum(policy_path: str, data: Sequences, settle: int, long_horizon: int, iters: int = 300) -> dict:
+def _policy_starts(policy_path: str, data: Sequences, starts: int):
+    """The policy's agent and settings, the end-effector and goal-position slices, its
+    training's clip ranges (by the ranges of its own datasets, as training clipped) and
+    ``starts`` filtered start states of ``data`` spread over it (states, goals, prevs, lasts)."""
     policy = MBACRuntime.from_checkpoint(policy_path)
     agent, params = policy.agent, MBACParams(**policy.meta.params)
     cut, goal_cut = _ee_slice(policy.robot_config), feature_slices(policy.robot_config, goal=True)["goal_position"]
     torch.manual_seed(0)
-    # clipped as the policy's training clipped them: by the ranges of its own datasets
-    reward_range, value_range = clip_ranges(Sequences.from_datasets(policy.meta.datasets, robot=policy.robot_config), params)
+    ranges = clip_ranges(Sequences.from_datasets(policy.meta.datasets, robot=policy.robot_config), params)
     with torch.no_grad():
         states, goals, prevs, lasts = filtered_start_states(agent.model, data, params.prev_actions)
-        pick = torch.linspace(0, len(states) - 1, 64).long()
-        g = goals[pick]
-        settled, acts, _, conds = imagine_rollout(agent, states[pick], g, settle, prevs[pick], lasts[pick], reward_range,
+        pick = torch.linspace(0, len(states) - 1, starts).long()
+    return agent, params, (cut, goal_cut), ranges, (states[pick], goals[pick], prevs[pick], lasts[pick])
+
+
+def objective_optimum(policy_path: str, data: Sequences, settle: int, long_horizon: int, iters: int = 300) -> dict:
+    agent, params, (cut, goal_cut), (reward_range, value_range), (z0, g, prev0, last0) = _policy_starts(policy_path, data, 64)
+    with torch.no_grad():
+        settled, acts, _, conds = imagine_rollout(agent, z0, g, settle, prev0, last0, reward_range,
                                                   policy_noise=False, model_noise=False)
     z, u_last, prev = settled[:, -1], acts[:, -1], conds[:, -1, g.shape[1]:]
 
@@ -256,16 +263,9 @@ def objective_optimum(policy_path: str, data: Sequences, settle: int, long_horiz
 
 
 def value_calibration(policy_path: str, data: Sequences, mc_steps: int, starts: int = 256, samples: int = 3) -> dict:
-    policy = MBACRuntime.from_checkpoint(policy_path)
-    agent, params = policy.agent, MBACParams(**policy.meta.params)
-    cut, goal_cut = _ee_slice(policy.robot_config), feature_slices(policy.robot_config, goal=True)["goal_position"]
-    torch.manual_seed(0)
-    reward_range, value_range = clip_ranges(Sequences.from_datasets(policy.meta.datasets, robot=policy.robot_config), params)
+    agent, params, (cut, goal_cut), (reward_range, value_range), (z0, g, prev0, last0) = _policy_starts(policy_path, data, starts)
     with torch.no_grad():
-        states, goals, prevs, lasts = filtered_start_states(agent.model, data, params.prev_actions)
-        pick = torch.linspace(0, len(states) - 1, starts).long()
-        g = goals[pick]
-        s, a, _, c = imagine_rollout(agent, states[pick], g, params.horizon, prevs[pick], lasts[pick], reward_range)
+        s, a, _, c = imagine_rollout(agent, z0, g, params.horizon, prev0, last0, reward_range)
         z, u_last, prev = s[:, -1], a[:, -1], c[:, -1, g.shape[1]:]
         value = agent.value(z, c[:, -1]).clamp(*value_range)
         mc = torch.stack([discounted_return(imagine_rollout(agent, z, g, mc_steps, prev, u_last, reward_range)[2], None,
