@@ -64,7 +64,7 @@ def collection_params_model(name: str) -> type[BaseModel]:
 def load_policy(source, deterministic: bool = True, planner: str | None = None, planner_params: dict | None = None):
     """A ``CollectionPolicy`` from a policy checkpoint (a path, or a ``Checkpoint`` already
     read); ``deterministic`` acts with the policy's mean, else samples (exploration while
-    collecting). ``planner`` (``mppi``) plans each action in the policy's model instead
+    collecting). ``planner`` (``mppi`` or ``grad``) plans each action in the policy's model instead
     (``lssm_cli.control.planner``, MBAC only)."""
     from lssm_cli.models.checkpoint import read_checkpoint  # torch: only for learned policies
 
