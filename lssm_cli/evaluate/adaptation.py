@@ -29,7 +29,7 @@ import torch
 from lssm_cli.data.sequences import Sequences
 from lssm_cli.data.store import Episode
 from lssm_cli.errors import UsageError
-from lssm_cli.evaluate.model_eval import _check, _device
+from lssm_cli.evaluate.model_eval import check_inputs, model_device
 from lssm_cli.models.base import LatentModel
 
 TOL = 0.2
@@ -64,10 +64,10 @@ def launch_errors(model: LatentModel, data: Sequences, horizons: Sequence[int], 
     filtered up to x_t (mean over the dimensions; NaN for t < the model's init_steps - 1),
     for the model and for the static baseline x_t. H = max(horizons)."""
     horizons = sorted({int(h) for h in horizons})
-    _check(model, data, getattr(model.params, "init_steps", 1), horizons, samples)
-    hmax, cols = max(horizons), [h - 1 for h in horizons]
-    first = getattr(model.params, "init_steps", 1) - 1
-    dev = _device(model)
+    init_steps = getattr(model.params, "init_steps", 1)
+    check_inputs(model, data, init_steps, horizons, samples)
+    hmax, cols, first = max(horizons), [h - 1 for h in horizons], init_steps - 1
+    dev = model_device(model)
     lengths = [len(x) for x in data.x]
     if min(lengths) - hmax <= first:
         raise UsageError(f"an episode of {min(lengths)} observations is too short for horizon {hmax}")

@@ -64,7 +64,8 @@ def _cut(data: Sequences, spans: Sequence[tuple[int, int]], length: int) -> tupl
     return x, u
 
 
-def _device(model: LatentModel) -> torch.device:
+def model_device(model: LatentModel) -> torch.device:
+    """The device of the model's weights (CPU for a model without any)."""
     p = next(model.parameters(), None)
     return p.device if p is not None else torch.device("cpu")
 
@@ -73,7 +74,7 @@ def _device(model: LatentModel) -> torch.device:
 def _rollouts(model: LatentModel, x: np.ndarray, u: np.ndarray, k: int, horizon: int, samples: int):
     """Filter x[:, :k], predict ``horizon`` steps: filtered reconstruction (B, k, D),
     prediction mean and total std (B, H, D), all numpy."""
-    dev = _device(model)
+    dev = model_device(model)
     xt = torch.from_numpy(x[:, :k]).to(dev)
     ut = torch.from_numpy(u).to(dev)
     states = model.filter(xt, ut[:, :k], sample=False)
@@ -89,7 +90,8 @@ def _rollouts(model: LatentModel, x: np.ndarray, u: np.ndarray, k: int, horizon:
     return recon.cpu().numpy(), mean.cpu().numpy(), var.sqrt().cpu().numpy()
 
 
-def _check(model: LatentModel, data: Sequences, filter_steps: int, horizons: Sequence[int], samples: int) -> None:
+def check_inputs(model: LatentModel, data: Sequences, filter_steps: int, horizons: Sequence[int], samples: int) -> None:
+    """Usage errors for a prediction protocol's settings and data that do not fit the model."""
     if filter_steps < 1:
         raise UsageError("filter_steps must be at least 1")
     if not horizons or min(horizons) < 1:
@@ -134,7 +136,7 @@ def evaluate_model(
     alone, averaged over windows and dimensions. Torch's global RNG is left untouched; the
     result depends only on the arguments."""
     horizons = sorted({int(h) for h in horizons})
-    _check(model, data, filter_steps, horizons, samples)
+    check_inputs(model, data, filter_steps, horizons, samples)
     k, hmax = filter_steps, max(horizons)
     length = k + hmax
     spans = evaluation_windows(data, length, max_windows, stride)
@@ -223,7 +225,7 @@ def prediction_examples(
 ) -> list[PredictionExample]:
     """Up to ``windows`` windows for plots, from evenly spaced episodes long enough, each
     starting at the episode's first observation."""
-    _check(model, data, filter_steps, [horizon], samples)
+    check_inputs(model, data, filter_steps, [horizon], samples)
     length = filter_steps + horizon
     long_enough = [e for e, x in enumerate(data.x) if len(x) >= length]
     if not long_enough:
